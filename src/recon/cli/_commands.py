@@ -1,0 +1,3 @@
+"""Import every command module so that it registers on :data:`recon.cli.main`."""
+
+# Each line is owned by the module it imports; keep one import per line.

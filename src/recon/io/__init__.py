@@ -1,0 +1,1 @@
+"""File readers and writers: the only stage-side code that touches files."""

@@ -1,0 +1,107 @@
+"""Atomic output: a product is either absent or complete, never half-written.
+
+Every writer goes through :func:`atomic_path`: write to a temporary file in the destination
+folder, ``fsync`` it, then ``os.replace`` it onto the final name (atomic on POSIX within one
+file system). A crash leaves at most a ``.tmp-*`` file behind, never a truncated product.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+METADATA_PREFIX = "recon:"
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success move it onto ``path`` atomically."""
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{dest.name}.", dir=dest.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp_path, dest)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write a UTF-8 text file atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write JSON (indented, sorted keys, NaN as null) atomically."""
+    write_text_atomic(path, json.dumps(_jsonable(obj), indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def _jsonable(o: Any) -> Any:
+    import math
+
+    import numpy as np
+
+    if isinstance(o, Mapping):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        f = float(o)
+        return f if math.isfinite(f) else None
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    return o
+
+
+def provenance_metadata(meta: Mapping[str, Any]) -> dict[bytes, bytes]:
+    """Parquet schema metadata: each key prefixed ``recon:``; non-string values JSON-encoded."""
+    out = {}
+    for k, v in meta.items():
+        key = k if k.startswith(METADATA_PREFIX) else METADATA_PREFIX + k
+        val = v if isinstance(v, str) else json.dumps(_jsonable(v), sort_keys=True)
+        out[key.encode()] = val.encode()
+    return out
+
+
+def write_parquet_atomic(path: str | Path, table: pa.Table, metadata: Mapping[str, Any] | None = None) -> None:
+    """Write a Parquet file atomically, merging ``recon:`` provenance into the schema metadata."""
+    if metadata:
+        merged = dict(table.schema.metadata or {})
+        merged.update(provenance_metadata(metadata))
+        table = table.replace_schema_metadata(merged)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def read_provenance(path: str | Path) -> dict[str, Any]:
+    """The ``recon:`` metadata of a Parquet file, JSON values decoded."""
+    md = pq.read_schema(path).metadata or {}
+    out = {}
+    for k, v in md.items():
+        ks = k.decode()
+        if ks.startswith(METADATA_PREFIX):
+            s = v.decode()
+            try:
+                out[ks] = json.loads(s)
+            except json.JSONDecodeError:
+                out[ks] = s
+        # pandas' own metadata is left alone
+    return out
