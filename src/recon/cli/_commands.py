@@ -1,3 +1,4 @@
 """Import every command module so that it registers on :data:`recon.cli.main`."""
 
 # Each line is owned by the module it imports; keep one import per line.
+from . import field  # noqa: F401
