@@ -2,3 +2,4 @@
 
 # Each line is owned by the module it imports; keep one import per line.
 from . import field  # noqa: F401
+from . import orbit  # noqa: F401
