@@ -3,3 +3,4 @@
 # Each line is owned by the module it imports; keep one import per line.
 from . import field  # noqa: F401
 from . import orbit  # noqa: F401
+from . import simulate  # noqa: F401
