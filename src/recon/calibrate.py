@@ -1,0 +1,945 @@
+"""Magnetometer calibration: offsets, gains and non-orthogonality (thesis 7.2.1, eq. 7.1).
+
+Sensor model (contract): ``b_sensor_nT = G @ (raw - o)``, ``G`` (3, 3) nT/unit, ``o`` (3,) raw
+units, optionally ``o(T) = o + k (T - T_ref)`` (temperature model, ``k`` units/degC).
+
+Attitude-independent ("scalar") calibration, :func:`calibrate_scalar`
+    Only ``|b|`` is compared with the reference magnitude, and ``|R G y| = |G y|`` for any
+    rotation ``R``: of the 9 entries of ``G`` only ``G^T G`` (6 numbers) is observable.  We
+    parametrise ``G = L @ Q0`` with ``L`` lower-triangular (3 scales + 3 non-orthogonality
+    terms) and ``Q0`` the fixed rotation of the LQ decomposition of the prior gain
+    (``G0 = L0 @ Q0``).  For a diagonal prior (``Q0 = I``) a lower-triangular ``G`` is the usual
+    physical convention: ``G^-1`` has the coil sensing directions as rows, coil x defines the
+    sensor x axis and coil y lies in the sensor xy plane (as in :mod:`recon.sim.sensors`).
+    The remaining 3 rotation parameters (the sensor's alignment) are not observable from the
+    magnitude; they are kept at the prior's and are the attitude-dependent step's job
+    (:func:`calibrate_vector`, or the estimator).  The 9-parameter physical form (3 gains,
+    3 non-orthogonality angles, 3 misalignment angles) therefore splits as 6 observable here +
+    3 left for the attitude-dependent step; :func:`physical_parameters` gives the gains and
+    angles, which depend only on ``G^T G``.
+
+    Solution: a linear ellipsoid fit (the centred TWOSTEP idea of Alonso & Shuster 2002,
+    J. Astronaut. Sci. 50(4): ``|b|^2`` is linear in ``G^T G``, ``G^T G o`` and a constant)
+    seeds a Gauss-Newton fit of ``r = |G (raw - o)| - B_ref`` by iteratively reweighted least
+    squares (Huber, then Tukey's biweight so auroral disturbances get zero weight), regularised
+    by the mission prior (``[calibration]`` prior sigmas) so that a term the geometry does not
+    determine stays at its prior with the prior's uncertainty instead of a confident wrong value.
+
+Uncertainties (and the balance between data and prior)
+    The reference field is wrong by tens of nT with a correlation time of minutes (external
+    fields, unmodelled crust, orbit error), so the N residuals are far from N independent
+    samples.  The residuals are modelled as white (level from their first differences) plus an
+    exponentially correlated part with ``tau = max(ref_error_corr_time_s, correlation time of
+    the residuals)``; the long-run covariance of the weighted scores under that model,
+    ``S = sum_kl a_k C_kl a_l^T`` (:func:`correlated_score_covariance`), gives the effective data
+    information ``I = H S^-1 H`` (``H = J^T W J``).  Terms whose Jacobian varies fast (a spinner's
+    spin-plane offsets) keep white-noise accuracy; terms that vary like the reference error
+    (the spin-axis offset, an Earth-pointer's scale factors) are inflated by up to the number of
+    samples per correlation time.  The Gauss-Newton steps use ``I`` against the prior, and
+    ``C = (I + P0^-1)^-1`` is the reported covariance.  A parameter whose posterior sigma
+    exceeds ``unobservable_ratio`` of its prior sigma is "not observable" (a warning, it stays
+    near the prior), as is every weak eigen-direction of the prior-scaled ``I``; an offset whose
+    sigma is ``poor_ratio`` times the best axis' is "poorly observable" (a spinner's spin axis).
+    Optional regressors (``nuisance``, e.g. a uniform ring-current field along the dipole axis)
+    are fitted jointly with a prior, so that a systematic external field is not absorbed into
+    the scale factors.
+
+Attitude-dependent ("vector") calibration, :func:`calibrate_vector`
+    Given reference vectors in the body frame (after a first smoothing pass), the model is
+    linear: ``b_ref_sensor = G raw + h``, ``o = -G^-1 h``; all 12 parameters are solved by
+    robust (IRLS) linear least squares, misalignment included.
+
+Spin-plane alignment (thesis 7.2.1), :func:`spin_plane_alignment`
+    Sinusoid fits of the x/y components (baseline + linearly varying envelope) over windows of a
+    few spins give the spin period, the x-y phase lag (the angle between the x and y axes) and,
+    from the spin-averaged field, the inclination of the sensor z axis from the spin axis.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from .config import Magnetometer
+from .errors import ConfigError, ConvergenceError, InputError
+
+PARAM_NAMES = ("offset_x", "offset_y", "offset_z", "L_xx", "L_yx", "L_yy", "L_zx", "L_zy", "L_zz")
+_TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """Tuning of the calibration (mission section ``[calibration]``)."""
+
+    loss: str = "tukey"                 # "l2" | "huber" | "tukey" (Huber warm start, then biweight)
+    huber_k: float = 1.5                # Huber threshold, robust sigmas
+    tukey_c: float = 4.685              # biweight cut-off, robust sigmas
+    max_iter: int = 40
+    tol: float = 1e-9                   # step size, prior-sigma units
+    ref_error_corr_time_s: float = 120.0  # correlation time of the reference-field error (floor)
+    prior_offset_sigma_nT: float = 200.0  # prior 1-sigma of each offset, field equivalent
+    prior_gain_sigma_rel: float = 0.02    # prior 1-sigma of each scale factor, relative
+    prior_nonorth_sigma_deg: float = 1.0  # prior 1-sigma of non-orthogonality terms
+    prior_temp_coeff_sigma_nT_per_C: float = 0.3  # prior 1-sigma of offset temperature coefficients
+    temperature_model: str = "auto"     # o(T) = o + k (T - T_ref): "on", "off", or "auto" (when the
+    temperature_min_range_C: float = 2.0  # temperatures given span at least this many degC)
+    unobservable_ratio: float = 0.5     # posterior/prior sigma above which a term is not observable
+    poor_ratio: float = 5.0             # an offset sigma this many times the best axis' is "poorly observable"
+    poor_offset_sigma_nT: float = 3.0   # ... and above this field-equivalent 1-sigma
+    prior_external_sigma_nT: float = 50.0  # prior 1-sigma of each external-field (nuisance) coefficient
+    external_field: bool = True         # fit a uniform field along the dipole axis (ring current), CLI
+    high_mlat_deg: float = 60.0         # |magnetic latitude| above which samples are down-weighted
+    high_mlat_weight: float = 0.1       # their prior weight (auroral zone)
+    max_samples: int = 100000           # uniform decimation above this (the error is correlated anyway)
+    min_samples: int = 30
+
+    def __post_init__(self) -> None:
+        if self.temperature_model not in ("auto", "on", "off"):
+            raise ConfigError(f"[calibration] temperature_model = {self.temperature_model!r}; allowed: auto, on, off")
+        if self.loss not in ("l2", "huber", "tukey"):
+            raise ConfigError(f"[calibration] loss = {self.loss!r}; allowed: l2, huber, tukey")
+        for k in ("huber_k", "tukey_c", "ref_error_corr_time_s", "prior_offset_sigma_nT", "prior_gain_sigma_rel",
+                  "prior_nonorth_sigma_deg", "prior_temp_coeff_sigma_nT_per_C", "unobservable_ratio"):
+            if not getattr(self, k) > 0:
+                raise ConfigError(f"[calibration] {k} = {getattr(self, k)}: must be > 0")
+        if not 0 <= self.high_mlat_weight <= 1:
+            raise ConfigError(f"[calibration] high_mlat_weight = {self.high_mlat_weight}: must be in [0, 1]")
+        if self.max_samples < 100 or self.min_samples < 10 or self.max_iter < 1:
+            raise ConfigError("[calibration] max_samples >= 100, min_samples >= 10 and max_iter >= 1 are required")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Result of a calibration; ``b_sensor_nT = gain @ (raw - offset(T))``.
+
+    ``gain`` (3,3) nT/unit; ``offset`` (3,) units; ``offset_sigma`` (3,) 1-sigma units (large
+    where not observable); ``gain_sigma`` (3,3) 1-sigma of each element (the rotation part that
+    the magnitude cannot see is excluded: sigmas refer to the reported representative);
+    ``scale_nT_per_unit`` (3,) the gain along each sensing axis and ``nonorth_deg`` (3,) the
+    deviations from 90 deg of the angles between the sensing axes (xy, xz, yz), with sigmas;
+    ``covariance`` of the fitted parameters ``param_names``; residual RMS of ``|b| - B_ref``
+    (scalar) or of ``b - b_ref`` (vector) before (prior) and after, over the samples used.
+    """
+
+    gain: np.ndarray
+    offset: np.ndarray
+    offset_sigma: np.ndarray
+    gain_sigma: np.ndarray
+    scale_nT_per_unit: np.ndarray
+    scale_sigma: np.ndarray
+    nonorth_deg: np.ndarray
+    nonorth_sigma_deg: np.ndarray
+    residual_rms_before_nT: float
+    residual_rms_after_nT: float
+    n_used: int
+    n_effective: float
+    kind: str = "scalar"
+    warnings: tuple[str, ...] = ()
+    temp_coeff: np.ndarray | None = None          # (3,) units/degC
+    temp_coeff_sigma: np.ndarray | None = None
+    temp_ref_C: float | None = None
+    covariance: np.ndarray | None = None
+    param_names: tuple[str, ...] = ()
+    observable: tuple[bool, ...] = ()
+    robust_sigma_nT: float = float("nan")
+    inflation: float = 1.0
+    iterations: int = 0
+    weights_used: np.ndarray | None = field(default=None, repr=False)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def offset_at(self, temperature_C: np.ndarray | None = None) -> np.ndarray:
+        """(3,) or (N, 3) offsets in raw units at the given temperatures."""
+        if self.temp_coeff is None or temperature_C is None:
+            return self.offset
+        t = np.asarray(temperature_C, float)
+        return self.offset + np.multiply.outer(t - self.temp_ref_C, self.temp_coeff)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready mapping with the contract keys and the diagnostics."""
+        d: dict[str, Any] = {
+            "gain_nT_per_unit": self.gain.tolist(),
+            "offset_units": self.offset.tolist(),
+            "offset_sigma_units": self.offset_sigma.tolist(),
+            "gain_sigma_nT_per_unit": self.gain_sigma.tolist(),
+            "scale_nT_per_unit": self.scale_nT_per_unit.tolist(),
+            "scale_sigma_nT_per_unit": self.scale_sigma.tolist(),
+            "nonorthogonality_deg": dict(zip(("xy", "xz", "yz"), self.nonorth_deg.tolist())),
+            "nonorthogonality_sigma_deg": dict(zip(("xy", "xz", "yz"), self.nonorth_sigma_deg.tolist())),
+            "residual_rms_nT": self.residual_rms_after_nT,
+            "residual_rms_before_nT": self.residual_rms_before_nT,
+            "robust_sigma_nT": self.robust_sigma_nT,
+            "n_used": int(self.n_used),
+            "n_effective": float(self.n_effective),
+            "variance_inflation": float(self.inflation),
+            "iterations": int(self.iterations),
+            "kind": self.kind,
+            "warnings": list(self.warnings),
+            "parameters": list(self.param_names),
+            "observable": dict(zip(self.param_names, self.observable)),
+        }
+        if self.covariance is not None:
+            d["covariance"] = self.covariance.tolist()
+        if self.temp_coeff is not None:
+            d["offset_temp_coeff_units_per_C"] = self.temp_coeff.tolist()
+            d["offset_temp_coeff_sigma_units_per_C"] = self.temp_coeff_sigma.tolist()
+            d["temp_ref_C"] = self.temp_ref_C
+        d.update(self.extra)
+        return d
+
+
+def apply_calibration(cal: Calibration | Magnetometer, mag_raw: np.ndarray,
+                      temperature_C: np.ndarray | None = None) -> np.ndarray:
+    """``b_sensor_nT = G @ (raw - o(T))``: (N, 3) raw units -> (N, 3) nT, sensor frame."""
+    raw = np.asarray(mag_raw, float)
+    if isinstance(cal, Magnetometer):
+        return (raw - cal.offset) @ cal.gain.T
+    return (raw - cal.offset_at(temperature_C)) @ cal.gain.T
+
+
+# ------------------------------------------------------------------------------- helpers
+
+
+def _lq_positive(g0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``G0 = L0 @ Q0``, ``L0`` lower-triangular with positive diagonal, ``Q0`` orthogonal."""
+    q, r = np.linalg.qr(g0.T)
+    s = np.sign(np.diag(r))
+    s[s == 0] = 1.0
+    return (r * s[:, None]).T, (q * s[None, :]).T
+
+
+def _lower_cholesky_t(a: np.ndarray) -> np.ndarray:
+    """Lower-triangular ``L`` with positive diagonal and ``L^T L = a`` (a symmetric positive definite)."""
+    jj = np.eye(3)[::-1]
+    c = np.linalg.cholesky(jj @ a @ jj)
+    return jj @ c.T @ jj
+
+
+def physical_parameters(gain: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scale factors (3,) nT/unit along each sensing axis and non-orthogonality (3,) deg.
+
+    Rows of ``G^-1`` are the sensing axes scaled by sensitivity (units/nT):
+    ``raw_i - o_i = n_i . b``; ``scale_i = 1/|n_i|``; ``nonorth_ij = 90 deg - angle(n_i, n_j)``
+    for (xy, xz, yz).  Both depend only on ``G^T G`` (rotation invariant).
+    """
+    n = np.linalg.inv(gain)
+    norms = np.linalg.norm(n, axis=1)
+    u = n / norms[:, None]
+    ang = [90.0 - math.degrees(math.acos(np.clip(u[i] @ u[j], -1, 1))) for i, j in ((0, 1), (0, 2), (1, 2))]
+    return 1.0 / norms, np.array(ang)
+
+
+def magnetic_latitude_weights(b_ref_itrs_nT: np.ndarray, r_itrs_km: np.ndarray,
+                              high_mlat_deg: float, low_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """Prior weights that down-weight the auroral zone, from the reference field's inclination.
+
+    Dipole magnetic latitude from the inclination ``I`` of the field, ``tan I = 2 tan(mlat)``
+    (no coefficients needed).  Weight 1 below ``high_mlat_deg``, ``low_weight`` above, with a
+    5-deg cosine taper.  Returns ``(weights (N,), mlat_deg (N,))``.
+    """
+    b = np.asarray(b_ref_itrs_nT, float)
+    rhat = np.asarray(r_itrs_km, float)
+    rhat = rhat / np.linalg.norm(rhat, axis=1, keepdims=True)
+    b_up = np.einsum("ij,ij->i", b, rhat)
+    b_h = np.linalg.norm(b - b_up[:, None] * rhat, axis=1)
+    incl = np.arctan2(-b_up, b_h)
+    mlat = np.degrees(np.arctan(np.tan(incl) / 2.0))
+    x = np.clip((np.abs(mlat) - (high_mlat_deg - 5.0)) / 5.0, 0.0, 1.0)
+    w = 1.0 - (1.0 - low_weight) * 0.5 * (1.0 - np.cos(np.pi * x))
+    return w, mlat
+
+
+def _robust_weights(u: np.ndarray, loss: str, k: float) -> np.ndarray:
+    a = np.abs(u)
+    if loss == "huber":
+        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+    if loss == "tukey":
+        return np.where(a < k, (1.0 - (u / k) ** 2) ** 2, 0.0)
+    return np.ones_like(u)
+
+
+def _mad_sigma(r: np.ndarray, w: np.ndarray) -> float:
+    rr = r[w > 0]
+    if rr.size == 0:
+        return float("nan")
+    return float(1.4826 * np.median(np.abs(rr - np.median(rr))))
+
+
+def correlation_inflation(res: np.ndarray, t_s: np.ndarray, tau_floor_s: float) -> tuple[float, float]:
+    """Variance inflation ``f`` of a least-squares estimate under correlated errors, and ``dt``.
+
+    ``f = 1 + 2 sum_{k>=1} rho_k`` of the residuals (resampled on their median interval, summed
+    up to the first non-positive lag), at least ``1 + 2 tau_floor / dt``; at most ``N``.
+    """
+    n = res.size
+    if n < 3:
+        return 1.0, float("nan")
+    dt = float(np.median(np.diff(t_s)))
+    if not dt > 0:
+        return float(n), dt
+    grid = np.arange(t_s[0], t_s[-1] + 0.5 * dt, dt)
+    x = np.interp(grid, t_s, res - res.mean())
+    m = x.size
+    nfft = 1 << int(math.ceil(math.log2(2 * m)))
+    f = np.fft.rfft(x, nfft)
+    ac = np.fft.irfft(f * np.conj(f), nfft)[:m]
+    if ac[0] <= 0:
+        return 1.0, dt
+    rho = ac / ac[0] * (m / (m - np.arange(m)))  # unbiased
+    stop = np.flatnonzero(rho[1:] <= 0)
+    kmax = int(stop[0]) + 1 if stop.size else m
+    f_est = 1.0 + 2.0 * float(np.sum(rho[1:kmax]))
+    f_floor = 1.0 + 2.0 * tau_floor_s / dt
+    return float(min(max(f_est, f_floor, 1.0), n)), dt
+
+
+def correlated_score_covariance(a: np.ndarray, dt_s: float, sigma_white: float, sigma_corr: float,
+                                tau_s: float) -> np.ndarray:
+    """``S = sum_kl a_k C_kl a_l^T`` for errors ``C(lag) = sw^2 delta + sc^2 exp(-|lag| dt / tau)``.
+
+    ``a`` (N, p) the weighted Jacobian rows ``w_k J_k`` on a (near-)uniform grid of interval
+    ``dt_s``.  The covariance of the least-squares estimate is then ``H^-1 S H^-1``
+    (``H = J^T W J``): score components that vary fast compared with ``tau`` (e.g. spin-modulated
+    terms) keep their white-noise accuracy, those that vary like the reference-field error
+    (orbit time scale) are inflated by up to the number of samples per correlation time.  The
+    error model is parametric (not the post-fit residuals, which miss what the fit absorbed).
+    Lags to ``6 tau`` by FFT cross-correlation.
+    """
+    n, m = a.shape
+    s = sigma_white ** 2 * (a.T @ a)
+    if sigma_corr <= 0 or n < 2:
+        return s
+    lag = int(min(max(math.ceil(6.0 * tau_s / dt_s), 1), n - 1))
+    nfft = 1 << int(math.ceil(math.log2(n + lag + 1)))
+    f = np.fft.rfft(a, nfft, axis=0)
+    kern = np.exp(-np.arange(lag + 1) * dt_s / tau_s)
+    sc = np.zeros((m, m))
+    for i in range(m):
+        cc = np.fft.irfft(f[:, i:i + 1].conj() * f[:, i:], nfft, axis=0)  # lag l: sum_k a_i[k] a_j[k+l]
+        v = kern @ cc[: lag + 1] + kern[1:] @ cc[nfft - lag:][::-1]
+        sc[i, i:] = v
+        sc[i:, i] = v
+    ev, vec = np.linalg.eigh(sc)
+    sc = (vec * np.clip(ev, 0, None)) @ vec.T                           # truncation can leave tiny negatives
+    return s + sigma_corr ** 2 * sc
+
+
+def _decimate(n: int, max_samples: int) -> np.ndarray:
+    if n <= max_samples:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_samples).round().astype(np.int64))
+
+
+def _check_inputs(mag_raw, b_ref, weights, t_ns, name_ref, shape_ref):
+    raw = np.asarray(mag_raw, float)
+    if raw.ndim != 2 or raw.shape[1] != 3:
+        raise InputError(f"mag_raw must have shape (N, 3), got {raw.shape}")
+    ref = np.asarray(b_ref, float)
+    if ref.shape != (raw.shape[0], *shape_ref):
+        raise InputError(f"{name_ref} must have shape {(raw.shape[0], *shape_ref)}, got {ref.shape}")
+    w = np.ones(raw.shape[0]) if weights is None else np.asarray(weights, float)
+    if w.shape != (raw.shape[0],):
+        raise InputError(f"weights must have shape ({raw.shape[0]},), got {w.shape}")
+    if t_ns is None:
+        t_s = np.arange(raw.shape[0], dtype=float)
+    else:
+        t_ns = np.asarray(t_ns, np.int64)
+        if t_ns.shape != (raw.shape[0],):
+            raise InputError(f"t_ns must have shape ({raw.shape[0]},), got {t_ns.shape}")
+        t_s = (t_ns - t_ns[0]) * 1e-9
+    ok = np.all(np.isfinite(raw), axis=1) & np.all(np.isfinite(ref.reshape(raw.shape[0], -1)), axis=1) \
+        & np.isfinite(w) & (w > 0)
+    return raw, ref, np.where(ok, w, 0.0), t_s, ok
+
+
+# ---------------------------------------------------------------------- scalar calibration
+
+
+class _ScalarModel:
+    """Residual ``|L Q0 (raw - o - k dT)| - B`` and its Jacobian for parameters
+    ``p = [o (3), L lower (6), k (3, optional)]``."""
+
+    def __init__(self, raw, bref, q0, dtemp, nuis=None):
+        self.raw, self.bref, self.q0, self.dtemp = raw, bref, q0, dtemp
+        self.nuis = nuis                                   # (N, k) or None
+        self.k0 = 9 + (3 if dtemp is not None else 0)      # first nuisance parameter
+
+    @staticmethod
+    def lmat(p):
+        lm = np.zeros((3, 3))
+        for v, (i, j) in zip(p[3:9], _TRI):
+            lm[i, j] = v
+        return lm
+
+    def offsets(self, p):
+        o = p[:3]
+        if self.dtemp is not None:
+            return o + np.multiply.outer(self.dtemp, p[9:12])
+        return o
+
+    def reference(self, p):
+        if self.nuis is None:
+            return self.bref
+        return self.bref + self.nuis @ p[self.k0:]
+
+    def residual(self, p):
+        g = self.lmat(p) @ self.q0
+        b = (self.raw - self.offsets(p)) @ g.T
+        return np.linalg.norm(b, axis=1) - self.reference(p)
+
+    def residual_jac(self, p):
+        lm = self.lmat(p)
+        g = lm @ self.q0
+        u = (self.raw - self.offsets(p)) @ self.q0.T       # (N,3) rotated, de-offset raw
+        b = u @ lm.T
+        nb = np.linalg.norm(b, axis=1)
+        bh = b / np.maximum(nb, 1e-300)[:, None]
+        jo = -(bh @ g)                                        # d|b|/do
+        cols = [jo]
+        cols.append(np.column_stack([bh[:, i] * u[:, j] for i, j in _TRI]))
+        if self.dtemp is not None:
+            cols.append(jo * self.dtemp[:, None])
+        if self.nuis is not None:
+            cols.append(-self.nuis)
+        return nb - self.reference(p), np.hstack(cols)
+
+
+def _linear_seed(raw, bref, w, q0, o0, l0):
+    """Ellipsoid fit: ``|b|^2 = z^T M z - 2 z^T c + e`` linear in (M, c, e), ``z = raw - zbar``.
+
+    Returns (o, L) or None when the geometry does not determine an ellipsoid (M not positive
+    definite / rank deficient), in which case the prior seeds the nonlinear fit.
+    """
+    zbar = np.average(raw, axis=0, weights=w)
+    z = raw - zbar
+    s = np.sqrt(np.average(np.sum(z * z, axis=1), weights=w)) or 1.0
+    zs = z / s
+    a = np.column_stack([zs[:, 0] ** 2, 2 * zs[:, 0] * zs[:, 1], 2 * zs[:, 0] * zs[:, 2], zs[:, 1] ** 2,
+                         2 * zs[:, 1] * zs[:, 2], zs[:, 2] ** 2, -2 * zs, np.ones(len(zs))])
+    y = bref ** 2
+    sw = np.sqrt(w)
+    aw = a * sw[:, None]
+    yw = y * sw
+    sv = np.linalg.svd(aw, compute_uv=False)
+    if sv[-1] < 1e-7 * sv[0]:
+        return None
+    x, *_ = np.linalg.lstsq(aw, yw, rcond=None)
+    ms = np.array([[x[0], x[1], x[2]], [x[1], x[3], x[4]], [x[2], x[4], x[5]]])
+    try:
+        np.linalg.cholesky(ms)
+    except np.linalg.LinAlgError:
+        return None
+    c = x[6:9]
+    o = zbar + s * np.linalg.solve(ms, c)
+    m = ms / s ** 2                                              # G^T G in raw units
+    a_ = q0 @ m @ q0.T
+    try:
+        lm = _lower_cholesky_t(a_)                               # lower, L^T L = Q0 M Q0^T
+    except np.linalg.LinAlgError:
+        return None
+    return o, lm
+
+
+def _error_model(r: np.ndarray, t_s: np.ndarray, wt: np.ndarray, opt: CalibrationOptions) -> dict[str, float]:
+    """White + exponentially correlated model of the residuals of the samples in use.
+
+    White level from the first differences (a slowly varying error cancels in them), the rest
+    of the weighted residual variance correlated with ``tau = max(ref_error_corr_time_s,
+    residual correlation time)`` (the fit absorbs part of a slow error, so the residuals alone
+    under-state it).
+    """
+    used = wt > 0
+    ru, tu = r[used], t_s[used]
+    s_w = float(np.sqrt(np.sum(wt * r ** 2) / max(np.sum(wt), 1e-300)))
+    f_infl, dt = correlation_inflation(ru, tu, opt.ref_error_corr_time_s)
+    s_white = float(min(np.sqrt(0.5 * np.mean(np.diff(ru) ** 2)), s_w)) if ru.size > 2 else s_w
+    s_corr = float(np.sqrt(max(s_w ** 2 - s_white ** 2, 0.0)))
+    ok_dt = np.isfinite(dt) and dt > 0
+    tau = max(0.5 * (f_infl - 1.0) * dt, opt.ref_error_corr_time_s) if ok_dt else opt.ref_error_corr_time_s
+    return dict(s_w=s_w, s_white=max(s_white, 1e-6), s_corr=s_corr, tau=tau, dt=dt if ok_dt else 1.0, f=f_infl)
+
+
+def _effective_information(j, wt, r, em) -> tuple[np.ndarray, np.ndarray]:
+    """``I = H S^+ H`` and the matching gradient ``H S^+ g`` (``H = J^T W J``, ``g = J^T W r``)."""
+    a_rows = j * wt[:, None]
+    h = a_rows.T @ j
+    g = a_rows.T @ r
+    s_cov = correlated_score_covariance(a_rows, em["dt"], em["s_white"], em["s_corr"], em["tau"])
+    sp = np.linalg.pinv(s_cov, hermitian=True)
+    info = h @ sp @ h
+    return 0.5 * (info + info.T), h @ sp @ g
+
+
+def _gn_irls(model, p0, prior_sig, w_prior, t_s, opt: CalibrationOptions, x0=None):
+    """Regularised Gauss-Newton with IRLS weights; returns (p, info dict).
+
+    Stage 1 (robust warm start, Huber): data weighted ``1 / (s^2 f)`` with the scalar
+    correlation inflation ``f``.  Stage 2 (the chosen loss): the data enter through their
+    effective information ``I = H S^-1 H`` (see :func:`correlated_score_covariance`), the step
+    solves ``(I + P0^-1) dp = -(H S^-1 g + P0^-1 (p - p0))`` — the prior pulls a parameter only
+    as much as the data fail to determine it *given the correlated error*, and the final
+    ``(I + P0^-1)^-1`` is the reported covariance.
+    """
+    x0 = p0.copy() if x0 is None else x0
+    p = x0.copy()
+    pinv = 1.0 / prior_sig ** 2
+    r, j = model.residual_jac(p)
+    sigma = _mad_sigma(r, w_prior)
+    if not sigma > 0:
+        sigma = max(float(np.sqrt(np.average(r ** 2, weights=w_prior))), 1e-3)
+    f_infl, _ = correlation_inflation(r[w_prior > 0], t_s[w_prior > 0], opt.ref_error_corr_time_s)
+    it = 0
+    for _ in range(6):  # stage 1
+        it += 1
+        wt = w_prior * _robust_weights(r / sigma, "huber" if opt.loss != "l2" else "l2", opt.huber_k)
+        s2f = sigma ** 2 * f_infl
+        h = (j.T * wt) @ j / s2f + np.diag(pinv)
+        g = (j.T * wt) @ r / s2f + pinv * (p - p0)
+        dp = -np.linalg.lstsq(h, g, rcond=None)[0]
+
+        def cost(pp, rr):
+            return float(np.sum(wt * rr ** 2) / s2f + np.sum(pinv * (pp - p0) ** 2))
+
+        c0 = cost(p, r)
+        step = 1.0
+        for _ in range(20):
+            rn = model.residual(p + step * dp)
+            if np.all(np.isfinite(rn)) and cost(p + step * dp, rn) <= c0 * (1 + 1e-12):
+                p = p + step * dp
+                break
+            step *= 0.5
+        r, j = model.residual_jac(p)
+        s_new = _mad_sigma(r, w_prior)
+        if s_new > 0:
+            sigma = s_new
+    loss = opt.loss
+    k = opt.tukey_c if loss == "tukey" else opt.huber_k
+    sigma_stage = sigma
+    em = None
+    for n2 in range(opt.max_iter):  # stage 2
+        it += 1
+        wt = w_prior * _robust_weights(r / sigma, loss, k)
+        if em is None or n2 % 3 == 0:
+            em = _error_model(r, t_s, wt, opt)
+        info, hg = _effective_information(j, wt, r, em)
+        a = info + np.diag(pinv)
+        dp = -np.linalg.lstsq(a, hg + pinv * (p - p0), rcond=None)[0]
+        rob0 = float(np.sum(wt * r ** 2))
+        step = 1.0
+        for _ in range(10):
+            rn = model.residual(p + step * dp)
+            if np.all(np.isfinite(rn)) and float(np.sum(wt * rn ** 2)) <= 4.0 * rob0 + 1e-300:
+                break
+            step *= 0.5
+        p = p + step * dp
+        r, j = model.residual_jac(p)
+        s_new = _mad_sigma(r, w_prior)
+        if s_new > 0:  # the biweight's scale may only shrink (it must not re-admit disturbances)
+            sigma = max(min(s_new, sigma_stage), 1e-3) if loss == "tukey" else s_new
+        if np.max(np.abs(step * dp) / prior_sig) < opt.tol ** 0.5 * 1e-2 and n2 >= 2:
+            break
+    wt = w_prior * _robust_weights(r / sigma, loss, k)
+    em = _error_model(r, t_s, wt, opt)
+    info, _ = _effective_information(j, wt, r, em)
+    return p, dict(r=r, j=j, wt=wt, sigma=sigma, iterations=it, info=info, em=em)
+
+
+def calibrate_scalar(
+    mag_raw: np.ndarray,
+    b_ref_mag_nT: np.ndarray,
+    weights: np.ndarray | None = None,
+    prior: Magnetometer | None = None,
+    options: CalibrationOptions | None = None,
+    *,
+    t_ns: np.ndarray | None = None,
+    temperature_C: np.ndarray | None = None,
+    nuisance: np.ndarray | None = None,
+    nuisance_names: tuple[str, ...] = (),
+) -> Calibration:
+    """Attitude-independent robust calibration against the reference magnitude.
+
+    ``mag_raw`` (N, 3) raw units, sensor frame; ``b_ref_mag_nT`` (N,) reference field magnitude
+    (IGRF along the orbit) in nT; ``weights`` (N,) prior weights in [0, 1] (0 = not used, e.g.
+    flagged samples; < 1 for the auroral zone, see :func:`magnetic_latitude_weights`); ``t_ns``
+    (N,) UTC ns (for the correlation-time inflation; without it samples are taken 1 s apart);
+    ``temperature_C`` (N,) degC for the offset temperature model (``options.temperature_model``);
+    ``nuisance`` (N, k) optional regressors of the reference error, fitted jointly as
+    ``B_ref + nuisance @ c`` with prior sigma ``prior_external_sigma_nT`` (e.g. the projection
+    ``B_hat . m_hat`` of a uniform ring-current field along the dipole axis ``m_hat``, which an
+    Earth-pointing spacecraft would otherwise absorb into its horizontal/vertical scale factors).
+    See the module docstring for the model, the parametrisation and the uncertainty.  Raises :class:`InputError` when
+    fewer than ``options.min_samples`` samples are usable.
+    """
+    opt = options or CalibrationOptions()
+    prior = prior or Magnetometer()
+    raw, bref, w, t_s, ok = _check_inputs(mag_raw, b_ref_mag_nT, weights, t_ns, "b_ref_mag_nT", ())
+    temp = None if temperature_C is None else np.asarray(temperature_C, float)
+    use_temp = False
+    if temp is not None and opt.temperature_model != "off":
+        if temp.shape != (raw.shape[0],):
+            raise InputError(f"temperature_C must have shape ({raw.shape[0]},), got {temp.shape}")
+        fin = np.isfinite(temp) & (w > 0)
+        spread = float(np.ptp(temp[fin])) if fin.any() else 0.0
+        use_temp = opt.temperature_model == "on" or spread >= opt.temperature_min_range_C
+        if use_temp:
+            w = np.where(np.isfinite(temp), w, 0.0)
+    nuis_all = None
+    if nuisance is not None:
+        nuis_all = np.asarray(nuisance, float)
+        nuis_all = nuis_all[:, None] if nuis_all.ndim == 1 else nuis_all
+        if nuis_all.ndim != 2 or nuis_all.shape[0] != raw.shape[0]:
+            raise InputError(f"nuisance must have shape ({raw.shape[0]}, k), got {nuis_all.shape}")
+        w = np.where(np.all(np.isfinite(nuis_all), axis=1), w, 0.0)
+    sel = np.flatnonzero(w > 0)
+    if sel.size < opt.min_samples:
+        raise InputError(f"only {sel.size} usable samples for the calibration (need >= {opt.min_samples}); "
+                         "check the quality flags and the reference field")
+    sel = sel[_decimate(sel.size, opt.max_samples)]
+    raw_u, bref_u, w_u, t_u = raw[sel], bref[sel], w[sel] / np.max(w[sel]), t_s[sel]
+    warnings: list[str] = []
+
+    g0 = prior.gain
+    o0 = prior.offset
+    l0, q0 = _lq_positive(g0)
+    scale0 = float(np.mean(np.abs(np.diag(l0))))
+    col0 = np.linalg.norm(g0, axis=0)
+    t_ref = float(np.median(temp[sel])) if use_temp else None
+    dtemp = (temp[sel] - t_ref) if use_temp else None
+    nuis = nuis_all[sel] if nuis_all is not None else None
+    nk = 0 if nuis is None else nuis.shape[1]
+    p0 = np.concatenate([o0, [l0[i, j] for i, j in _TRI]] + ([np.zeros(3)] if use_temp else []) + [np.zeros(nk)])
+    sig_l = [opt.prior_gain_sigma_rel * l0[i, i] if i == j else scale0 * math.radians(opt.prior_nonorth_sigma_deg)
+             for i, j in _TRI]
+    prior_sig = np.concatenate([opt.prior_offset_sigma_nT / col0, sig_l]
+                               + ([opt.prior_temp_coeff_sigma_nT_per_C / col0] if use_temp else [])
+                               + [np.full(nk, opt.prior_external_sigma_nT)])
+    nn = tuple(nuisance_names) + tuple(f"nuisance_{i}" for i in range(len(nuisance_names), nk))
+    names = PARAM_NAMES + (("tempco_x", "tempco_y", "tempco_z") if use_temp else ()) + nn
+
+    model = _ScalarModel(raw_u, bref_u, q0, dtemp, nuis)
+
+    # linear seed (unregularised, so only where the ellipsoid is well determined)
+    seed = _linear_seed(raw_u, bref_u, w_u, q0, o0, l0)
+    x_start = p0.copy()
+    if seed is not None:
+        o_s, l_s = seed
+        cand = p0.copy()
+        cand[:3] = o_s
+        cand[3:9] = [l_s[i, j] for i, j in _TRI]
+        if np.all(np.isfinite(cand)) and np.all(np.abs(cand - p0) / prior_sig < 50):
+            x_start = cand
+        else:
+            warnings.append("the linear ellipsoid fit is far from the prior (> 50 prior sigmas); the prior seeds the fit")
+    else:
+        warnings.append("the linear ellipsoid fit is degenerate (too little attitude variation); the prior seeds the fit")
+
+    p, info = _gn_irls(model, p0, prior_sig, w_u, t_u, opt, x0=x_start)
+    r, j, wt, sigma = info["r"], info["j"], info["wt"], info["sigma"]
+    if not np.all(np.isfinite(p)):
+        raise ConvergenceError("the scalar calibration diverged (non-finite parameters); check the reference "
+                               "field and the prior gain/offset in mission.toml")
+    used = wt > 0
+    n_used = int(used.sum())
+    info_data, em = info["info"], info["em"]
+    f_infl = em["f"]
+    cov = np.linalg.inv(info_data + np.diag(1.0 / prior_sig ** 2))
+    psig = np.sqrt(np.diag(cov))
+    ratio = psig / prior_sig
+    observable = tuple(bool(x) for x in ratio < opt.unobservable_ratio)
+    for nm, rr, ob in zip(names, ratio, observable):
+        if not ob:
+            warnings.append(f"{nm} is not observable from the field magnitude with this geometry "
+                            f"(posterior sigma {rr:.0%} of the prior): held near its prior value")
+    dsc = prior_sig[:, None] * info_data * prior_sig[None, :]
+    ev, evec = np.linalg.eigh(dsc)
+    weak = ev < (1.0 / opt.unobservable_ratio ** 2 - 1.0)
+    for lam, v in zip(ev[weak], evec[:, weak].T):
+        top = np.argsort(-np.abs(v))[:3]
+        combo = " ".join(f"{v[i]:+.2f}*{names[i]}" for i in top if abs(v[i]) > 0.2)
+        if sum(abs(v[i]) > 0.2 for i in top) > 1:
+            warnings.append(f"weakly determined combination ({combo}): data information {max(lam, 0.0):.2g} x the prior's "
+                            "(too little attitude variation)")
+    # poorly determined relative to the best axis (e.g. along a spinner's spin axis)
+    off_nT = psig[:3] * col0
+    for i in range(3):
+        if off_nT[i] > max(opt.poor_ratio * off_nT.min(), opt.poor_offset_sigma_nT) and observable[i]:
+            warnings.append(
+                f"{names[i]} is poorly observable from the field magnitude: 1-sigma {off_nT[i]:.3g} nT field "
+                f"equivalent against {off_nT.min():.3g} nT on the best axis (along a spin axis or too little "
+                "attitude variation); the attitude-dependent step should refine it")
+    rb = model.residual(p0)
+    rms_before = float(np.sqrt(np.mean(rb[used] ** 2)))
+    rms_after = float(np.sqrt(np.mean(r[used] ** 2)))
+    rms_all_before = float(np.sqrt(np.average(rb ** 2, weights=w_u)))
+    rms_all_after = float(np.sqrt(np.average(r ** 2, weights=w_u)))
+    n_rej = int(np.count_nonzero((w_u > 0) & ~used))
+    if n_rej:
+        warnings.append(f"{n_rej} of {w_u.size} samples rejected by the robust loss (|residual| > "
+                        f"{opt.tukey_c:g} x {sigma:.3g} nT; disturbances or outliers)")
+
+    def gain_of(pp):
+        return _ScalarModel.lmat(pp) @ q0
+
+    gain = gain_of(p)
+    scale, nonorth = physical_parameters(gain)
+    jg = np.zeros((9, p.size))
+    jp = np.zeros((6, p.size))
+    for k in range(3, 9):
+        h = 1e-7 * max(abs(p[k]), scale0)
+        dpp = np.zeros(p.size)
+        dpp[k] = h
+        jg[:, k] = (gain_of(p + dpp) - gain_of(p - dpp)).ravel() / (2 * h)
+        s1, n1 = physical_parameters(gain_of(p + dpp))
+        s2, n2 = physical_parameters(gain_of(p - dpp))
+        jp[:, k] = np.concatenate([s1 - s2, n1 - n2]) / (2 * h)
+    gain_sigma = np.sqrt(np.diag(jg @ cov @ jg.T)).reshape(3, 3)
+    psig_phys = np.sqrt(np.diag(jp @ cov @ jp.T))
+    res = Calibration(
+        gain=gain, offset=p[:3].copy(), offset_sigma=psig[:3].copy(), gain_sigma=gain_sigma,
+        scale_nT_per_unit=scale, scale_sigma=psig_phys[:3], nonorth_deg=nonorth, nonorth_sigma_deg=psig_phys[3:],
+        residual_rms_before_nT=rms_before, residual_rms_after_nT=rms_after, n_used=n_used,
+        n_effective=float(n_used / f_infl), kind="scalar", warnings=tuple(warnings),
+        temp_coeff=p[9:12].copy() if use_temp else None, temp_coeff_sigma=psig[9:12].copy() if use_temp else None,
+        temp_ref_C=t_ref, covariance=cov, param_names=names, observable=observable, robust_sigma_nT=sigma,
+        inflation=f_infl, iterations=info["iterations"],
+        extra={"residual_rms_all_nT": rms_all_after, "residual_rms_all_before_nT": rms_all_before,
+               "residual_rms_definition": "RMS of |b| - |B_ref| over the samples the robust fit used "
+                                          "(residual_rms_all_*: all samples given, prior weights)",
+               "error_model": {"white_nT": info["em"]["s_white"], "correlated_nT": info["em"]["s_corr"],
+                               "correlation_time_s": info["em"]["tau"]},
+               "gain_representative": "G = L @ Q0, L lower-triangular, Q0 the rotation of the prior gain "
+                                      "(G0 = L0 @ Q0): the sensor rotation is not observable from the field "
+                                      "magnitude and is kept at the prior's"},
+    )
+    return res
+
+
+# ---------------------------------------------------------------------- vector calibration
+
+
+def calibrate_vector(
+    mag_raw: np.ndarray,
+    b_ref_body_nT: np.ndarray,
+    weights: np.ndarray | None = None,
+    prior: Magnetometer | None = None,
+    options: CalibrationOptions | None = None,
+    *,
+    t_ns: np.ndarray | None = None,
+    frame: str = "body",
+) -> Calibration:
+    """Attitude-dependent calibration: robust linear least squares of all 12 parameters.
+
+    ``b_ref_body_nT`` (N, 3): reference field in the body frame (the modelled field rotated by
+    the smoothed attitude), rotated into the sensor frame with the prior's
+    ``sensor_to_body`` (``frame="sensor"`` when already there).  Model
+    ``b_ref_sensor = G raw + h`` (linear, thesis eq. 7.1 with ``h = -G o``), solved per axis by
+    IRLS (Huber then Tukey on the vector residual norm) with the prior as regulariser;
+    uncertainties as in :func:`calibrate_scalar` (correlation-time inflation).
+    """
+    from .rotations import quat_rotate, quat_conj  # local: keeps import order simple
+
+    opt = options or CalibrationOptions()
+    prior = prior or Magnetometer()
+    raw, ref, w, t_s, ok = _check_inputs(mag_raw, b_ref_body_nT, weights, t_ns, "b_ref_body_nT", (3,))
+    if frame == "body":
+        q = np.broadcast_to(quat_conj(prior.sensor_to_body[None, :]), (ref.shape[0], 4))
+        ref = quat_rotate(q, ref)
+    elif frame != "sensor":
+        raise InputError(f"frame = {frame!r}; use 'body' or 'sensor'")
+    sel = np.flatnonzero(w > 0)
+    if sel.size < opt.min_samples:
+        raise InputError(f"only {sel.size} usable samples for the vector calibration (need >= {opt.min_samples})")
+    sel = sel[_decimate(sel.size, opt.max_samples)]
+    raw_u, ref_u, w_u, t_u = raw[sel], ref[sel], w[sel] / np.max(w[sel]), t_s[sel]
+    g0, o0 = prior.gain, prior.offset
+    col0 = np.linalg.norm(g0, axis=0)
+    scale0 = float(np.mean(col0))
+    # unknowns per axis i: [G_i0, G_i1, G_i2, h_i]; prior h0 = -G0 o0
+    h0 = -g0 @ o0
+    sig_g = scale0 * max(opt.prior_gain_sigma_rel, math.radians(opt.prior_nonorth_sigma_deg))
+    sig_h = opt.prior_offset_sigma_nT + np.abs(o0) @ np.full(3, sig_g)  # nT
+    a = np.column_stack([raw_u, np.ones(raw_u.shape[0])])
+    x0 = np.column_stack([g0, h0])                      # (3, 4)
+    psig = np.array([sig_g, sig_g, sig_g, sig_h])
+    pinv = 1.0 / psig ** 2
+    before = ref_u - apply_calibration(prior, raw_u)
+    rms_before = float(np.sqrt(np.average(np.sum(before ** 2, axis=1), weights=w_u)))
+    x = x0.copy()
+    res = before
+    sigma = _mad_sigma(np.linalg.norm(res, axis=1), w_u) or 1.0
+    f_infl, dt = correlation_inflation(np.linalg.norm(res, axis=1), t_u, opt.ref_error_corr_time_s)
+    schedule = ["huber"] * 5 + ([opt.loss] * opt.max_iter if opt.loss != "l2" else ["l2"])
+    it = 0
+    for it, loss in enumerate(schedule, 1):
+        rn = np.linalg.norm(res, axis=1) / np.sqrt(3.0)
+        wr = _robust_weights(rn / sigma, loss, opt.huber_k if loss == "huber" else opt.tukey_c)
+        wt = w_u * wr
+        s2f = sigma ** 2 * f_infl
+        h = (a.T * wt) @ a / s2f + np.diag(pinv)
+        rhs = (a.T * wt) @ ref_u / s2f + (pinv[:, None] * x0.T)
+        x_new = scipy.linalg.solve(h, rhs, assume_a="pos").T
+        step = np.max(np.abs(x_new - x) / psig[None, :])
+        x = x_new
+        res = ref_u - a @ x.T
+        s_new = _mad_sigma(np.linalg.norm(res, axis=1) / np.sqrt(3.0), w_u)
+        if s_new > 0:
+            sigma = s_new
+        if step < opt.tol and it > 5:
+            break
+    rn = np.linalg.norm(res, axis=1) / np.sqrt(3.0)
+    wt = w_u * _robust_weights(rn / sigma, schedule[min(it, len(schedule)) - 1], opt.tukey_c)
+    used = wt > 0
+    s_w = float(np.sqrt(np.sum(wt[:, None] * res ** 2) / (3 * max(np.sum(wt), 1e-300))))
+    f_infl, dt = correlation_inflation(rn[used], t_u[used], opt.ref_error_corr_time_s)
+    info = (a.T * wt) @ a / (s_w ** 2 * f_infl)
+    cov4 = np.linalg.inv(info + np.diag(pinv))         # same for each axis (same design)
+    gain = x[:, :3].copy()
+    hvec = x[:, 3].copy()
+    ginv = np.linalg.inv(gain)
+    offset = -ginv @ hvec
+    # parameter vector [G (9, row-major), h (3)], block-diagonal covariance (axis-independent)
+    cov = np.zeros((12, 12))
+    for i in range(3):
+        idx = [3 * i, 3 * i + 1, 3 * i + 2, 9 + i]
+        cov[np.ix_(idx, idx)] = cov4
+
+    def derived(v):
+        gg = v[:9].reshape(3, 3)
+        s, n = physical_parameters(gg)
+        return np.concatenate([-np.linalg.solve(gg, v[9:]), s, n])
+
+    v = np.concatenate([gain.ravel(), hvec])
+    jd = np.zeros((9, 12))
+    for k in range(12):
+        hh = 1e-7 * max(abs(v[k]), 1.0)
+        dv = np.zeros(12)
+        dv[k] = hh
+        jd[:, k] = (derived(v + dv) - derived(v - dv)) / (2 * hh)
+    dsig = np.sqrt(np.diag(jd @ cov @ jd.T))
+    scale, nonorth = physical_parameters(gain)
+    warnings: list[str] = []
+    ratio = np.sqrt(np.diag(cov4)) / psig
+    observable = tuple(bool(r < opt.unobservable_ratio) for r in np.tile(ratio[:3], 3)) + tuple(
+        bool(ratio[3] < opt.unobservable_ratio) for _ in range(3))
+    if not all(observable):
+        warnings.append("some gain/offset terms are not observable from the vector residuals with this geometry; "
+                        "held near the prior")
+    n_rej = int(np.count_nonzero(~used))
+    if n_rej:
+        warnings.append(f"{n_rej} of {w_u.size} samples rejected by the robust loss")
+    return Calibration(
+        gain=gain, offset=offset, offset_sigma=dsig[:3], gain_sigma=np.sqrt(np.diag(cov)[:9]).reshape(3, 3),
+        scale_nT_per_unit=scale, scale_sigma=dsig[3:6], nonorth_deg=nonorth, nonorth_sigma_deg=dsig[6:9],
+        residual_rms_before_nT=rms_before,
+        residual_rms_after_nT=float(np.sqrt(np.average(np.sum(res ** 2, axis=1), weights=w_u))),
+        n_used=int(used.sum()), n_effective=float(used.sum() / f_infl), kind="vector", warnings=tuple(warnings),
+        covariance=cov, param_names=tuple(f"G_{i}{j}" for i in "xyz" for j in "xyz") + ("h_x", "h_y", "h_z"),
+        observable=observable, robust_sigma_nT=sigma, inflation=f_infl, iterations=it,
+    )
+
+
+# ------------------------------------------------------------------ spin-plane alignment
+
+
+@dataclass(frozen=True)
+class SpinAlignment:
+    """Spin-plane alignment of a spinner's magnetometer (thesis 7.2.1).
+
+    ``spin_period_s``; ``spin_axis_sensor`` (3,) unit vector of the spin axis in the sensor
+    frame (sign: along +z); ``z_tilt_deg`` angle of the sensor z axis from the spin axis;
+    ``xy_angle_deg`` angle between the x and y axes from the x/y phase lag (90 = orthogonal);
+    ``n_windows`` windows used; ``rotation`` (3, 3) sensor -> spin-aligned frame (z along the
+    spin axis, x in the plane of sensor x and the spin axis).
+    """
+
+    spin_period_s: float
+    spin_axis_sensor: np.ndarray
+    z_tilt_deg: float
+    xy_angle_deg: float
+    xy_angle_sigma_deg: float
+    n_windows: int
+    rotation: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"spin_period_s": self.spin_period_s, "spin_axis_sensor": self.spin_axis_sensor.tolist(),
+                "z_tilt_deg": self.z_tilt_deg, "xy_angle_deg": self.xy_angle_deg,
+                "xy_angle_sigma_deg": self.xy_angle_sigma_deg, "n_windows": self.n_windows}
+
+
+def spin_plane_alignment(t_ns: np.ndarray, b_sensor_nT: np.ndarray, spins_per_window: float = 4.0,
+                         usable: np.ndarray | None = None) -> SpinAlignment:
+    """Thesis 7.2.1 alignment from the calibrated field of a spinner.
+
+    Spin rate from the spectrum of ``b_x + i b_y``; then, over windows of ``spins_per_window``
+    spins, least-squares fits ``b = a0 + a1 t + (c0 + c1 t) cos(w t) + (d0 + d1 t) sin(w t)`` of
+    x and y (shifted baseline, linearly varying envelope).  The x-y phase lag gives the angle
+    between the x and y axes; the spin-averaged field (baselines of x, y over the mean z) is
+    along the spin axis, giving the inclination of z from it.  Medians over windows.
+    """
+    t = (np.asarray(t_ns, np.int64) - np.asarray(t_ns)[0]) * 1e-9
+    b = np.asarray(b_sensor_nT, float)
+    ok = np.all(np.isfinite(b), axis=1) if usable is None else (np.asarray(usable, bool) & np.all(np.isfinite(b), 1))
+    t, b = t[ok], b[ok]
+    if t.size < 64:
+        raise InputError("spin-plane alignment needs at least 64 usable samples")
+    dt = float(np.median(np.diff(t)))
+    grid = np.arange(t[0], t[-1], dt)
+    zc = np.interp(grid, t, b[:, 0]) + 1j * np.interp(grid, t, b[:, 1])
+    zc = zc - zc.mean()
+    nfft = 1 << int(math.ceil(math.log2(zc.size * 4)))
+    spec = np.abs(np.fft.fft(zc * np.hanning(zc.size), nfft))
+    freqs = np.fft.fftfreq(nfft, dt)
+    spec[0] = 0
+    k = int(np.argmax(spec))
+    if 0 < k < nfft - 1:  # parabolic peak interpolation
+        y0, y1, y2 = spec[k - 1], spec[k], spec[(k + 1) % nfft]
+        k = k + 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2)
+    f_spin = float(np.interp(k, np.arange(nfft), np.fft.fftfreq(nfft, dt))) if k < nfft / 2 else float(k - nfft) / (nfft * dt)
+    w = 2 * np.pi * abs(f_spin)
+    if w * (t[-1] - t[0]) < 4 * np.pi:
+        raise InputError("fewer than two spins in the data: no spin-plane alignment possible")
+    win = spins_per_window * 2 * np.pi / w
+    edges = np.arange(t[0], t[-1] + 1e-9, win)
+    lags, axes = [], []
+    for lo in edges[:-1]:
+        m = (t >= lo) & (t < lo + win)
+        if m.sum() < 16:
+            continue
+        tt = t[m] - (lo + 0.5 * win)
+        c, s = np.cos(w * t[m]), np.sin(w * t[m])
+        a = np.column_stack([np.ones_like(tt), tt, c, tt * c, s, tt * s])
+        cx, *_ = np.linalg.lstsq(a, b[m, 0], rcond=None)
+        cy, *_ = np.linalg.lstsq(a, b[m, 1], rcond=None)
+        phx = math.atan2(-cx[4], cx[2])
+        phy = math.atan2(-cy[4], cy[2])
+        lag = (phy - phx + np.pi) % (2 * np.pi) - np.pi
+        lags.append(abs(math.degrees(lag)))
+        axes.append([cx[0], cy[0], float(np.mean(b[m, 2]))])
+    if not lags:
+        raise InputError("no window with enough samples for the spin-plane fit")
+    lags = np.array(lags)
+    ax = np.array(axes)
+    ax = ax * np.sign(ax[:, 2:3] + 1e-300)
+    ax = ax / np.linalg.norm(ax, axis=1, keepdims=True)
+    s_axis = np.median(ax, axis=0)
+    s_axis /= np.linalg.norm(s_axis)
+    z_tilt = math.degrees(math.acos(np.clip(s_axis[2], -1, 1)))
+    ez = s_axis
+    ex = np.array([1.0, 0, 0]) - ez[0] * ez
+    ex /= np.linalg.norm(ex)
+    ey = np.cross(ez, ex)
+    xy = float(np.median(lags))
+    xy_sig = float(1.2533 * 1.4826 * np.median(np.abs(lags - xy)) / math.sqrt(len(lags))) if len(lags) > 1 else float("nan")
+    return SpinAlignment(spin_period_s=float(1.0 / abs(f_spin)), spin_axis_sensor=s_axis, z_tilt_deg=z_tilt,
+                         xy_angle_deg=xy, xy_angle_sigma_deg=xy_sig, n_windows=len(lags),
+                         rotation=np.vstack([ex, ey, ez]))
+
+
+__all__ = ["CalibrationOptions", "Calibration", "calibrate_scalar", "calibrate_vector", "apply_calibration",
+           "physical_parameters", "magnetic_latitude_weights", "correlation_inflation", "spin_plane_alignment",
+           "SpinAlignment", "PARAM_NAMES"]
+
+
