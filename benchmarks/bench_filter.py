@@ -1,0 +1,108 @@
+"""Forward MEKF + RTS smoother vs filterpy's KalmanFilter + rts_smoother at the same state size.
+
+Run: ``.venv/bin/python benchmarks/bench_filter.py [--steps N]``.  Prints microseconds per step
+for both and the ratio (issue 5 target: recon >= 30x faster per step), and the time of a full
+``recon.mekf.estimate`` on one day of 1 Hz telemetry (target: < 5 s for the whole run).
+
+The filterpy baseline does strictly less work per step than recon (a linear predict with a
+fixed F and Q, a 3-vector update, and its RTS smoother); recon's step also integrates the
+nonlinear dynamics, builds the Jacobian, discretises the process noise and runs CUSUM/gating.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from filterpy.kalman import KalmanFilter, rts_smoother
+
+from recon import mekf, smoother
+from recon.rotations import quat_conj, quat_multiply, quat_rotate, rotvec_to_quat
+
+
+def synthetic_pass(n_steps: int, rate_hz: float, spin_rad_s: float, seed: int = 0):
+    """Torque-free major-axis spinner in a dipole field along a 7000 km, 63 deg orbit."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_steps) / rate_hz
+    R, mu, inc = 7000.0, 398600.4418, np.radians(63.0)
+    ang = np.sqrt(mu / R**3) * t
+    r = R * np.stack([np.cos(ang), np.sin(ang) * np.cos(inc), np.sin(ang) * np.sin(inc)], 1)
+    u = r / R
+    m = np.array([0.0, 0.0, -1.0])
+    b = 30000.0 * (6371.2 / R) ** 3 * (3 * (u @ m)[:, None] * u - m)
+    w = np.array([0.0, 0.0, spin_rad_s])
+    q = quat_multiply(rotvec_to_quat(np.array([0.3, -0.5, 0.2])), rotvec_to_quat(w[None, :] * t[:, None]))
+    z = quat_rotate(quat_conj(q), b) + 1.5 * rng.standard_normal((n_steps, 3))
+    t_ns = (t * 1e9).astype(np.int64) + 765_000_000_000_000_000
+    return t_ns, z, b, r, q, w
+
+
+def bench_recon(n_steps: int, rate_hz: float, spin: float):
+    t_ns, z, b, r, q, w = synthetic_pass(n_steps, rate_hz, spin)
+    inr = np.array([118.0, 131.0, 159.7])
+    kw = dict(q0=q[0], w0_body_rad_s=w, kind="spinner", noise_nT=1.5)
+    fw = mekf.run_forward(t_ns[:50], z[:50], b[:50], r[:50], None, None, inr, **kw)  # compile
+    smoother.rts(fw)
+    t0 = time.perf_counter()
+    fw = mekf.run_forward(t_ns, z, b, r, None, None, inr, **kw)
+    t1 = time.perf_counter()
+    smoother.rts(fw)
+    t2 = time.perf_counter()
+    return fw.layout.n, (t1 - t0) / n_steps, (t2 - t1) / n_steps
+
+
+def bench_filterpy(n: int, n_steps: int):
+    rng = np.random.default_rng(1)
+    kf = KalmanFilter(dim_x=n, dim_z=3)
+    A = rng.standard_normal((n, n)) * 1e-3
+    kf.F = np.eye(n) + A
+    kf.Q = np.eye(n) * 1e-6
+    kf.H = rng.standard_normal((3, n))
+    kf.R = np.eye(3) * 2.0
+    kf.P = np.eye(n)
+    zs = rng.standard_normal((n_steps, 3))
+    t0 = time.perf_counter()
+    xs, ps = np.empty((n_steps, n)), np.empty((n_steps, n, n))
+    for k in range(n_steps):
+        kf.predict()
+        kf.update(zs[k])
+        xs[k] = kf.x[:, 0]
+        ps[k] = kf.P
+    t1 = time.perf_counter()
+    rts_smoother(xs, ps, [kf.F] * n_steps, [kf.Q] * n_steps)
+    t2 = time.perf_counter()
+    return (t1 - t0) / n_steps, (t2 - t1) / n_steps
+
+
+def bench_day():
+    """One day of 1 Hz telemetry through the whole estimator (init, forward, smoother, 2nd pass)."""
+    n = 86400
+    t_ns, z, b, r, q, w = synthetic_pass(n, 1.0, 0.0011)  # a slowly turning (orbit-rate) body
+    inr = np.array([118.0, 131.0, 159.7])
+    mekf.estimate(t_ns[:400], z[:400], b[:400], r[:400], None, None, inr, "spinner", 1.5, q0=q[0], w0_body_rad_s=w)
+    t0 = time.perf_counter()
+    est = mekf.estimate(t_ns, z, b, r, None, None, inr, "spinner", 1.5, q0=q[0], w0_body_rad_s=w)
+    dt = time.perf_counter() - t0
+    return dt, est
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--no-day", action="store_true")
+    a = ap.parse_args()
+    n, fwd, smo = bench_recon(a.steps, 16.0, 1.05)
+    fpf, fps = bench_filterpy(n, min(a.steps, 5000))
+    ours, theirs = fwd + smo, fpf + fps
+    print(f"state size n={n}, {a.steps} steps (spinner 10 rpm at 16 Hz)")
+    print(f"recon   forward {fwd * 1e6:8.2f} us/step  smoother {smo * 1e6:8.2f} us/step  total {ours * 1e6:8.2f}")
+    print(f"filterpy predict+update {fpf * 1e6:8.2f} us/step  rts {fps * 1e6:8.2f} us/step  total {theirs * 1e6:8.2f}")
+    print(f"ratio filterpy/recon per step: {theirs / ours:.1f}x  (target >= 30x)")
+    if not a.no_day:
+        dt, est = bench_day()
+        print(f"one day of 1 Hz telemetry (86400 steps), whole estimate(): {dt:.2f} s  (target < 5 s)")
+
+
+if __name__ == "__main__":
+    main()

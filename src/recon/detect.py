@@ -1,0 +1,247 @@
+"""Disturbance detection: CUSUM log-likelihood-ratio test (Bak 1999 eq. 7.11-7.12), gating,
+event intervals, divergence monitoring and the smoothed-residual anomaly test.
+
+CUSUM (Basseville & Nikiforov 1993; thesis 7.7).  Per axis, with innovations ``r`` that are
+``N(0, s0^2)`` when the field is quiet (H0) and ``N(0, s1^2)`` when disturbed (H1), the
+log-likelihood-ratio increment is (eq. 7.11)::
+
+    s(k) = ln(s0/s1) + r(k)^2 / (2 s0^2) - r(k)^2 / (2 s1^2)
+
+and the decision function (eq. 7.12) ``g(k) = max(0, g(k-1) + s(k))`` alarms while
+``g(k) > h``.  The thesis used fixed ``s0 = 10 nT``, ``s1 = 100 nT``, ``h = 20``.  Here ``s0``
+is what the filter predicts for that innovation (the diagonal of ``H P- H^T + R``, thesis p. 144),
+floored at ``sigma0_nT``, and ``s1 = s0 * sigma1_nT / sigma0_nT``: a CUSUM fed with a fixed
+white-noise sigma trips permanently on the slow reference-field error.  ``g`` is capped at
+``g_max`` so the alarm clears within a few samples of the disturbance ending.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "DetectorOptions",
+    "CusumResult",
+    "cusum",
+    "cusum_reference",
+    "nb_llr",
+    "intervals",
+    "change_points",
+    "extend_to_change_points",
+    "nis_divergence",
+    "perpendicular_anomaly_nT",
+]
+
+
+@dataclass(frozen=True)
+class DetectorOptions:
+    """``[detector]`` section of the mission file (defaults from thesis 7.7)."""
+
+    enabled: bool = True
+    sigma0_nT: float = 10.0        # H0 innovation sigma floor (thesis: 10 nT)
+    sigma1_nT: float = 100.0       # H1 sigma; s1/s0 ratio = sigma1/sigma0 (thesis: 100 nT)
+    threshold: float = 20.0        # h of eq. 7.12 (thesis: 20)
+    g_max_factor: float = 2.0      # cap g at g_max_factor * threshold
+    gate_sigma: float = 3.0        # innovation gate on |r| / sqrt(S), per axis
+    start_after_s: float = 60.0    # no detection during the first seconds (filter transient)
+    max_outage_s: float = 300.0    # rejected longer than this: declare divergence, resume updates
+    rewind: bool = True            # on an alarm, restart from the state at the change point
+    rewind_max_s: float = 120.0    # ... if it is at most this far back
+    nis_window_s: float = 120.0    # window of the innovation-consistency (divergence) monitor
+    nis_limit: float = 4.0         # mean NIS per axis above this over a window: inconsistent
+    second_pass: bool = True       # flag anomalies against the smoothed attitude and re-run
+    anomaly_sigma: float = 3.0     # second pass: |perpendicular anomaly| > this * its expected sigma
+    anomaly_floor_nT: float = 30.0 # second pass: and above this many nT
+    anomaly_window_s: float = 300.0  # second pass: high-pass window of the anomaly
+    dilate_s: float = 5.0          # widen flagged stretches by this much on each side
+
+    def __post_init__(self) -> None:
+        for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.sigma1_nT <= self.sigma0_nT:
+            raise ValueError(f"sigma1_nT ({self.sigma1_nT}) must exceed sigma0_nT ({self.sigma0_nT})")
+        if self.g_max_factor < 1.0:
+            raise ValueError(f"g_max_factor must be >= 1, got {self.g_max_factor}")
+
+
+@numba.njit(cache=True)
+def nb_llr(r, s0sq, s1sq):
+    """Log-likelihood-ratio increment of thesis eq. 7.11 for one innovation ``r``."""
+    return 0.5 * np.log(s0sq / s1sq) + 0.5 * r * r * (1.0 / s0sq - 1.0 / s1sq)
+
+
+@dataclass(frozen=True)
+class CusumResult:
+    """``g (N,3)`` decision function, ``alarm (N,3)`` per axis, ``any_alarm (N,)``."""
+
+    g: np.ndarray
+    alarm: np.ndarray
+    any_alarm: np.ndarray
+
+
+@numba.njit(cache=True)
+def _cusum_kernel(r, s0sq, s1sq, h, gmax):
+    n, m = r.shape
+    g = np.zeros((n, m))
+    alarm = np.zeros((n, m), dtype=np.bool_)
+    gk = np.zeros(m)
+    for k in range(n):
+        for i in range(m):
+            if np.isfinite(r[k, i]):
+                gk[i] = min(max(0.0, gk[i] + nb_llr(r[k, i], s0sq[k, i], s1sq[k, i])), gmax)
+            g[k, i] = gk[i]
+            alarm[k, i] = gk[i] > h
+    return g, alarm
+
+
+def _cusum_args(innov_nT, s_pred_nT2, options):
+    r = np.asarray(innov_nT, float)
+    if r.ndim == 1:
+        r = r[:, None]
+    if s_pred_nT2 is None:
+        s = np.zeros_like(r)
+    else:
+        s = np.broadcast_to(np.asarray(s_pred_nT2, float).reshape(r.shape[0], -1), r.shape)
+    s0sq = np.maximum(s, options.sigma0_nT**2)
+    s1sq = s0sq * (options.sigma1_nT / options.sigma0_nT) ** 2
+    return r, np.ascontiguousarray(s0sq), np.ascontiguousarray(s1sq)
+
+
+def cusum(innov_nT: np.ndarray, s_pred_nT2: np.ndarray | None = None,
+          options: DetectorOptions = DetectorOptions()) -> CusumResult:
+    """CUSUM of eq. 7.11-7.12 over innovations ``innov_nT (N,3)`` (NaN = no sample, ``g`` held).
+
+    ``s_pred_nT2 (N,3)``: the filter's predicted innovation variance (nT^2); ``None`` uses the
+    fixed thesis sigmas.  Compiled; :func:`cusum_reference` is the plain-Python form."""
+    r, s0sq, s1sq = _cusum_args(innov_nT, s_pred_nT2, options)
+    g, alarm = _cusum_kernel(np.ascontiguousarray(r), s0sq, s1sq, options.threshold,
+                             options.threshold * options.g_max_factor)
+    return CusumResult(g=g, alarm=alarm, any_alarm=alarm.any(axis=1))
+
+
+def cusum_reference(innov_nT, s_pred_nT2=None, options: DetectorOptions = DetectorOptions()) -> CusumResult:
+    """Plain-Python CUSUM, literally eq. 7.11-7.12 (reference for the compiled path)."""
+    r, s0sq, s1sq = _cusum_args(innov_nT, s_pred_nT2, options)
+    n, m = r.shape
+    g = np.zeros((n, m))
+    gk = [0.0] * m
+    gmax = options.threshold * options.g_max_factor
+    for k in range(n):
+        for i in range(m):
+            if np.isfinite(r[k, i]):
+                s = np.log(np.sqrt(s0sq[k, i]) / np.sqrt(s1sq[k, i])) \
+                    + r[k, i] ** 2 / (2 * s0sq[k, i]) - r[k, i] ** 2 / (2 * s1sq[k, i])
+                gk[i] = min(max(0.0, gk[i] + s), gmax)
+            g[k, i] = gk[i]
+    alarm = g > options.threshold
+    return CusumResult(g=g, alarm=alarm, any_alarm=alarm.any(axis=1))
+
+
+def change_points(g: np.ndarray, alarm: np.ndarray) -> np.ndarray:
+    """For each alarm onset, the index of the last sample where ``g`` was 0 before it (the
+    CUSUM's maximum-likelihood change time, Basseville & Nikiforov 1993 sec. 2.2)."""
+    g = np.asarray(g, float)
+    a = np.asarray(alarm, bool)
+    if g.ndim == 2:
+        g = g.max(axis=1)
+    if a.ndim == 2:
+        a = a.any(axis=1)
+    onsets = np.flatnonzero(a & ~np.concatenate([[False], a[:-1]]))
+    zero = np.flatnonzero(g <= 0.0)
+    out = np.empty(onsets.size, dtype=np.int64)
+    for j, k in enumerate(onsets):
+        p = np.searchsorted(zero, k) - 1
+        out[j] = zero[p] + 1 if p >= 0 else 0
+    return out
+
+
+def extend_to_change_points(g: np.ndarray, alarm: np.ndarray) -> np.ndarray:
+    """Alarm flags ``(N,)`` widened backwards from each onset to its change point."""
+    a = np.asarray(alarm, bool)
+    if a.ndim == 2:
+        a = a.any(axis=1)
+    out = a.copy()
+    onsets = np.flatnonzero(a & ~np.concatenate([[False], a[:-1]]))
+    for c, k in zip(change_points(g, a), onsets):
+        out[c:k] = True
+    return out
+
+
+def dilate(t_ns: np.ndarray, flags: np.ndarray, half_width_s: float) -> np.ndarray:
+    """Flags widened by ``half_width_s`` on each side (time based, so gaps are respected)."""
+    f = np.asarray(flags, bool)
+    if half_width_s <= 0 or not f.any():
+        return f.copy()
+    t = np.asarray(t_ns, np.int64)
+    w = int(half_width_s * 1e9)
+    idx = np.flatnonzero(f)
+    lo = np.searchsorted(t, t[idx] - w, side="left")
+    hi = np.searchsorted(t, t[idx] + w, side="right")
+    diff = np.zeros(t.size + 1, np.int64)
+    np.add.at(diff, lo, 1)
+    np.add.at(diff, hi, -1)
+    return np.cumsum(diff[:-1]) > 0
+
+
+def intervals(t_ns: np.ndarray, flags: np.ndarray) -> list[tuple[int, int]]:
+    """Contiguous runs of ``flags`` as ``(first_ns, last_ns)`` sample times."""
+    t = np.asarray(t_ns, np.int64)
+    f = np.asarray(flags, bool)
+    if t.shape != f.shape:
+        raise InputError(f"intervals: t_ns {t.shape} and flags {f.shape} must have the same shape")
+    if not f.any():
+        return []
+    d = np.diff(np.concatenate([[0], f.astype(np.int8), [0]]))
+    starts = np.flatnonzero(d == 1)
+    stops = np.flatnonzero(d == -1) - 1
+    return [(int(t[a]), int(t[b])) for a, b in zip(starts, stops)]
+
+
+def _window_mean(t_s: np.ndarray, x: np.ndarray, used: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centred moving mean of ``x`` over used samples within +-window/2 (time based)."""
+    xx = np.where(used, x, 0.0)
+    c = np.concatenate([[0.0], np.cumsum(xx)])
+    cn = np.concatenate([[0], np.cumsum(used.astype(np.int64))])
+    lo = np.searchsorted(t_s, t_s - 0.5 * window_s, side="left")
+    hi = np.searchsorted(t_s, t_s + 0.5 * window_s, side="right")
+    cnt = cn[hi] - cn[lo]
+    return (c[hi] - c[lo]) / np.maximum(cnt, 1), cnt
+
+
+def nis_divergence(t_ns: np.ndarray, nu: np.ndarray, used: np.ndarray,
+                   options: DetectorOptions = DetectorOptions()) -> np.ndarray:
+    """Integrity monitor: ``(N,) bool`` where the windowed mean normalised innovation squared
+    (per axis, over samples the filter used) exceeds ``nis_limit`` — the filter's predicted
+    covariance does not explain its innovations (Bar-Shalom et al. 2001 sec. 5.4)."""
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    nu2 = np.asarray(nu, float) ** 2
+    ok = np.asarray(used, bool) & np.all(np.isfinite(nu2), axis=1)
+    nis = np.where(ok[:, None], nu2, 0.0).mean(axis=1)
+    m, cnt = _window_mean(t_s, np.where(ok, nis, 0.0), ok, options.nis_window_s)
+    return (m > options.nis_limit) & (cnt >= 10)
+
+
+def perpendicular_anomaly_nT(t_ns: np.ndarray, res_body_nT: np.ndarray, b_model_body_nT: np.ndarray,
+                             window_s: float) -> np.ndarray:
+    """Magnitude (nT) of the high-passed field anomaly perpendicular to the model field.
+
+    Field-aligned currents perturb the field perpendicular to B (thesis 7.4, Luehr 1997): the
+    residual against the smoothed attitude minus its along-B part, minus its centred moving mean
+    over ``window_s`` (which removes the slow reference-field error)."""
+    res = np.asarray(res_body_nT, float)
+    b = np.asarray(b_model_body_nT, float)
+    bh = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-9)
+    perp = res - np.sum(res * bh, axis=1, keepdims=True) * bh
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    ok = np.all(np.isfinite(perp), axis=1)
+    hp = np.empty_like(perp)
+    for i in range(3):
+        m, _ = _window_mean(t_s, np.where(ok, perp[:, i], 0.0), ok, window_s)
+        hp[:, i] = perp[:, i] - m
+    return np.linalg.norm(hp, axis=1)

@@ -1,0 +1,519 @@
+"""Rigid-body attitude dynamics, error-state Jacobians and process noise (Bak 1999, ch. 4-5).
+
+State conventions used by :mod:`recon.mekf` and :mod:`recon.smoother`:
+
+* ``q`` — ``q_gcrs_from_body`` (scalar-last, ``R(q) @ v_body = v_gcrs``); kinematics
+  ``dq/dt = 1/2 q ⊗ [w, 0]`` with ``w`` the body rate relative to inertial space (thesis 4.2).
+* ``h_body_Nms`` — angular momentum in the body frame, ``h = I w``.  Carrying ``h`` instead of
+  ``w`` makes the spin-axis inertia state of thesis 7.3.2 conserve angular momentum by
+  construction: when the inertia estimate changes, ``w = h / I`` changes and ``H`` stays.
+* Euler's equation in momentum form ``dh/dt = h x w + tau`` (thesis eq. 3.x / 4.7.2) with the
+  gravity-gradient torque ``tau_gg = 3 mu / |r|^3 u x (I u)`` (``u`` the nadir-opposite unit
+  vector in the body frame) and the magnetic torque ``(m_tlm + m_res) x B_body``.
+* Error state (body frame attitude error ``dtheta`` with ``q_true = q ⊗ exp(dtheta/2)``,
+  Lefferts, Markley & Shuster 1982; Markley & Crassidis 2014 ch. 6), in this order, the
+  optional blocks only when the layout enables them::
+
+      dtheta (3, rad) | dh (3, N m s) | dJ (1, kg m^2, spin-axis inertia) |
+      de (3, nT, field-model error in GCRS, first-order Gauss-Markov) | dm (3, A m^2, residual dipole)
+
+The functions prefixed ``nb_`` are numba-compiled per-sample kernels on 1-D arrays (their
+``.py_func`` is the same code interpreted, which the reference filter uses); the others are
+vectorised numpy forms over ``(N, 3)`` epochs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+MU_EARTH_M3_S2 = 3.986004418e14  # WGS84 / EGM96 GM, m^3 s^-2
+
+__all__ = [
+    "MU_EARTH_M3_S2",
+    "Layout",
+    "make_layout",
+    "gravity_gradient_torque_Nm",
+    "magnetic_torque_Nm",
+    "euler_hdot_Nm",
+    "nb_propagate_state",
+    "nb_error_jacobian",
+    "nb_discretise",
+    "nb_process_noise_diag",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# error-state layout
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Layout:
+    """Index map of the error state; ``-1`` marks a disabled block.  ``spin_axis`` is the body axis
+    (0, 1, 2) of the inertia state (the largest principal moment for a spinner)."""
+
+    n: int
+    i_j: int
+    i_e: int
+    i_m: int
+    spin_axis: int
+
+    def as_array(self) -> np.ndarray:
+        """``int64 [n, i_j, i_e, i_m, spin_axis]`` for the compiled kernels."""
+        return np.array([self.n, self.i_j, self.i_e, self.i_m, self.spin_axis], dtype=np.int64)
+
+
+def make_layout(inertia_state: bool, field_error_states: bool, dipole_states: bool,
+                spin_axis: int) -> Layout:
+    """Error-state layout with the optional blocks switched on or off."""
+    n = 6
+    i_j = i_e = i_m = -1
+    if inertia_state:
+        i_j, n = n, n + 1
+    if field_error_states:
+        i_e, n = n, n + 3
+    if dipole_states:
+        i_m, n = n, n + 3
+    return Layout(n=n, i_j=i_j, i_e=i_e, i_m=i_m, spin_axis=int(spin_axis))
+
+
+# --------------------------------------------------------------------------------------------
+# vectorised physics (readable forms, used by tests, init and the simulator if it wishes)
+# --------------------------------------------------------------------------------------------
+def gravity_gradient_torque_Nm(r_body_km: np.ndarray, inertia_kgm2: np.ndarray) -> np.ndarray:
+    """Gravity-gradient torque ``3 mu/|r|^3 u x (I u)`` (N m, body), ``r_body_km (N,3)`` the
+    spacecraft position expressed in body axes, ``inertia_kgm2 (3,)`` or ``(N,3)`` principal
+    moments (Wertz 1978 eq. 17-38; thesis eq. 3.20)."""
+    r = np.asarray(r_body_km, float) * 1e3
+    rn = np.linalg.norm(r, axis=-1, keepdims=True)
+    u = r / rn
+    return 3.0 * MU_EARTH_M3_S2 / rn**3 * np.cross(u, np.asarray(inertia_kgm2, float) * u)
+
+
+def magnetic_torque_Nm(dipole_body_Am2: np.ndarray, b_body_nT: np.ndarray) -> np.ndarray:
+    """Magnetic torque ``m x B`` (N m), dipole in A m^2, field in nT, both body frame ``(N,3)``."""
+    return np.cross(np.asarray(dipole_body_Am2, float), np.asarray(b_body_nT, float) * 1e-9)
+
+
+def euler_hdot_Nm(h_body_Nms: np.ndarray, inertia_kgm2: np.ndarray, torque_Nm: np.ndarray) -> np.ndarray:
+    """Euler's equations in momentum form ``dh/dt = h x (h / I) + tau`` (body frame, N m)."""
+    h = np.asarray(h_body_Nms, float)
+    return np.cross(h, h / np.asarray(inertia_kgm2, float)) + np.asarray(torque_Nm, float)
+
+
+# --------------------------------------------------------------------------------------------
+# compiled per-sample kernels
+# --------------------------------------------------------------------------------------------
+@numba.njit(cache=True)
+def nb_quat_mul(p, q):
+    """Hamilton product ``p ⊗ q`` (scalar-last)."""
+    out = np.empty(4)
+    out[0] = p[3] * q[0] + q[3] * p[0] + p[1] * q[2] - p[2] * q[1]
+    out[1] = p[3] * q[1] + q[3] * p[1] + p[2] * q[0] - p[0] * q[2]
+    out[2] = p[3] * q[2] + q[3] * p[2] + p[0] * q[1] - p[1] * q[0]
+    out[3] = p[3] * q[3] - p[0] * q[0] - p[1] * q[1] - p[2] * q[2]
+    return out
+
+
+@numba.njit(cache=True)
+def nb_rotvec_quat(phi):
+    """Exponential map of a rotation vector (rad) to a unit quaternion (scalar-last)."""
+    a = np.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    out = np.empty(4)
+    if a < 1e-6:
+        k = 0.5 - a * a / 48.0
+    else:
+        k = np.sin(0.5 * a) / a
+    out[0] = k * phi[0]
+    out[1] = k * phi[1]
+    out[2] = k * phi[2]
+    out[3] = np.cos(0.5 * a)
+    return out
+
+
+@numba.njit(cache=True)
+def nb_quat_rotvec(q):
+    """Logarithmic map (rad), shortest rotation (w >= 0 taken)."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    s = np.sqrt(x * x + y * y + z * z)
+    out = np.empty(3)
+    if s < 1e-9:
+        k = 2.0 / max(w, 1e-300)
+    else:
+        k = 2.0 * np.arctan2(s, w) / s
+    out[0] = k * x
+    out[1] = k * y
+    out[2] = k * z
+    return out
+
+
+@numba.njit(cache=True)
+def nb_dcm(q):
+    """Rotation matrix ``R(q)`` (body -> GCRS for ``q_gcrs_from_body``)."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    m = np.empty((3, 3))
+    m[0, 0] = 1 - 2 * (y * y + z * z)
+    m[0, 1] = 2 * (x * y - w * z)
+    m[0, 2] = 2 * (x * z + w * y)
+    m[1, 0] = 2 * (x * y + w * z)
+    m[1, 1] = 1 - 2 * (x * x + z * z)
+    m[1, 2] = 2 * (y * z - w * x)
+    m[2, 0] = 2 * (x * z - w * y)
+    m[2, 1] = 2 * (y * z + w * x)
+    m[2, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
+@numba.njit(cache=True)
+def nb_to_body(q, v):
+    """``R(q)^T v``: a GCRS vector in body axes."""
+    m = nb_dcm(q)
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = m[0, i] * v[0] + m[1, i] * v[1] + m[2, i] * v[2]
+    return out
+
+
+@numba.njit(cache=True)
+def nb_cross(a, b):
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@numba.njit(cache=True)
+def nb_torque(q, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg):
+    """Total modelled torque (N m, body): gravity gradient (if ``use_gg``) + ``m x B``."""
+    tau = np.zeros(3)
+    if use_gg:
+        rb = nb_to_body(q, r_gcrs_km)
+        rn = np.sqrt(rb[0] ** 2 + rb[1] ** 2 + rb[2] ** 2)
+        if rn > 0:
+            u = rb / rn
+            iu = inertia * u
+            k = 3.0 * MU_EARTH_M3_S2 / (rn * 1e3) ** 3
+            tau += k * nb_cross(u, iu)
+    if dipole_Am2[0] != 0.0 or dipole_Am2[1] != 0.0 or dipole_Am2[2] != 0.0:
+        bb = nb_to_body(q, b_gcrs_nT) * 1e-9
+        tau += nb_cross(dipole_Am2, bb)
+    return tau
+
+
+@numba.njit(cache=True)
+def nb_hdot(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg):
+    """``dh/dt = h x (h/I) + tau`` (N m)."""
+    w = h / inertia
+    return nb_cross(h, w) + nb_torque(q, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg)
+
+
+@numba.njit(cache=True)
+def nb_n_substeps(h, inertia, dt_s, max_rot_rad, max_substep_s):
+    """Number of integration substeps so that each turns the body by <= max_rot_rad."""
+    w = h / inertia
+    wn = np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
+    n1 = int(np.ceil(wn * abs(dt_s) / max_rot_rad))
+    n2 = int(np.ceil(abs(dt_s) / max_substep_s))
+    n = max(n1, n2)
+    return max(n, 1)
+
+
+SQRT3_6 = math.sqrt(3.0) / 6.0
+SQRT3_12 = math.sqrt(3.0) / 12.0
+
+
+@numba.njit(cache=True, inline="always")
+def _hdot3(h0, h1, h2, i0, i1, i2, t0, t1, t2):
+    """``h x (h / I) + tau`` on scalars (no heap allocation in the hot loop)."""
+    w0, w1, w2 = h0 / i0, h1 / i1, h2 / i2
+    return h1 * w2 - h2 * w1 + t0, h2 * w0 - h0 * w2 + t1, h0 * w1 - h1 * w0 + t2
+
+
+@numba.njit(cache=True)
+def nb_propagate_state(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg, dt_s, nsub):
+    """Propagate attitude and momentum over ``dt_s`` in ``nsub`` substeps.
+
+    Momentum: classical RK4, with the torques (gravity gradient, ``m x B``) evaluated once per
+    substep at its starting attitude (they change by < 1e-3 relative over a substep).  Attitude:
+    fourth-order Magnus (two Gauss points, rates from the cubic Hermite interpolant of h), exact
+    for a constant rate and unit norm by construction, so the spin phase of a 10 rpm spinner
+    does not drift as RK4 on ``q`` would.  Position and field are held at the step start.
+    """
+    hs = dt_s / nsub
+    qq = q.copy()
+    i0, i1, i2 = inertia[0], inertia[1], inertia[2]
+    h0, h1, h2 = h[0], h[1], h[2]
+    ga = 0.5 - SQRT3_6
+    gb = 0.5 + SQRT3_6
+    for _ in range(nsub):
+        tau = nb_torque(qq, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg)
+        t0, t1, t2 = tau[0], tau[1], tau[2]
+        a0, a1, a2 = _hdot3(h0, h1, h2, i0, i1, i2, t0, t1, t2)
+        b0, b1, b2 = _hdot3(h0 + 0.5 * hs * a0, h1 + 0.5 * hs * a1, h2 + 0.5 * hs * a2, i0, i1, i2, t0, t1, t2)
+        c0, c1, c2 = _hdot3(h0 + 0.5 * hs * b0, h1 + 0.5 * hs * b1, h2 + 0.5 * hs * b2, i0, i1, i2, t0, t1, t2)
+        d0, d1, d2 = _hdot3(h0 + hs * c0, h1 + hs * c1, h2 + hs * c2, i0, i1, i2, t0, t1, t2)
+        n0 = h0 + hs / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+        n1 = h1 + hs / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+        n2 = h2 + hs / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+        f0, f1, f2 = _hdot3(n0, n1, n2, i0, i1, i2, t0, t1, t2)
+        # rates at the two Gauss points (cubic Hermite of h between the substep ends)
+        x = ga
+        e00 = 2 * x**3 - 3 * x**2 + 1
+        e10 = (x**3 - 2 * x**2 + x) * hs
+        e01 = -2 * x**3 + 3 * x**2
+        e11 = (x**3 - x**2) * hs
+        wa0 = (e00 * h0 + e10 * a0 + e01 * n0 + e11 * f0) / i0
+        wa1 = (e00 * h1 + e10 * a1 + e01 * n1 + e11 * f1) / i1
+        wa2 = (e00 * h2 + e10 * a2 + e01 * n2 + e11 * f2) / i2
+        x = gb
+        e00 = 2 * x**3 - 3 * x**2 + 1
+        e10 = (x**3 - 2 * x**2 + x) * hs
+        e01 = -2 * x**3 + 3 * x**2
+        e11 = (x**3 - x**2) * hs
+        wb0 = (e00 * h0 + e10 * a0 + e01 * n0 + e11 * f0) / i0
+        wb1 = (e00 * h1 + e10 * a1 + e01 * n1 + e11 * f1) / i1
+        wb2 = (e00 * h2 + e10 * a2 + e01 * n2 + e11 * f2) / i2
+        # fourth-order Magnus step for dq/dt = q ⊗ w/2 (Iserles, Munthe-Kaas et al. 2000)
+        c = SQRT3_12 * hs * hs
+        p0 = 0.5 * hs * (wa0 + wb0) + c * (wa1 * wb2 - wa2 * wb1)
+        p1 = 0.5 * hs * (wa1 + wb1) + c * (wa2 * wb0 - wa0 * wb2)
+        p2 = 0.5 * hs * (wa2 + wb2) + c * (wa0 * wb1 - wa1 * wb0)
+        ang = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+        if ang < 1e-6:
+            kk = 0.5 - ang * ang / 48.0
+        else:
+            kk = math.sin(0.5 * ang) / ang
+        dx, dy, dz, dw = kk * p0, kk * p1, kk * p2, math.cos(0.5 * ang)
+        x0, y0, z0, w0 = qq[0], qq[1], qq[2], qq[3]
+        nx = w0 * dx + dw * x0 + y0 * dz - z0 * dy
+        ny = w0 * dy + dw * y0 + z0 * dx - x0 * dz
+        nz = w0 * dz + dw * z0 + x0 * dy - y0 * dx
+        nw = w0 * dw - x0 * dx - y0 * dy - z0 * dz
+        nq = math.sqrt(nx * nx + ny * ny + nz * nz + nw * nw)
+        qq[0], qq[1], qq[2], qq[3] = nx / nq, ny / nq, nz / nq, nw / nq
+        h0, h1, h2 = n0, n1, n2
+    hh = np.empty(3)
+    hh[0], hh[1], hh[2] = h0, h1, h2
+    return qq, hh
+
+
+@numba.njit(cache=True)
+def _skew_into(F, r0, c0, v, scale):
+    """F[r0:r0+3, c0:c0+3] += scale * [v x]."""
+    F[r0 + 0, c0 + 1] += -scale * v[2]
+    F[r0 + 0, c0 + 2] += scale * v[1]
+    F[r0 + 1, c0 + 0] += scale * v[2]
+    F[r0 + 1, c0 + 2] += -scale * v[0]
+    F[r0 + 2, c0 + 0] += -scale * v[1]
+    F[r0 + 2, c0 + 1] += scale * v[0]
+
+
+@numba.njit(cache=True)
+def _sk(v):
+    m = np.zeros((3, 3))
+    _skew_into(m, 0, 0, v, 1.0)
+    return m
+
+
+@numba.njit(cache=True)
+def nb_error_jacobian(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s):
+    """Continuous error-state Jacobian ``F`` (n x n) of thesis 4.7.2 in the momentum form.
+
+    ``d(dtheta)/dt = -[w x] dtheta + I^-1 dh - e_s (w_s/J) dJ``
+    ``d(dh)/dt = ([h x] I^-1 - [w x]) dh - (w_s/J) [h x] e_s dJ + dtau/ddtheta dtheta
+    + dtau_gg/dJ dJ - [B x] dm``;  ``d(de)/dt = -de / tau_e``.
+    ``dipole_tot_Am2`` is telemetry + residual-dipole estimate (the torque's lever).
+    """
+    n = layout[0]
+    i_j = layout[1]
+    i_e = layout[2]
+    i_m = layout[3]
+    s = layout[4]
+    F = np.zeros((n, n))
+    w = h / inertia
+    # attitude kinematics
+    _skew_into(F, 0, 0, w, -1.0)
+    for i in range(3):
+        F[i, 3 + i] = 1.0 / inertia[i]
+    # Euler: d(h x w)/dh = [h x] I^-1 - [w x]
+    hx = _sk(h)
+    for i in range(3):
+        for j in range(3):
+            F[3 + i, 3 + j] += hx[i, j] / inertia[j]
+    _skew_into(F, 3, 3, w, -1.0)
+    if i_j >= 0:
+        J = inertia[s]
+        F[s, i_j] = -w[s] / J
+        for i in range(3):
+            F[3 + i, i_j] += -(w[s] / J) * hx[i, s]
+    if use_gg:
+        rb = nb_to_body(q, r_gcrs_km)
+        rn = np.sqrt(rb[0] ** 2 + rb[1] ** 2 + rb[2] ** 2)
+        if rn > 0:
+            u = rb / rn
+            k = 3.0 * MU_EARTH_M3_S2 / (rn * 1e3) ** 3
+            ux = _sk(u)
+            iux = _sk(inertia * u)
+            # dtau/du = k([u x] I - [(I u) x]); du/ddtheta = [u x]
+            A = np.empty((3, 3))
+            for i in range(3):
+                for j in range(3):
+                    A[i, j] = k * (ux[i, j] * inertia[j] - iux[i, j])
+            for i in range(3):
+                for j in range(3):
+                    acc = 0.0
+                    for l in range(3):
+                        acc += A[i, l] * ux[l, j]
+                    F[3 + i, j] += acc
+            if i_j >= 0:
+                for i in range(3):
+                    F[3 + i, i_j] += k * u[s] * ux[i, s]
+    bb = nb_to_body(q, b_gcrs_nT) * 1e-9
+    has_m = dipole_tot_Am2[0] != 0.0 or dipole_tot_Am2[1] != 0.0 or dipole_tot_Am2[2] != 0.0
+    if has_m:
+        mx = _sk(dipole_tot_Am2)
+        bx = _sk(bb)
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for l in range(3):
+                    acc += mx[i, l] * bx[l, j]
+                F[3 + i, j] += acc
+    if i_m >= 0:
+        _skew_into(F, 3, i_m, bb, -1.0)
+    if i_e >= 0:
+        for i in range(3):
+            F[i_e + i, i_e + i] = -1.0 / tau_e_s
+    return F
+
+
+@numba.njit(cache=True)
+def nb_process_noise_diag(layout, q_att, q_torque, q_inertia, q_field, q_dipole):
+    """Diagonal continuous process-noise PSD (thesis 5.4.2): attitude stabilising noise
+    (rad^2/s), torque input noise (N^2 m^2 s), inertia, Gauss-Markov field-error drive
+    ``2 sigma^2 / tau`` (nT^2/s) and residual-dipole random walk (A^2 m^4 / s)."""
+    n = layout[0]
+    qd = np.zeros(n)
+    for i in range(3):
+        qd[i] = q_att
+        qd[3 + i] = q_torque
+    if layout[1] >= 0:
+        qd[layout[1]] = q_inertia
+    if layout[2] >= 0:
+        for i in range(3):
+            qd[layout[2] + i] = q_field
+    if layout[3] >= 0:
+        for i in range(3):
+            qd[layout[3] + i] = q_dipole
+    return qd
+
+
+@numba.njit(cache=True)
+def nb_mm(A, B):
+    """``A @ B`` for small dense matrices, skipping zeros of ``A`` (the error-state Jacobian and
+    transition matrices are block sparse; BLAS calls cost more than the arithmetic here)."""
+    n, m = A.shape
+    p = B.shape[1]
+    C = np.zeros((n, p))
+    for i in range(n):
+        for l in range(m):
+            a = A[i, l]
+            if a != 0.0:
+                for j in range(p):
+                    C[i, j] += a * B[l, j]
+    return C
+
+
+@numba.njit(cache=True)
+def nb_mmt(A, B):
+    """``A @ B.T``, skipping zeros of ``B``."""
+    n, m = A.shape
+    p = B.shape[0]
+    C = np.zeros((n, p))
+    for j in range(p):
+        for l in range(m):
+            b = B[j, l]
+            if b != 0.0:
+                for i in range(n):
+                    C[i, j] += A[i, l] * b
+    return C
+
+
+@numba.njit(cache=True)
+def nb_sandwich(Phi, P, Q):
+    """Symmetric ``Phi @ P @ Phi.T + Q``."""
+    T = nb_mm(Phi, P)
+    out = nb_mmt(T, Phi)
+    n = out.shape[0]
+    for i in range(n):
+        for j in range(i, n):
+            v = 0.5 * (out[i, j] + out[j, i]) + Q[i, j]
+            out[i, j] = v
+            out[j, i] = v
+    return out
+
+
+@numba.njit(cache=True)
+def nb_inertia_torque_psd(q, h, inertia, r_gcrs_km, use_gg, rel_sigma, corr_s):
+    """Torque PSD (N^2 m^2 s, per body axis) from uncertain principal moments (thesis 5.4.2):
+    the torque error ``w x (dI w) + 3 mu/r^3 u x (dI u)`` has, per axis ``i`` (``j, k`` the
+    others), variance ``(w_j w_k)^2 (s_j^2 + s_k^2) + (3 n^2 u_j u_k)^2 (s_j^2 + s_k^2)`` with
+    ``s = rel_sigma * I``; it is slow, so as white noise its PSD is ``2 sigma^2 corr_s``."""
+    out = np.zeros(3)
+    if rel_sigma <= 0.0:
+        return out
+    w = h / inertia
+    sg = rel_sigma * inertia
+    u = np.zeros(3)
+    k3 = 0.0
+    if use_gg:
+        rb = nb_to_body(q, r_gcrs_km)
+        rn = np.sqrt(rb[0] ** 2 + rb[1] ** 2 + rb[2] ** 2)
+        if rn > 0:
+            u = rb / rn
+            k3 = 3.0 * MU_EARTH_M3_S2 / (rn * 1e3) ** 3
+    for i in range(3):
+        j = (i + 1) % 3
+        k = (i + 2) % 3
+        ss = sg[j] ** 2 + sg[k] ** 2
+        var = (w[j] * w[k]) ** 2 * ss + (k3 * u[j] * u[k]) ** 2 * ss
+        out[i] = 2.0 * var * corr_s
+    return out
+
+
+@numba.njit(cache=True)
+def nb_discretise(F, qc_diag, dt_s):
+    """Series discretisation over ``dt_s`` of Van Loan's (1978) integral
+    ``Qd = int_0^dt e^{Fs} Q e^{F^T s} ds``: ``Phi = I + F dt + F^2 dt^2/2`` and
+    ``Qd = Q dt + (F Q + Q F^T) dt^2/2 + (F^2 Q + 2 F Q F^T + Q F^2T) dt^3/6``, both with error
+    ``O(|F dt|^3)``; callers keep ``|F dt|`` small by halving the step and doubling back."""
+    n = F.shape[0]
+    F2 = nb_mm(F, F)
+    c2 = 0.5 * dt_s * dt_s
+    c3 = dt_s ** 3 / 6.0
+    c33 = dt_s ** 3 / 3.0
+    Phi = np.empty((n, n))
+    Qd = np.zeros((n, n))
+    # F Q F^T over the nonzeros of F (Q diagonal)
+    for l in range(n):
+        ql = qc_diag[l] * c33
+        if ql == 0.0:
+            continue
+        for i in range(n):
+            a = F[i, l]
+            if a != 0.0:
+                for j in range(n):
+                    Qd[i, j] += a * ql * F[j, l]
+    for i in range(n):
+        for j in range(n):
+            Phi[i, j] = F[i, j] * dt_s + F2[i, j] * c2
+            Qd[i, j] += (F[i, j] * qc_diag[j] + F[j, i] * qc_diag[i]) * c2 \
+                + (F2[i, j] * qc_diag[j] + F2[j, i] * qc_diag[i]) * c3
+        Phi[i, i] += 1.0
+        Qd[i, i] += qc_diag[i] * dt_s
+    return Phi, Qd

@@ -1,0 +1,105 @@
+"""recon.detect: CUSUM of thesis eq. 7.11-7.12 on synthetic innovations with known change
+points, compiled vs literal reference, intervals/change points, and the anomaly test."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from recon import detect
+from recon.config import options_from_mapping
+from recon.detect import DetectorOptions
+from recon.errors import ConfigError
+
+
+def test_llr_increment_by_hand():
+    # eq. 7.11 with s0 = 10 nT, s1 = 100 nT and r = 10 nT:
+    # ln(10/100) + 100/200 - 100/20000 = -2.302585 + 0.5 - 0.005 = -1.807585
+    assert detect.nb_llr(10.0, 100.0, 10000.0) == pytest.approx(math.log(0.1) + 0.5 - 0.005, abs=1e-12)
+
+
+def test_known_change_points_detected_promptly():
+    rng = np.random.default_rng(11)
+    n = 3000
+    r = rng.normal(0, 10.0, (n, 3))            # H0: 10 nT
+    r[1000:1100, 0] = rng.normal(0, 100.0, 100)  # H1 on x: 100 nT, samples 1000-1099
+    r[2000:2050, 1] = rng.normal(0, 100.0, 50)   # H1 on y, samples 2000-2049
+    res = detect.cusum(r)                         # thesis defaults: 10 / 100 nT, h = 20
+    alarm = res.any_alarm
+    assert not alarm[:1000].any() and not alarm[1130:2000].any() and not alarm[2080:].any()
+    # with E[s | H1] = ln(0.1) + 0.5 (100 - 1) = 47.2 per sample the alarm comes within a few samples
+    first = np.flatnonzero(alarm[1000:1100])[0]
+    assert first <= 5
+    assert alarm[1000 + first:1100].mean() > 0.95
+    assert np.flatnonzero(alarm[2000:2050])[0] <= 5
+    # the alarm clears soon after: g_max = 40 and the H0 drift is -1.8 per sample
+    assert not alarm[1100 + 30:1200].any()
+    cps = detect.change_points(res.g, res.alarm)
+    assert np.all(np.abs(cps - np.array([1000, 2000])) <= 3)
+
+
+def test_quiet_false_alarm_rate_is_small():
+    rng = np.random.default_rng(12)
+    r = rng.normal(0, 10.0, (200_000, 3))
+    assert detect.cusum(r).any_alarm.mean() == 0.0
+
+
+def test_normalisation_by_predicted_variance():
+    """With innovations 30 nT and a predicted sigma of 30 nT nothing trips; with the fixed
+    10 nT H0 sigma (white-noise statistic) the same data trips permanently (issue 5 'hard')."""
+    rng = np.random.default_rng(13)
+    r = rng.normal(0, 30.0, (5000, 3))
+    assert detect.cusum(r, np.full((5000, 3), 900.0)).any_alarm.mean() < 0.001
+    assert detect.cusum(r).any_alarm.mean() > 0.9
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(5.0, 50.0), st.floats(1.5, 20.0))
+def test_compiled_matches_reference(seed, s0, ratio):
+    rng = np.random.default_rng(seed)
+    r = rng.normal(0, s0 * rng.uniform(0.5, 3.0), (400, 3))
+    r[rng.random((400, 3)) < 0.05] = np.nan
+    o = DetectorOptions(sigma0_nT=s0, sigma1_nT=s0 * ratio)
+    s = rng.uniform(1, 4, (400, 3)) * s0 * s0
+    a = detect.cusum(r, s, o)
+    b = detect.cusum_reference(r, s, o)
+    np.testing.assert_allclose(a.g, b.g, atol=1e-9)
+    np.testing.assert_array_equal(a.alarm, b.alarm)
+
+
+def test_intervals_and_dilate():
+    t = np.arange(10, dtype=np.int64) * 1_000_000_000
+    f = np.array([0, 1, 1, 0, 0, 0, 1, 0, 0, 1], bool)
+    assert detect.intervals(t, f) == [(t[1], t[2]), (t[6], t[6]), (t[9], t[9])]
+    d = detect.dilate(t, f, 1.0)
+    assert d.tolist() == [1, 1, 1, 1, 0, 1, 1, 1, 1, 1]
+
+
+def test_perpendicular_anomaly():
+    n = 600
+    t = np.arange(n, dtype=np.int64) * 1_000_000_000
+    b = np.tile([0.0, 0.0, 40000.0], (n, 1))
+    res = np.zeros((n, 3))
+    res[:, 2] = 80.0                 # along B: a field-magnitude error, not an FAC signature
+    res[300:310, 0] = 100.0          # perpendicular, short: the FAC signature
+    a = detect.perpendicular_anomaly_nT(t, res, b, window_s=120.0)
+    assert a[:235].max() < 1e-9  # outside the +-60 s high-pass window of the spike
+    assert a[300:310].min() > 90.0
+
+
+def test_nis_divergence_flags_inconsistent_stretch():
+    rng = np.random.default_rng(3)
+    n = 2000
+    t = np.arange(n, dtype=np.int64) * 1_000_000_000
+    nu = rng.normal(0, 1, (n, 3))
+    nu[1000:1300] *= 4.0
+    div = detect.nis_divergence(t, nu, np.ones(n, bool))
+    assert div[1100:1200].all() and not div[:900].any() and not div[1400:].any()
+
+
+def test_options():
+    o = options_from_mapping(DetectorOptions, {"threshold": 30, "sigma1_nT": 200.0}, "detector")
+    assert o.threshold == 30.0 and o.sigma1_nT == 200.0 and o.sigma0_nT == 10.0
+    with pytest.raises(ConfigError, match="sigma1_nT"):
+        options_from_mapping(DetectorOptions, {"sigma1_nT": 5.0}, "detector")

@@ -1,0 +1,208 @@
+"""recon.mekf: the forward MEKF and the estimator entry point on synthetic truth made here
+(a torque-free Freja-like spinner at 10 rpm in a dipole field along a circular orbit,
+integrated independently with scipy's DOP853), compiled vs reference path, input errors."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from recon import mekf
+from recon.config import options_from_mapping
+from recon.detect import DetectorOptions
+from recon.errors import ConfigError, InputError
+from recon.rotations import quat_conj, quat_multiply, quat_rotate, quat_to_rotvec, rotvec_to_quat
+
+INERTIA = np.array([118.0, 131.0, 159.7])  # Freja, kg m^2 (thesis table 7.2 era values)
+T0_NS = 765_000_000_000_000_000  # 1994-03-29, an arbitrary epoch
+
+
+def dipole_field_nT(r_km):
+    """Axial dipole, 30000 nT at the equator at 6371.2 km (a stand-in for IGRF's main term)."""
+    m = np.array([0.0, 0.0, -1.0])
+    rn = np.linalg.norm(r_km, axis=1, keepdims=True)
+    u = r_km / rn
+    return 30000.0 * (6371.2 / rn) ** 3 * (3 * (u @ m)[:, None] * u - m)
+
+
+def synth_spinner(duration_s=600.0, rate_hz=8.0, w0=(0.01, -0.005, 1.047), noise_nT=1.5, seed=1,
+                  inertia_change_at_s=None, new_spin_inertia=153.4, fac=None):
+    """Truth and measurements.  ``inertia_change_at_s``: the spin-axis inertia changes to
+    ``new_spin_inertia`` with the body momentum conserved, and eclipse starts there.
+    ``fac = (t_start_s, t_stop_s, amp_nT)``: a field-aligned-current-like perturbation
+    perpendicular to B (along B x r), smooth-edged."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s, 1.0 / rate_hz)
+    R, mu, inc = 7000.0, 398600.4418, math.radians(63.0)
+    ang = math.sqrt(mu / R**3) * t
+    r = R * np.stack([np.cos(ang), np.sin(ang) * np.cos(inc), np.sin(ang) * np.sin(inc)], 1)
+    q0 = rotvec_to_quat(np.array([0.3, -0.5, 0.2]))
+    inr_a = INERTIA.copy()
+    inr_b = INERTIA.copy()
+    inr_b[2] = new_spin_inertia
+
+    def rhs(inr):
+        def f(_, y):
+            q, h = y[:4], y[4:]
+            w = h / inr
+            return np.r_[0.5 * quat_multiply(q, np.r_[w, 0.0]), np.cross(h, w)]
+        return f
+
+    tc = duration_s + 1 if inertia_change_at_s is None else inertia_change_at_s
+    y0 = np.r_[q0, INERTIA * np.asarray(w0)]
+    seg1 = t[t < tc]
+    s1 = solve_ivp(rhs(inr_a), (0, max(tc, t[-1]) if tc > t[-1] else tc), y0, t_eval=seg1, rtol=1e-12,
+                   atol=1e-12, method="DOP853", dense_output=True)
+    Y = s1.y.T
+    inr_t = np.tile(inr_a, (t.size, 1))
+    if tc <= t[-1]:
+        yc = s1.sol(tc)
+        seg2 = t[t >= tc]
+        s2 = solve_ivp(rhs(inr_b), (tc, t[-1]), yc, t_eval=seg2, rtol=1e-12, atol=1e-12, method="DOP853")
+        Y = np.vstack([Y, s2.y.T])
+        inr_t[t >= tc] = inr_b
+    q = Y[:, :4] / np.linalg.norm(Y[:, :4], axis=1, keepdims=True)
+    h = Y[:, 4:]
+    b = dipole_field_nT(r)
+    pert = np.zeros_like(b)
+    disturbed = np.zeros(t.size, bool)
+    if fac is not None:
+        a, z, amp = fac
+        d = np.cross(b, r)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        shape = np.clip(np.minimum(t - a, z - t) / 5.0, 0, 1) * (1 + 0.5 * np.sin(2 * np.pi * t / 20.0))
+        pert = amp * shape[:, None] * d
+        disturbed = np.linalg.norm(pert, axis=1) > 50.0
+    z_body = quat_rotate(quat_conj(q), b + pert) + noise_nT * rng.standard_normal((t.size, 3))
+    t_ns = np.round(t * 1e9).astype(np.int64) + T0_NS
+    return dict(t_ns=t_ns, z=z_body, b=b, r=r, q=q, w=h / inr_t, inertia_t=inr_t, eclipse=t >= tc,
+                disturbed=disturbed)
+
+
+def axis_err_deg(q_est, q_true):
+    """Body-axis error angles (deg): rotvec of q_est^-1 ⊗ q_true."""
+    return np.degrees(quat_to_rotvec(quat_multiply(quat_conj(q_est), q_true)))
+
+
+@pytest.fixture(scope="module")
+def quiet_pass():
+    return synth_spinner(duration_s=900.0)
+
+
+@pytest.fixture(scope="module")
+def quiet_estimate(quiet_pass):
+    d = quiet_pass
+    return mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+
+
+def test_no_prior_spinner_converges_and_is_accurate(quiet_pass, quiet_estimate):
+    d, est = quiet_pass, quiet_estimate
+    e = axis_err_deg(est.q_gcrs_from_body, d["q"])
+    rms = np.sqrt(np.mean(e**2, axis=0))
+    # issue target for freja is 0.08 deg 3-axis RMS; a clean dipole-field pass must do far better
+    assert np.sqrt(np.sum(rms**2)) < 0.03
+    # honest uncertainty: the true error within 3 sigma on each axis for >= 95 % of samples
+    assert np.all(np.mean(np.abs(e) < 3 * est.sigma_body_deg, axis=0) >= 0.95)
+    assert est.converged_ns is not None and est.converged_ns - d["t_ns"][0] < 60e9
+    assert any("chose 'spin axis'" in m for m in est.log)
+    np.testing.assert_allclose(est.w_body_rad_s, d["w"], atol=2e-4)  # rad/s
+    assert est.disturbed.mean() < 0.02
+
+
+def test_quaternions_unit_and_positive(quiet_estimate):
+    for q in (quiet_estimate.q_gcrs_from_body, quiet_estimate.q_filt):
+        np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+        assert np.all(q[:, 3] >= 0)
+
+
+def test_smoothed_sigma_not_above_filtered(quiet_estimate):
+    assert np.all(quiet_estimate.sigma_body_deg <= quiet_estimate.sigma_filt_deg * (1 + 1e-9) + 1e-12)
+
+
+def test_residuals_are_measured_minus_model(quiet_pass, quiet_estimate):
+    d, est = quiet_pass, quiet_estimate
+    model = quat_rotate(quat_conj(est.q_gcrs_from_body), d["b"])
+    np.testing.assert_allclose(est.residual_body_nT, d["z"] - model, atol=1e-9)
+    assert np.sqrt(np.mean(est.residual_body_nT**2)) < 3.0  # nT; noise is 1.5 nT per axis
+
+
+def test_compiled_matches_reference_path():
+    d = synth_spinner(duration_s=40.0, rate_hz=4.0, fac=(15.0, 30.0, 400.0), seed=4)
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0] + [0, 0, 1e-3], kind="spinner", noise_nT=1.5,
+              detector=DetectorOptions(start_after_s=5.0, max_outage_s=8.0),
+              options=mekf.EstimatorOptions(dipole_states="on", outage_att_noise_rad_rtHz=1e-3, inertia_rel_sigma=1e-4),
+              dipole_Am2=np.tile([0.5, -0.2, 1.0], (len(d["t_ns"]), 1)))
+    eclipse = np.arange(len(d["t_ns"])) > 60
+    a = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, **kw)
+    b = mekf.run_forward_reference(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, **kw)
+    assert a.tripped.any() and a.used.any() and (~a.used).any()  # the detection branches ran
+    for name in ("q_pred", "q_filt", "h_filt", "par_filt", "P_pred", "P_filt", "phi", "innov_nT", "s_pred_nT2",
+                 "cusum_g"):
+        x, y = getattr(a, name), getattr(b, name)
+        scale = max(np.nanmax(np.abs(y)), 1e-300)
+        np.testing.assert_allclose(x / scale, y / scale, atol=1e-9, err_msg=name)
+    for name in ("used", "tripped", "gated", "forced"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_inertia_change_at_eclipse_is_tracked():
+    d = synth_spinner(duration_s=900.0, inertia_change_at_s=400.0, new_spin_inertia=153.4, seed=2)
+    est = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    t = (d["t_ns"] - d["t_ns"][0]) * 1e-9
+    before = (t > 100) & (t < 380)
+    after = t > 450
+    # issue target: the inertia change tracked to 0.3 kg m^2
+    assert abs(np.median(est.spin_inertia_kgm2[before]) - 159.7) < 0.3
+    assert abs(np.median(est.spin_inertia_kgm2[after]) - 153.4) < 0.3
+    e = axis_err_deg(est.q_gcrs_from_body, d["q"])
+    assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 0.08
+    assert any(ev.kind == "eclipse_transition" for ev in est.events)
+
+
+def test_disturbance_detected_and_bridged():
+    d = synth_spinner(duration_s=900.0, fac=(400.0, 520.0, 300.0), seed=3)
+    est = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    dist = d["disturbed"]
+    t = (d["t_ns"] - d["t_ns"][0]) * 1e-9
+    quiet = ~dist & (np.abs(t - 460) > 80)
+    assert est.disturbed[dist].mean() >= 0.9   # issue target: >= 90 % of > 50 nT samples
+    assert est.disturbed[quiet].mean() <= 0.02  # and <= 2 % of quiet ones
+    e = axis_err_deg(est.q_gcrs_from_body, d["q"])
+    assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 0.08  # the disturbed stretch included
+    assert any(ev.kind == "disturbance" for ev in est.events)
+
+
+def test_bad_samples_become_flags_not_crashes():
+    d = synth_spinner(duration_s=60.0, rate_hz=4.0)
+    z = d["z"].copy()
+    z[10] = np.nan
+    usable = np.ones(len(z), bool)
+    usable[20:25] = False
+    est = mekf.estimate(d["t_ns"], z, d["b"], d["r"], None, usable, INERTIA, "spinner", 1.5,
+                        q0=d["q"][0], w0_body_rad_s=d["w"][0])
+    assert not est.used[10] and not est.used[20:25].any()
+    assert np.all(np.isfinite(est.q_gcrs_from_body))
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda a: a.update(t_ns=a["t_ns"][::-1].copy()), "strictly increasing"),
+    (lambda a: a.update(t_ns=a["t_ns"].astype(float)), "int64"),
+    (lambda a: a.update(z=a["z"][:, :2]), r"b_body_meas_nT must have shape"),
+    (lambda a: a.update(inertia=np.array([1.0, -2.0, 3.0])), "positive"),
+])
+def test_bad_input_raises_input_error(change, match):
+    d = synth_spinner(duration_s=10.0, rate_hz=2.0)
+    a = dict(t_ns=d["t_ns"], z=d["z"], inertia=INERTIA)
+    change(a)
+    with pytest.raises(InputError, match=match):
+        mekf.estimate(a["t_ns"], a["z"], d["b"], d["r"], None, None, a["inertia"], "spinner", 1.5)
+
+
+def test_options_from_mission_section():
+    o = options_from_mapping(mekf.EstimatorOptions, {"torque_noise_Nm_rtHz": 2e-5, "inertia_state": "on"}, "estimator")
+    assert o.torque_noise_Nm_rtHz == 2e-5 and o.inertia_state == "on"
+    with pytest.raises(ConfigError, match="inertia_state"):
+        options_from_mapping(mekf.EstimatorOptions, {"inertia_state": "maybe"}, "estimator")
+    with pytest.raises(ConfigError, match="unknown"):
+        options_from_mapping(mekf.EstimatorOptions, {"no_such_key": 1}, "estimator")

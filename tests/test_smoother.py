@@ -1,0 +1,82 @@
+"""recon.smoother: the RTS recursion against filterpy's rts_smoother on a linear system (an
+independent implementation), the compiled MEKF smoother against its interpreted kernel, and
+the smoothed covariance bound."""
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter, rts_smoother
+
+from recon import mekf, smoother
+from test_mekf import INERTIA, axis_err_deg, synth_spinner
+
+
+def _linear_problem(seed=0, n_steps=300):
+    """Constant-acceleration tracking (4 states, position measured), a textbook linear case."""
+    rng = np.random.default_rng(seed)
+    dt = 0.5
+    F = np.array([[1, dt, 0.5 * dt * dt, 0], [0, 1, dt, 0], [0, 0, 1, 0], [0, 0, 0, 0.95]])
+    Q = np.diag([1e-4, 1e-3, 1e-2, 0.1])
+    H = np.array([[1.0, 0, 0, 1.0]])
+    R = np.array([[4.0]])
+    x = np.zeros(4)
+    zs = []
+    for _ in range(n_steps):
+        x = F @ x + rng.multivariate_normal(np.zeros(4), Q)
+        zs.append(H @ x + rng.normal(0, 2.0, 1))
+    kf = KalmanFilter(dim_x=4, dim_z=1)
+    kf.F, kf.Q, kf.H, kf.R = F, Q, H, R
+    kf.x = np.zeros((4, 1))
+    kf.P = np.eye(4) * 10.0
+    return kf, np.array(zs), F, Q
+
+
+def test_linear_rts_matches_filterpy():
+    kf, zs, F, Q = _linear_problem()
+    xf, Pf, xp, Pp = kf.batch_filter(zs)
+    xs_ref, Ps_ref, _, _ = rts_smoother(xf, Pf, [F] * len(zs), [Q] * len(zs))
+    phi = np.repeat(F[None], len(zs), axis=0)
+    xs, Ps = smoother.rts_linear(xf[:, :, 0], Pf, xp[:, :, 0], Pp, phi)
+    np.testing.assert_allclose(xs, xs_ref[:, :, 0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(Ps, Ps_ref, rtol=0, atol=1e-9)
+    xs2, Ps2 = smoother.rts_linear_reference(xf[:, :, 0], Pf, xp[:, :, 0], Pp, phi)
+    np.testing.assert_allclose(xs, xs2, atol=1e-9)
+    np.testing.assert_allclose(Ps, Ps2, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def forward():
+    d = synth_spinner(duration_s=120.0, rate_hz=4.0, seed=5)
+    fw = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, q0=d["q"][0],
+                          w0_body_rad_s=d["w"][0] + [0, 0, 2e-3], kind="spinner", noise_nT=1.5)
+    return d, fw
+
+
+def test_mekf_smoother_compiled_matches_interpreted(forward):
+    d, fw = forward
+    a = smoother.rts(fw)
+    b = smoother.rts(fw, reference=True)
+    np.testing.assert_allclose(a.q_gcrs_from_body, b.q_gcrs_from_body, atol=1e-9)
+    np.testing.assert_allclose(a.h_body_Nms, b.h_body_Nms, atol=1e-9 * np.abs(b.h_body_Nms).max())
+    np.testing.assert_allclose(a.P / np.abs(b.P).max(), b.P / np.abs(b.P).max(), atol=1e-9)
+
+
+def test_smoothed_covariance_bounded_by_filtered(forward):
+    _, fw = forward
+    s = smoother.rts(fw)
+    # P_filt - P_smooth is positive semi-definite at every sample (up to rounding)
+    for k in range(0, len(fw.t_ns), 7):
+        D = fw.P_filt[k] - s.P[k]
+        scale = np.sqrt(np.outer(np.diag(fw.P_filt[k]), np.diag(fw.P_filt[k])))
+        assert np.linalg.eigvalsh(D / scale).min() > -1e-9
+    np.testing.assert_allclose(s.P[-1], fw.P_filt[-1])
+
+
+def test_smoothing_improves_and_corrections_are_multiplicative(forward):
+    d, fw = forward
+    s = smoother.rts(fw)
+    ef = np.linalg.norm(axis_err_deg(fw.q_filt, d["q"]), axis=1)
+    es = np.linalg.norm(axis_err_deg(s.q_gcrs_from_body, d["q"]), axis=1)
+    n = len(ef) // 4
+    # the first quarter is where the forward filter is still converging
+    assert np.sqrt(np.mean(es[:n] ** 2)) < 0.5 * np.sqrt(np.mean(ef[:n] ** 2))
+    np.testing.assert_allclose(np.linalg.norm(s.q_gcrs_from_body, axis=1), 1.0, atol=1e-12)
