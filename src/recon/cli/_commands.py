@@ -4,3 +4,4 @@
 from . import field  # noqa: F401
 from . import orbit  # noqa: F401
 from . import simulate  # noqa: F401
+from . import imu  # noqa: F401
