@@ -9,7 +9,7 @@ The contract keys (``../shared/contract.md``) are enough on their own::
 Optional sections hold stage options; each stage declares a frozen dataclass of its options and
 reads its section with :func:`options_from_mapping`, so an unknown key or a bad value is a
 :class:`~recon.errors.ConfigError` that names the key and what is allowed.
-``[ingest]``, ``[calibration]``, ``[detector]``, ``[estimator]``, ``[prior]`` and ``[orbit]`` are the stage
+``[ingest]``, ``[calibration]``, ``[detector]``, ``[estimator]``, ``[prior]``, ``[orbit]`` and ``[gyro]`` are the stage
 sections; ``[simulation]`` is free-form provenance written by ``recon simulate``.
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 from .errors import ConfigError
 
 SPACECRAFT_KINDS = ("spinner", "gravity_gradient", "free")
-STAGE_SECTIONS = ("ingest", "calibration", "detector", "estimator", "prior", "orbit", "simulation")
+STAGE_SECTIONS = ("ingest", "calibration", "detector", "estimator", "prior", "orbit", "gyro", "simulation")
 
 
 @dataclass(frozen=True)

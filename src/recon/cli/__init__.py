@@ -20,7 +20,9 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except ReconError as e:
-            click.echo(f"recon: error: {e}", err=True)
+            # one line (the contract): a multi-line message (file excerpt, caret) is joined with " | "
+            text = " | ".join(ln.strip() for ln in str(e).splitlines() if ln.strip())
+            click.echo(f"recon: error: {text}", err=True)
             sys.exit(2)
 
 

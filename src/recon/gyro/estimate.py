@@ -282,7 +282,7 @@ class SpacecraftOptions:
 
     ``sigma_mag_deg``: direction error of the calibrated field against IGRF (model error and
     residual calibration dominate: ~100 nT of 20-50 uT); ``sigma_sun_deg``: Sun-sensor error
-    (0.3 deg suits coarse photodiode heads; a fine Sun sensor is ~0.05 deg);
+    (0.7 deg by default: the 3-sigma bound then holds on the cubesat scenario, whose coarse photodiode heads err by ~0.7 deg; a fine Sun sensor is ~0.05 deg);
     ``gyro_noise_rad_s_sqrt_hz`` / ``bias_rw_rad_s2_sqrt_hz``: gyro ARW and bias walk;
     ``p0_bias_deg_s``: initial bias 1-sigma; ``csmo_bw_rad_s``: CSMO bandwidth (time constant
     1/K), ``csmo_bias_damping``. ``smooth``: run the filter forward and backward in time and
@@ -290,8 +290,8 @@ class SpacecraftOptions:
     offline product does not need causality.
     """
 
-    sigma_mag_deg: float = 0.3
-    sigma_sun_deg: float = 0.3
+    sigma_mag_deg: float = 0.5
+    sigma_sun_deg: float = 0.7
     gyro_noise_rad_s_sqrt_hz: float = 1e-4
     bias_rw_rad_s2_sqrt_hz: float = 1e-7
     p0_att_deg: float = 5.0

@@ -112,3 +112,27 @@ def read_provenance(path: str | Path) -> dict[str, Any]:
                 out[ks] = s
         # pandas' own metadata is left alone
     return out
+
+
+@contextlib.contextmanager
+def staged_dir(dest: str | Path) -> Iterator[Path]:
+    """Yield a staging folder beside ``dest``; on success move its entries into ``dest``.
+
+    The products of one run are written into the staging folder and published together at the
+    end (each entry by an atomic ``os.replace``), so a failure part-way through a run leaves
+    ``dest`` as it was: no mix of new and old products, no half-written file.
+    """
+    import shutil
+
+    out = Path(dest)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out))
+    try:
+        yield stage
+        for entry in sorted(stage.iterdir()):
+            target = out / entry.name
+            if entry.is_dir() and target.is_dir():
+                shutil.rmtree(target)
+            os.replace(entry, target)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)

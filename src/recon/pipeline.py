@@ -1,0 +1,631 @@
+"""One pass through recon: the stages in order, with provenance.
+
+    ingest -> orbit (SGP4, TEME -> GCRS/ITRS) -> field (IGRF-14) and Sun/eclipse
+           -> scalar calibration (attitude-independent, thesis 7.2.1)
+           -> estimation (initialisation, forward MEKF with CUSUM detection, RTS smoother)
+           -> attitude-dependent calibration refinement and a second estimation
+           -> products (attitude.parquet, calibration.json, events.parquet [, AEM, report])
+
+The stage functions are exposed separately (:func:`prepare`, :func:`calibrate_stage`,
+:func:`estimate_stage`, :func:`refine_stage`, :func:`write_products`) so that the CLI can re-run
+one stage from the previous stage's outputs. Only this module, ``products``, ``batch`` and the
+CLI touch files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from . import __version__
+from .calibrate import (
+    Calibration,
+    CalibrationOptions,
+    apply_calibration,
+    calibrate_scalar,
+    calibrate_vector,
+    magnetic_latitude_weights,
+)
+from .config import Mission, load_mission, options_from_mapping
+from .detect import DetectorOptions
+from .errors import InputError
+from .field import field_model_id, igrf_itrs
+from .frames import apply, itrs_to_gcrs_matrix
+from .ingest import Flag, IngestOptions, RawTelemetry
+from .init import PriorOptions
+from .io.atomic import staged_dir, write_json_atomic
+from .io.telemetry import read_telemetry
+from .io.tle import ElementSet, read_elements
+from .mekf import Estimate, EstimatorOptions, estimate
+from .orbit import Ephemeris, orbit_gcrs
+from .rotations import quat_conj, quat_rotate
+from .sun import shadow, sun_gcrs_km
+from .time import EOP, load_eop
+
+log = logging.getLogger("recon.pipeline")
+
+ProgressFn = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True)
+class PassInputs:
+    """Everything the numeric stages need for one pass, on the telemetry time grid."""
+
+    mission: Mission
+    telemetry: RawTelemetry
+    elements: tuple[ElementSet, ...]
+    ephemeris: Ephemeris
+    b_ref_gcrs_nT: np.ndarray          # (N, 3) IGRF-14 at the SGP4 position, GCRS
+    b_ref_itrs_nT: np.ndarray          # (N, 3) the same in ITRS
+    sun_gcrs_km: np.ndarray            # (N, 3)
+    eclipse: np.ndarray                # (N,) bool, conical shadow (umbra or penumbra)
+    quality: np.ndarray                # (N,) uint32 ingest flags + orbit/eclipse flags
+    eop: EOP | None
+    paths: Mapping[str, str]           # role -> path (telemetry, tle, mission, eop)
+    recipe: Any = None                 # recon.recipe.Recipe or None
+    log: tuple[str, ...] = ()
+
+    @property
+    def t_ns(self) -> np.ndarray:
+        return self.telemetry.t_ns
+
+    @property
+    def usable(self) -> np.ndarray:
+        """Samples the calibration and the estimator may use (no unusable flag, finite orbit)."""
+        from .ingest import usable
+
+        return usable(self.quality) & np.all(np.isfinite(self.b_ref_gcrs_nT), axis=1)
+
+
+@dataclass(frozen=True)
+class PassResult:
+    """What :func:`run_pass` wrote and the numbers a flight-dynamics engineer checks first."""
+
+    out_dir: Path
+    attitude_path: Path
+    calibration_path: Path
+    events_path: Path | None
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def _options(cls, mission: Mission, section: str):
+    return options_from_mapping(cls, mission.section(section), section)
+
+
+def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path | Mission, *,
+            eop_path: str | Path | None = None, recipe=None) -> PassInputs:
+    """Ingest, orbit, reference field and eclipse for one pass (stages 1-2)."""
+    mission = mission_path if isinstance(mission_path, Mission) else load_mission(mission_path)
+    if recipe is not None:
+        from .recipe import apply_recipe, load_recipe
+
+        if isinstance(recipe, (str, Path)):
+            recipe = load_recipe(recipe)
+        mission = apply_recipe(mission, recipe)
+    # validate every stage section before any stage runs
+    ingest_opt = _options(IngestOptions, mission, "ingest")
+    for cls, sec in ((CalibrationOptions, "calibration"), (DetectorOptions, "detector"),
+                     (EstimatorOptions, "estimator"), (PriorOptions, "prior")):
+        _options(cls, mission, sec)
+    _gyro_options(mission)
+    orbit_opt = dict(mission.section("orbit"))
+    max_age = float(orbit_opt.pop("max_age_days", 3.0))
+    if orbit_opt:
+        from .errors import ConfigError
+
+        raise ConfigError(f"{mission.source}: unknown key(s) {', '.join(orbit_opt)} in [orbit]; allowed: max_age_days")
+    eop = load_eop(eop_path) if eop_path is not None else None
+
+    t0 = time.perf_counter()
+    tm = read_telemetry(telemetry_path, ingest_opt)
+    elements = tuple(read_elements(tle_path))
+    msgs = list(tm.log)
+    import warnings as _w
+
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        eph = orbit_gcrs(list(elements), tm.t_ns, eop=eop, max_age_days=max_age)
+    for w in caught:
+        msgs.append(f"orbit: {w.message}")
+        log.warning("%s", w.message)
+    quality = tm.quality.copy()
+    quality[eph.sgp4_error != 0] |= np.uint32(Flag.SGP4_ERROR)
+    quality[np.abs(eph.age_days) > max_age] |= np.uint32(Flag.STALE_TLE)
+    ok = eph.sgp4_error == 0
+    b_itrs = np.full((tm.t_ns.size, 3), np.nan)
+    if ok.any():
+        b_itrs[ok] = igrf_itrs(tm.t_ns[ok], eph.r_itrs_km[ok])
+    m = itrs_to_gcrs_matrix(tm.t_ns, eop=eop)
+    b_gcrs = apply(m, b_itrs)
+    sun = sun_gcrs_km(tm.t_ns)
+    sh = shadow(eph.r_gcrs_km, sun)
+    ecl = np.asarray(sh.eclipse, bool) & ok
+    quality[ecl] |= np.uint32(Flag.ECLIPSE)
+    log.info("prepared %d samples (%.1f s of data) in %.2f s: %d element set(s), %d SGP4 errors, %d in eclipse",
+             tm.t_ns.size, (tm.t_ns[-1] - tm.t_ns[0]) * 1e-9, time.perf_counter() - t0, len(elements),
+             int((~ok).sum()), int(ecl.sum()))
+    paths = {"telemetry": str(telemetry_path), "tle": str(tle_path)}
+    if not isinstance(mission_path, Mission):
+        paths["mission"] = str(mission_path)
+    if eop_path is not None:
+        paths["eop"] = str(eop_path)
+    return PassInputs(mission=mission, telemetry=tm, elements=elements, ephemeris=eph, b_ref_gcrs_nT=b_gcrs,
+                      b_ref_itrs_nT=b_itrs, sun_gcrs_km=sun, eclipse=ecl, quality=quality, eop=eop,
+                      paths=paths, recipe=recipe, log=tuple(msgs))
+
+
+def external_field_regressors(t_ns: np.ndarray, b_ref_nT: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Regressors of the reference-field error for the scalar calibration, ``(N, k)`` and names.
+
+    A uniform external field along the IGRF dipole axis (the ring current, tens of nT, slowly
+    varying) changes |B| by ``B_hat . m_hat`` per nT; a pass longer than two hours also gets a
+    linear drift of it. Frame-independent (the dipole axis and ``b_ref`` are both ITRS).
+    """
+    from .field import coefficients_at
+    from .time import decimal_year
+
+    g, h = coefficients_at(float(np.median(decimal_year(t_ns))), nmax=1)
+    m_hat = -np.array([g[1, 1], h[1, 1], g[1, 0]])
+    m_hat /= np.linalg.norm(m_hat)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        proj = (b_ref_nT @ m_hat) / np.linalg.norm(b_ref_nT, axis=1)
+    span_s = (t_ns[-1] - t_ns[0]) * 1e-9 if t_ns.size else 0.0
+    cols, names = [proj], ["ring_current_nT"]
+    if span_s > 7200.0:
+        tau = ((t_ns - t_ns[0]) * 1e-9 - 0.5 * span_s) / (0.5 * span_s)
+        cols.append(proj * tau)
+        names.append("ring_current_drift_nT")
+    return np.column_stack(cols), tuple(names)
+
+
+def calibrate_stage(inp: PassInputs) -> Calibration:
+    """Attitude-independent scalar calibration against |IGRF| along the orbit (thesis 7.2.1).
+
+    Usable samples are decimated uniformly to ``[calibration] max_samples``; the auroral zone is
+    down-weighted by magnetic latitude; a ring-current regressor absorbs the largest part of the
+    reference error (:func:`external_field_regressors`). For spinners the spin-plane alignment of
+    thesis 7.2.1 is added to ``extra["spin_plane_alignment"]``.
+    """
+    from .calibrate import spin_plane_alignment
+
+    opt = _options(CalibrationOptions, inp.mission, "calibration")
+    tm = inp.telemetry
+    idx = np.flatnonzero(inp.usable)
+    if idx.size > opt.max_samples:
+        idx = idx[np.unique(np.linspace(0, idx.size - 1, opt.max_samples).round().astype(np.int64))]
+    if idx.size == 0:
+        raise InputError(f"{inp.paths.get('telemetry')}: no usable samples to calibrate with; "
+                         "see the ingest log for why samples were flagged")
+    t = tm.t_ns[idx]
+    b = inp.b_ref_itrs_nT[idx]
+    w, _ = magnetic_latitude_weights(b, inp.ephemeris.r_itrs_km[idx], opt.high_mlat_deg, opt.high_mlat_weight)
+    temp = tm.mag_temp_C[idx] if tm.mag_temp_C is not None else None
+    ext = {}
+    if opt.external_field:
+        nuis, names = external_field_regressors(t, b)
+        ext = dict(nuisance=nuis, nuisance_names=names)
+    cal = calibrate_scalar(tm.mag_raw[idx], np.linalg.norm(b, axis=1), w, inp.mission.magnetometer, opt,
+                           t_ns=t, temperature_C=temp, **ext)
+    if inp.mission.kind == "spinner":
+        try:
+            sa = spin_plane_alignment(t, apply_calibration(cal, tm.mag_raw[idx], temp), usable=w > 0)
+            cal.extra["spin_plane_alignment"] = sa.to_dict()
+        except InputError as e:
+            cal = dataclasses.replace(cal, warnings=cal.warnings + (f"spin-plane alignment not possible: {e}",))
+    for m in cal.warnings:
+        log.warning("calibration: %s", m)
+    log.info("scalar calibration: |b| residual RMS %.2f nT -> %.2f nT over %d samples",
+             cal.residual_rms_before_nT, cal.residual_rms_after_nT, cal.n_used)
+    return cal
+
+
+def calibration_document(inp: PassInputs, cal: Calibration) -> dict[str, Any]:
+    """The ``calibration.json`` mapping: contract keys, diagnostics, data used, provenance."""
+    from .ingest import describe_flags
+    from .products import file_sha256
+
+    out = {k: v for k, v in cal.to_dict().items() if k != "covariance"}
+    m = inp.mission
+    out["prior"] = {"gain_nT_per_unit": m.magnetometer.gain.tolist(), "offset_units": m.magnetometer.offset.tolist()}
+    tm = inp.telemetry
+    out["data"] = {
+        "n_samples": len(tm), "n_usable": int(inp.usable.sum()), "start": _iso(tm.t_ns[0]),
+        "stop": _iso(tm.t_ns[-1]), "flags": describe_flags(inp.quality), "ingest_log": list(inp.log),
+    }
+    out["provenance"] = {
+        "recon_version": __version__, "field_model": field_model_id(),
+        "eop": inp.eop.source if inp.eop is not None else "none (UT1 = UTC, no polar motion)",
+        "inputs": {role: {"path": p, "sha256": file_sha256(p)} for role, p in inp.paths.items()},
+        "options": dataclasses.asdict(_options(CalibrationOptions, m, "calibration")),
+    }
+    return out
+
+
+def body_field(inp: PassInputs, cal: Calibration) -> np.ndarray:
+    """Calibrated field in the body frame, (N, 3) nT: ``R(q_sensor_to_body) @ G @ (raw - o)``."""
+    b_sensor = apply_calibration(cal, inp.telemetry.mag_raw, inp.telemetry.mag_temp_C)
+    return quat_rotate(inp.mission.magnetometer.sensor_to_body, b_sensor)
+
+
+def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
+                   w0_body_rad_s=None) -> Estimate:
+    """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3)."""
+    m = inp.mission
+    est_opt = _options(EstimatorOptions, m, "estimator")
+    det_opt = _options(DetectorOptions, m, "detector")
+    if not detect:
+        det_opt = dataclasses.replace(det_opt, enabled=False)
+    prior = _options(PriorOptions, m, "prior")
+    tm = inp.telemetry
+    z = body_field(inp, cal)
+    use = inp.usable & np.all(np.isfinite(z), axis=1)
+    if use.sum() < 10:
+        raise InputError(f"{inp.paths.get('telemetry')}: only {int(use.sum())} usable samples; "
+                         "see the ingest log for why samples were flagged")
+    noise = math.hypot(m.magnetometer.noise_nT, 0.0)
+    est = estimate(tm.t_ns, np.where(use[:, None], z, np.nan), inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km,
+                   inp.eclipse, use, m.inertia, m.kind, noise, options=est_opt, detector=det_opt,
+                   dipole_Am2=tm.dipole_Am2, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior)
+    return est
+
+
+@dataclass(frozen=True)
+class GyroPathOptions:
+    """``[gyro]`` section: when ``recon run`` uses the gyro-aided estimator (telemetry with
+    ``gyro_*`` and ``sun_*`` columns) instead of the magnetometer-only MEKF, and which one.
+    The remaining keys go to :class:`recon.gyro.estimate.SpacecraftOptions`."""
+
+    use: str = "auto"        # "auto": when gyro and Sun-sensor columns exist | "never"
+    method: str = "akf"      # "akf" (adaptive KF with bias) | "csmo" (sliding-mode observer)
+
+    def __post_init__(self) -> None:
+        if self.use not in ("auto", "never"):
+            raise ValueError(f"use = {self.use!r}; allowed: auto, never")
+        if self.method not in ("akf", "csmo"):
+            raise ValueError(f"method = {self.method!r}; allowed: akf, csmo")
+
+
+def _gyro_options(mission: Mission):
+    from .gyro.estimate import SpacecraftOptions
+
+    sec = dict(mission.section("gyro"))
+    path = {k: sec.pop(k) for k in ("use", "method") if k in sec}
+    return options_from_mapping(GyroPathOptions, path, "gyro"), options_from_mapping(SpacecraftOptions, sec, "gyro")
+
+
+def wants_gyro_path(inp: PassInputs) -> bool:
+    """True when the telemetry carries body rates and a Sun sensor and ``[gyro] use`` allows it."""
+    tm = inp.telemetry
+    path, _ = _gyro_options(inp.mission)
+    return path.use == "auto" and tm.gyro_rad_s is not None and tm.sun_body is not None and bool(
+        np.any(np.all(np.isfinite(tm.sun_body), axis=1)))
+
+
+@dataclass(frozen=True)
+class GyroEstimate:
+    """The gyro-aided estimate in the fields :func:`write_products` reads (like ``mekf.Estimate``)."""
+
+    q_gcrs_from_body: np.ndarray
+    w_body_rad_s: np.ndarray
+    sigma_body_deg: np.ndarray
+    spin_inertia_kgm2: np.ndarray
+    residual_body_nT: np.ndarray
+    disturbed: np.ndarray
+    used: np.ndarray
+    bias_rad_s: np.ndarray
+    events: tuple = ()
+    log: tuple = ()
+    converged_ns: int | None = None
+
+
+def gyro_estimate_stage(inp: PassInputs, cal: Calibration) -> GyroEstimate:
+    """Gyro + magnetometer + Sun sensor (seeds: Fourati 2010 CSMO / adaptive KF with bias):
+    the two vectors against IGRF and the Sun ephemeris, the gyro propagating through eclipse."""
+    from .gyro.estimate import estimate_spacecraft
+
+    path, sc = _gyro_options(inp.mission)
+    tm = inp.telemetry
+    z = body_field(inp, cal)
+    use = inp.usable & np.all(np.isfinite(z), axis=1)
+    bref = np.where(use[:, None], inp.b_ref_gcrs_nT, np.nan)
+    sun_ref = inp.sun_gcrs_km / np.linalg.norm(inp.sun_gcrs_km, axis=1, keepdims=True)
+    q, sig, bias = estimate_spacecraft(tm.t_ns, tm.gyro_rad_s, np.where(use[:, None], z, np.nan), bref,
+                                       tm.sun_body, sun_ref, method=path.method, options=sc)
+    res = z - quat_rotate(quat_conj(q), inp.b_ref_gcrs_nT)
+    n = tm.t_ns.size
+    msgs = (f"gyro-aided estimator '{path.method}' (gyro + magnetometer + Sun sensor); "
+            f"mean gyro bias {np.degrees(np.nanmean(bias, axis=0)).round(4).tolist()} deg/s",
+            "field-disturbance detection is not applied on the gyro-aided path (the gyro carries the attitude)")
+    for m in msgs:
+        log.info(m)
+    return GyroEstimate(q_gcrs_from_body=q, w_body_rad_s=tm.gyro_rad_s - bias, sigma_body_deg=sig,
+                        spin_inertia_kgm2=np.full(n, inp.mission.inertia.max()), residual_body_nT=res,
+                        disturbed=np.zeros(n, bool), used=use, bias_rad_s=bias, log=msgs,
+                        converged_ns=int(tm.t_ns[0]))
+
+
+def refine_stage(inp: PassInputs, est: Estimate, scalar: Calibration) -> Calibration:
+    """Attitude-dependent calibration: the modelled field rotated into the body frame by the
+    smoothed attitude, fitted to the raw readings over the undisturbed samples. Completes the
+    terms the magnitude cannot see (e.g. the offset along a spinner's spin axis)."""
+    opt = _options(CalibrationOptions, inp.mission, "calibration")
+    b_ref_body = quat_rotate(quat_conj(est.q_gcrs_from_body), inp.b_ref_gcrs_nT)
+    use = inp.usable & est.used & ~est.disturbed & np.all(np.isfinite(b_ref_body), axis=1)
+    w = np.where(use, 1.0, 0.0)
+    prior = dataclasses.replace(
+        inp.mission.magnetometer,
+        gain_nT_per_unit=tuple(tuple(float(x) for x in r) for r in scalar.gain),
+        offset_units=tuple(float(x) for x in scalar.offset),
+    )
+    cal = calibrate_vector(inp.telemetry.mag_raw, b_ref_body, weights=w, prior=prior, options=opt, t_ns=inp.t_ns)
+    for msg in cal.warnings:
+        log.warning("calibration (attitude-dependent): %s", msg)
+    log.info("attitude-dependent calibration: vector residual RMS %.2f nT -> %.2f nT over %d samples",
+             cal.residual_rms_before_nT, cal.residual_rms_after_nT, cal.n_used)
+    return cal
+
+
+def _stages(recipe) -> tuple[str, ...]:
+    from .recipe import DEFAULT_STAGES
+
+    return tuple(recipe.stages) if recipe is not None else DEFAULT_STAGES
+
+
+def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path, out_dir: str | Path, *,
+             eop_path: str | Path | None = None, recipe=None, progress: ProgressFn | None = None,
+             aem: bool = False, report: bool = False) -> PassResult:
+    """Run the whole pipeline on one pass and write its products into ``out_dir``.
+
+    Products are written atomically (temporary file + rename); a failure leaves no partial
+    product. ``aem``/``report`` add those outputs on top of what the recipe asks for. Returns a
+    :class:`PassResult` with the paths and a summary.
+    """
+    t_start = time.perf_counter()
+    steps = 5
+
+    def tick(k: int, label: str) -> None:
+        if progress is not None:
+            progress(k, steps, label)
+
+    tick(0, "ingest, orbit, field")
+    inp = prepare(telemetry_path, tle_path, mission_path, eop_path=eop_path, recipe=recipe)
+    stages = _stages(inp.recipe)
+    tick(1, "calibration")
+    scalar = calibrate_stage(inp)
+    tick(2, "estimation")
+    cal = scalar
+    if wants_gyro_path(inp):
+        est = gyro_estimate_stage(inp, scalar)
+        stages = tuple(s for s in stages if s != "refine_calibration")
+    else:
+        est = estimate_stage(inp, scalar, detect="detect" in stages)
+    if "refine_calibration" in stages:
+        tick(3, "calibration refinement")
+        if est.converged_ns is None:
+            log.warning("calibration refinement skipped: the first estimation did not converge, so its "
+                        "attitude cannot serve as a reference")
+        else:
+            vec = refine_stage(inp, est, scalar)
+            # re-estimate with the refined calibration, starting from the converged state
+            est2 = estimate_stage(inp, vec, detect="detect" in stages, q0=est.q_gcrs_from_body[0],
+                                  w0_body_rad_s=est.w_body_rad_s[0])
+            both = est.used & est2.used
+            r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
+            if est2.converged_ns is not None and r2 <= r1:
+                log.info("refined calibration adopted: residual RMS %.2f -> %.2f nT on %d common samples",
+                         r1, r2, int(both.sum()))
+                est, cal = est2, vec
+            else:
+                log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
+                            "calibration) on %d common samples; keeping the scalar calibration", r2, r1,
+                            int(both.sum()))
+    tick(4, "products")
+    result = write_products(inp, scalar, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start,
+                            aem=aem, report=report)
+    tick(5, "done")
+    return result
+
+
+def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: Estimate, out_dir: str | Path,
+                   *, elapsed_s: float | None = None, aem: bool = False, report: bool = False) -> PassResult:
+    """attitude.parquet, calibration.json, events.parquet (+ AEM and report if the recipe asks)."""
+    from . import products as P
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = inp.t_ns
+    m = inp.mission
+    recipe = inp.recipe
+    outputs = recipe.outputs if recipe is not None else None
+    hashes = {role: P.file_sha256(p) for role, p in inp.paths.items()}
+    tle_lines = [ln for s in inp.elements for ln in (s.line1, s.line2)]
+    used_sets = sorted(set(int(i) for i in np.unique(inp.ephemeris.set_index) if i >= 0))
+    cal_dict = cal.to_dict()
+    cal_dict.pop("covariance", None)
+    extra_cols = {"quality": inp.quality.astype(np.uint32)} if outputs is None or outputs.residuals == "columns" else {}
+    extra_cols["used"] = est.used
+    cusum = getattr(est, "cusum", None)
+    if cusum is not None:
+        extra_cols["cusum"] = np.nanmax(np.asarray(cusum, float), axis=1)  # CUSUM statistic g, max over axes
+    table = P.attitude_table(t, est.q_gcrs_from_body, est.w_body_rad_s, est.sigma_body_deg, est.disturbed,
+                             inp.eclipse, est.residual_body_nT, est.spin_inertia_kgm2, extra=extra_cols)
+    rms = _rms(est.residual_body_nT[est.used & np.all(np.isfinite(est.residual_body_nT), axis=1)])
+    summary = {
+        "satellite": m.name,
+        "norad_id": m.norad_id,
+        "samples": int(t.size),
+        "first_sample": _iso(t[0]),
+        "last_sample": _iso(t[-1]),
+        "fraction_used": float(est.used.mean()),
+        "fraction_disturbed": float(est.disturbed.mean()),
+        "residual_rms_nT": rms,
+        "converged": est.converged_ns is not None,
+        "converged_after_s": None if est.converged_ns is None else (est.converged_ns - int(t[0])) * 1e-9,
+        "sigma_median_deg": np.nanmedian(est.sigma_body_deg, axis=0).tolist(),
+        "calibration_residual_rms_nT": cal.residual_rms_after_nT,
+        "scalar_calibration_residual_rms_nT": scalar.residual_rms_after_nT,
+        "eclipse_fraction": float(inp.eclipse.mean()),
+        "elapsed_s": elapsed_s,
+        "estimator_log": list(est.log),
+        "ingest_log": list(inp.log),
+    }
+    try:
+        from .orbit import orbit_number
+
+        s = inp.elements[int(inp.ephemeris.set_index[0])] if inp.ephemeris.set_index[0] >= 0 else inp.elements[0]
+        summary["orbit"] = int(orbit_number(s, t[:1])[0])
+    except InputError as e:  # an element set far from the pass: the orbit number is unknown
+        summary["orbit"] = None
+        log.warning("orbit number unknown: %s", e)
+    meta = P.provenance(
+        inputs=None, input_hashes=hashes,
+        recipe=recipe.to_dict() if recipe is not None else None,
+        recipe_hash=recipe.hash if recipe is not None else None,
+        configuration=m.to_toml_dict(),
+        tle=[ln for i in used_sets for ln in (inp.elements[i].line1, inp.elements[i].line2)] or tle_lines,
+        field_model=field_model_id(),
+        eop_source=None if inp.eop is None else inp.eop.source,
+        calibration=cal_dict,
+        summary={k: v for k, v in summary.items() if k not in ("estimator_log", "ingest_log")},
+    )
+    meta["inputs"] = dict(inp.paths)
+    with staged_dir(out) as stage:
+        P.write_attitude(stage / "attitude.parquet", table, meta)
+        cal_out = calibration_document(inp, cal)
+        if cal is not scalar:
+            cal_out["scalar_calibration"] = {k: v for k, v in scalar.to_dict().items() if k != "covariance"}
+        write_json_atomic(stage / "calibration.json", cal_out)
+        P.write_events(stage / "events.parquet", P.events_table(_events(inp, est, cal)), meta)
+        if aem or (outputs is not None and outputs.aem):
+            from .io.aem import aem_from_attitude, international_designator
+
+            aem_from_attitude(stage / "attitude.parquet", stage / "attitude.aem", object_name=m.name,
+                              object_id=international_designator("\n".join(tle_lines)) or "UNKNOWN",
+                              ref_frame=outputs.aem_frame if outputs is not None else "ICRF", split_gap_s=60.0)
+        write_json_atomic(stage / "summary.json", summary)
+        if report or (outputs is not None and outputs.report):
+            from .report import make_report
+
+            make_report(stage, summary=summary, fmt=outputs.report_format if outputs is not None else "markdown",
+                        r_gcrs_km=inp.ephemeris.r_gcrs_km, v_gcrs_km_s=inp.ephemeris.v_gcrs_km_s)
+    att_path, cal_path, ev_path = out / "attitude.parquet", out / "calibration.json", out / "events.parquet"
+    log.info("products in %s: residual RMS %.2f nT, %.1f %% used, %.1f %% disturbed", out, rms,
+             100 * summary["fraction_used"], 100 * summary["fraction_disturbed"])
+    return PassResult(out_dir=out, attitude_path=att_path, calibration_path=cal_path, events_path=ev_path,
+                      summary=summary)
+
+
+def _events(inp: PassInputs, est: Estimate, cal: Calibration) -> list:
+    from . import products as P
+    from .sun import eclipse_transitions
+
+    t = inp.t_ns
+    ev = []
+    kinds = {"disturbance": "disturbance", "divergence": "divergence", "resume": "divergence"}
+    for e in est.events:
+        if e.kind in kinds:
+            ev.append(P.Event(int(e.start_ns), int(e.stop_ns), kinds[e.kind], e.detail))
+    for tr in eclipse_transitions(t, inp.eclipse):
+        ev.append(P.Event(int(tr.t_ns), int(tr.t_ns), f"eclipse_{tr.kind}", "conical shadow"))
+    ev += P.gap_events(t)
+    q = inp.quality
+    ev += P.intervals_from_flags(t, (q & np.uint32(Flag.SGP4_ERROR)) != 0, "sgp4_error")
+    ev += P.intervals_from_flags(t, (q & np.uint32(Flag.STALE_TLE)) != 0, "stale_elements")
+    for w in cal.warnings:
+        ev.append(P.Event(int(t[0]), int(t[-1]), "calibration", w))
+    return ev
+
+
+def _iso(t_ns: int) -> str:
+    return np.datetime64(int(t_ns), "ns").astype(str) + "Z"
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """Read a ``calibration.json`` (from ``recon calibrate`` or ``recon run``) back into a
+    :class:`~recon.calibrate.Calibration`, so that later stages can be re-run from it."""
+    import json
+
+    from .errors import ConfigError
+
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise ConfigError(f"cannot read calibration file {p}: {e.strerror}") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}:{e.lineno}:{e.colno}: not valid JSON ({e.msg})") from None
+
+    def arr(key, shape, default=None):
+        if key not in d or d[key] is None:
+            if default is None:
+                raise ConfigError(f"{p}: missing '{key}'; a calibration.json needs gain_nT_per_unit (3x3) "
+                                  "and offset_units (3)")
+            return np.asarray(default, float)
+        a = np.asarray(d[key], float)
+        if a.shape != shape:
+            raise ConfigError(f"{p}: '{key}' must have shape {shape}, got {a.shape}")
+        return a
+
+    def nonorth(key):
+        v = d.get(key) or {}
+        return np.array([v.get(k, np.nan) for k in ("xy", "xz", "yz")], float)
+
+    nan3 = np.full(3, np.nan)
+    return Calibration(
+        gain=arr("gain_nT_per_unit", (3, 3)), offset=arr("offset_units", (3,)),
+        offset_sigma=arr("offset_sigma_units", (3,), nan3),
+        gain_sigma=arr("gain_sigma_nT_per_unit", (3, 3), np.full((3, 3), np.nan)),
+        scale_nT_per_unit=arr("scale_nT_per_unit", (3,), nan3), scale_sigma=arr("scale_sigma_nT_per_unit", (3,), nan3),
+        nonorth_deg=nonorth("nonorthogonality_deg"), nonorth_sigma_deg=nonorth("nonorthogonality_sigma_deg"),
+        residual_rms_before_nT=float(d.get("residual_rms_before_nT") or np.nan),
+        residual_rms_after_nT=float(d.get("residual_rms_nT") or np.nan),
+        n_used=int(d.get("n_used") or 0), n_effective=float(d.get("n_effective") or 0.0),
+        kind=str(d.get("kind", "scalar")), warnings=tuple(d.get("warnings") or ()),
+        temp_coeff=None if d.get("offset_temp_coeff_units_per_C") is None
+        else np.asarray(d["offset_temp_coeff_units_per_C"], float),
+        temp_coeff_sigma=None if d.get("offset_temp_coeff_sigma_units_per_C") is None
+        else np.asarray(d["offset_temp_coeff_sigma_units_per_C"], float),
+        temp_ref_C=d.get("temp_ref_C"),
+        extra={"loaded_from": str(p)},
+    )
+
+
+def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path, out_dir: str | Path,
+                  *, calibration_path: str | Path, eop_path: str | Path | None = None, recipe=None,
+                  detect: bool = True, refine: bool = False, aem: bool = False, report: bool = False) -> PassResult:
+    """Re-run estimation (and products) from a previous stage's ``calibration.json``."""
+    t_start = time.perf_counter()
+    inp = prepare(telemetry_path, tle_path, mission_path, eop_path=eop_path, recipe=recipe)
+    cal0 = load_calibration(calibration_path)
+    inp = dataclasses.replace(inp, paths={**inp.paths, "calibration": str(calibration_path)})
+    est = estimate_stage(inp, cal0, detect=detect)
+    cal = cal0
+    if refine:
+        cal = refine_stage(inp, est, cal0)
+        est = estimate_stage(inp, cal, detect=detect, q0=est.q_gcrs_from_body[0], w0_body_rad_s=est.w_body_rad_s[0])
+    return write_products(inp, cal0, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start, aem=aem,
+                          report=report)
+
+
+def detect_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path, *,
+                calibration_path: str | Path, eop_path: str | Path | None = None, recipe=None):
+    """Disturbance detection alone: the forward/backward estimation with CUSUM, returning
+    ``(inputs, estimate, events)`` for the caller to write (``recon detect``)."""
+    inp = prepare(telemetry_path, tle_path, mission_path, eop_path=eop_path, recipe=recipe)
+    cal = load_calibration(calibration_path)
+    est = estimate_stage(inp, cal, detect=True)
+    return inp, est, _events(inp, est, cal)
+
+
+def _rms(x: np.ndarray) -> float:
+    """RMS over the finite entries; NaN when there are none."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x ** 2))) if x.size else float("nan")

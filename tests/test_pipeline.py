@@ -1,0 +1,494 @@
+"""The contract of ``recon run`` (``../shared/contract.md``) and of the stage commands.
+
+What outside checks rely on: the columns and dtypes of ``attitude.parquet``, one row per
+telemetry sample at the telemetry times, ``qw >= 0`` and unit quaternions, the ``recon:``
+provenance metadata, the keys of ``calibration.json``, exit status 0 on success and non-zero
+with ONE line on stderr for input that cannot be processed, no partial product when a stage
+fails, CSV telemetry equivalent to Parquet, and ``recon estimate`` / ``recon detect`` from a
+``recon calibrate`` output. Also a robustness set (sample rates, gaps, NaN/spike samples,
+unsorted rows, a TLE file with several epochs): each runs to exit status 0 with flags that say
+what happened. The estimator's accuracy is not judged here (``tests/test_scenarios.py`` does).
+
+Passes are short simulations (``recon.sim``) made once per module.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+from click.testing import CliRunner
+
+from recon.cli import main
+from recon.sim import simulate, write_simulation
+
+RECON = str(Path(sys.executable).with_name("recon"))
+CONTRACT_COLUMNS = ("time", "qx", "qy", "qz", "qw", "wx", "wy", "wz", "sigma_x_deg", "sigma_y_deg",
+                    "sigma_z_deg", "disturbed", "eclipse", "res_x_nT", "res_y_nT", "res_z_nT", "spin_inertia_kgm2")
+FLOAT_COLUMNS = tuple(c for c in CONTRACT_COLUMNS if c not in ("time", "disturbed", "eclipse"))
+
+
+# ----------------------------------------------------------------------------------------------
+# fixtures and helpers
+# ----------------------------------------------------------------------------------------------
+def _simulate(folder: Path, scenario: str = "freja", seed: int = 3, duration_s: float = 120.0,
+              rate_hz: float = 4.0) -> Path:
+    write_simulation(simulate(scenario, seed=seed, duration_s=duration_s, rate_hz=rate_hz), folder)
+    return folder
+
+
+def _copy_pass(src: Path, dst: Path) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    for n in ("telemetry.parquet", "tle.txt", "mission.toml"):
+        shutil.copy(src / n, dst / n)
+    return dst
+
+
+def _args(p: Path, out: Path, telemetry: str = "telemetry.parquet") -> list[str]:
+    """``recon run`` arguments for the pass in folder ``p``."""
+    return ["run", str(p / telemetry), "--tle", str(p / "tle.txt"), "--mission", str(p / "mission.toml"), "--out", str(out)]
+
+
+def _subprocess(args: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run([RECON, *args], capture_output=True, text=True, timeout=300)
+
+
+def _cli(args: list[str]):
+    """In-process ``recon`` (click's runner: separate stdout/stderr, the real exit code); the
+    logging handlers the command installs on the runner's streams are removed afterwards."""
+    try:
+        return CliRunner().invoke(main, args, catch_exceptions=True)
+    finally:
+        for name in ("recon", "py.warnings"):
+            lg = logging.getLogger(name)
+            for h in list(lg.handlers):
+                lg.removeHandler(h)
+            lg.propagate = True
+        logging.captureWarnings(False)
+
+
+def _columns(path: Path) -> dict:
+    t = pq.read_table(path)
+    return {n: t.column(n).to_numpy() for n in t.column_names}
+
+
+def _telemetry_times_ns(p: Path, name: str = "telemetry.parquet") -> np.ndarray:
+    return pq.read_table(p / name).column("time").cast(pa.timestamp("ns", tz="UTC")).cast(pa.int64()).to_numpy()
+
+
+def _sha256(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory) -> Path:
+    """freja seed 3, 300 s at 4 Hz: a small pass with the contract inputs (and the truth) on
+    which the forward filter converges, so every stage (refinement included) runs."""
+    return _simulate(tmp_path_factory.mktemp("pipe") / "good", duration_s=300.0)
+
+
+@pytest.fixture(scope="module")
+def cli_run(good, tmp_path_factory):
+    """``recon run`` as a user runs it: a real process."""
+    out = tmp_path_factory.mktemp("pipe") / "out"
+    proc = _subprocess(_args(good, out))
+    return proc, out
+
+
+# ----------------------------------------------------------------------------------------------
+# recon run: success contract
+# ----------------------------------------------------------------------------------------------
+def test_run_exits_zero_and_writes_products(cli_run):
+    proc, out = cli_run
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "attitude.parquet").is_file()
+    assert (out / "calibration.json").is_file()
+    assert not any(p.name.startswith(".tmp-") for p in out.iterdir()), "temporary files left behind"
+
+
+def test_attitude_columns_and_dtypes(cli_run):
+    _, out = cli_run
+    schema = pq.read_schema(out / "attitude.parquet")
+    names = schema.names
+    for c in CONTRACT_COLUMNS:
+        assert c in names, f"missing contract column {c}"
+    assert schema.field("time").type == pa.timestamp("ns", tz="UTC")
+    for c in FLOAT_COLUMNS:
+        assert schema.field(c).type == pa.float64(), c
+    for c in ("disturbed", "eclipse"):
+        assert schema.field(c).type == pa.bool_(), c
+
+
+def test_one_row_per_telemetry_sample(cli_run, good):
+    _, out = cli_run
+    t_tel = _telemetry_times_ns(good)
+    t_att = pq.read_table(out / "attitude.parquet").column("time").cast(pa.int64()).to_numpy()
+    np.testing.assert_array_equal(t_att, t_tel)
+
+
+def test_quaternions_unit_with_nonnegative_scalar(cli_run):
+    _, out = cli_run
+    c = _columns(out / "attitude.parquet")
+    q = np.stack([c["qx"], c["qy"], c["qz"], c["qw"]], 1)
+    assert np.all(np.isfinite(q))
+    assert np.all(c["qw"] >= 0.0)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+
+
+def test_sigmas_positive_and_rates_finite(cli_run):
+    _, out = cli_run
+    c = _columns(out / "attitude.parquet")
+    for a in "xyz":
+        s = c[f"sigma_{a}_deg"]
+        assert np.all(np.isfinite(s)) and np.all(s > 0.0), a
+        assert np.all(np.isfinite(c[f"w{a}"])), a
+    # a 10 rpm spinner: |w| within 20 % of 9.94 rpm = 1.041 rad/s (docs/scenarios.md)
+    w = np.linalg.norm(np.stack([c["wx"], c["wy"], c["wz"]], 1), axis=1)
+    assert np.median(w) == pytest.approx(9.94 * 2 * math.pi / 60, rel=0.2)
+
+
+def test_provenance_metadata(cli_run, good):
+    from recon import __version__
+    from recon.io.atomic import read_provenance
+
+    _, out = cli_run
+    md = read_provenance(out / "attitude.parquet")
+    for k in ("version", "configuration", "input_hashes", "field_model", "calibration", "eop_source"):
+        assert f"recon:{k}" in md, f"missing recon:{k}; have {sorted(md)}"
+    assert md["recon:version"] == __version__
+    hashes = md["recon:input_hashes"]
+    for role, name in (("telemetry", "telemetry.parquet"), ("tle", "tle.txt"), ("mission", "mission.toml")):
+        assert hashes[role] == _sha256(good / name), role
+    assert "IGRF" in str(md["recon:field_model"]).upper()
+    # no --eop: the metadata must say UT1 = UTC was used
+    assert "none" in str(md["recon:eop_source"]).lower()
+    conf = md["recon:configuration"]
+    assert conf["spacecraft"]["kind"] == "spinner"
+    assert "gain_nT_per_unit" in md["recon:calibration"]
+
+
+def test_calibration_json_contract(cli_run):
+    _, out = cli_run
+    d = json.loads((out / "calibration.json").read_text())
+    g = np.asarray(d["gain_nT_per_unit"], float)
+    assert g.shape == (3, 3) and np.all(np.isfinite(g))
+    # the simulator's nominal is 2 nT/count with 1.5 % scale error: the diagonal must be near it
+    np.testing.assert_allclose(np.diag(g), 2.0, rtol=0.05)
+    o = np.asarray(d["offset_units"], float)
+    assert o.shape == (3,) and np.all(np.isfinite(o))
+    s = np.asarray(d["offset_sigma_units"], float)
+    assert s.shape == (3,) and np.all(s > 0)
+    assert isinstance(d["residual_rms_nT"], float) and d["residual_rms_nT"] >= 0
+
+
+# ----------------------------------------------------------------------------------------------
+# recon run: bad input -> non-zero exit, one line on stderr, no product
+# ----------------------------------------------------------------------------------------------
+def _drop_column(p: Path) -> None:
+    t = pq.read_table(p / "telemetry.parquet")
+    pq.write_table(t.drop(["mag_z"]), p / "telemetry.parquet")
+
+
+def _corrupt_parquet(p: Path) -> None:
+    b = (p / "telemetry.parquet").read_bytes()
+    (p / "telemetry.parquet").write_bytes(b[: len(b) // 3])
+
+
+def _bad_checksum(p: Path) -> None:
+    lines = (p / "tle.txt").read_text().splitlines()
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("1 "))
+    ln = lines[i]
+    lines[i] = ln[:-1] + str((int(ln[-1]) + 1) % 10)
+    (p / "tle.txt").write_text("\n".join(lines) + "\n")
+
+
+def _bad_mission_key(p: Path) -> None:
+    with open(p / "mission.toml", "a") as f:
+        f.write("\n[estimator]\nno_such_key = 1.0\n")
+
+
+BAD_INPUTS = {
+    "missing_column": (_drop_column, "mag_z"),
+    "corrupt_parquet": (_corrupt_parquet, "telemetry.parquet"),
+    "bad_tle_checksum": (_bad_checksum, "checksum"),
+    "bad_mission_key": (_bad_mission_key, "no_such_key"),
+}
+
+
+def _error_line(stderr: str) -> str:
+    """The reason on stderr: exactly one line starting ``recon: error:`` and nothing after it.
+    Earlier lines may be the run's own ``recon: ...`` log messages (INFO goes to stderr)."""
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    err = [i for i, ln in enumerate(lines) if ln.startswith("recon: error:")]
+    assert len(err) == 1, f"want one 'recon: error:' line, got {stderr!r}"
+    assert err[0] == len(lines) - 1, f"the reason must be ONE line; continuation lines follow it: {lines[err[0]:]!r}"
+    assert all(ln.startswith("recon: ") for ln in lines), f"stray output on stderr: {stderr!r}"
+    return lines[-1]
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_bad_input_fails_with_one_line(case, good, tmp_path):
+    spoil, must_mention = BAD_INPUTS[case]
+    p = _copy_pass(good, tmp_path / "in")
+    spoil(p)
+    out = tmp_path / "out"
+    r = _cli(_args(p, out))
+    assert r.exit_code not in (0, None), r.output
+    assert "Traceback" not in r.stderr
+    assert not (out / "attitude.parquet").exists()
+    assert not (out / "calibration.json").exists()
+    line = _error_line(r.stderr)
+    assert must_mention.lower() in line.lower(), line
+
+
+def test_bad_input_real_process(good, tmp_path):
+    """The same through a real process: exit status 2, a one-line reason, no traceback."""
+    p = _copy_pass(good, tmp_path / "in")
+    _corrupt_parquet(p)
+    proc = _subprocess(_args(p, tmp_path / "out"))
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "telemetry.parquet" in _error_line(proc.stderr)
+
+
+# ----------------------------------------------------------------------------------------------
+# no partial product when a stage fails
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("stage", ["prepare", "calibrate_stage", "estimate_stage", "refine_stage"])
+def test_stage_failure_leaves_no_product(stage, good, tmp_path, monkeypatch):
+    import recon.pipeline as pipeline
+
+    def boom(*a, **k):
+        raise RuntimeError(f"injected failure in {stage}")
+
+    monkeypatch.setattr(pipeline, stage, boom)
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError, match="injected"):
+        pipeline.run_pass(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml", out)
+    left = sorted(p.name for p in out.iterdir()) if out.exists() else []
+    assert left == [], f"left behind after a failed {stage}: {left}"
+
+
+def test_product_writer_failure_leaves_no_product(good, tmp_path, monkeypatch):
+    import recon.pipeline as pipeline
+    import recon.products as products
+
+    def boom(*a, **k):
+        raise OSError("injected: disk full while writing events")
+
+    monkeypatch.setattr(products, "write_events", boom)
+    out = tmp_path / "out"
+    with pytest.raises(OSError, match="injected"):
+        pipeline.run_pass(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml", out)
+    left = sorted(p.name for p in out.iterdir()) if out.exists() else []
+    assert left == [], f"left behind: {left}"
+
+
+# ----------------------------------------------------------------------------------------------
+# CSV telemetry == Parquet telemetry
+# ----------------------------------------------------------------------------------------------
+def _write_csv(p: Path) -> Path:
+    """telemetry.csv from telemetry.parquet, times as ISO 8601 with 'Z' (nanoseconds)."""
+    t = pq.read_table(p / "telemetry.parquet")
+    t_ns = t.column("time").cast(pa.timestamp("ns", tz="UTC")).cast(pa.int64()).to_numpy()
+    iso = np.datetime_as_string(t_ns.astype("datetime64[ns]"), unit="ns")
+    cols = {"time": pa.array([s + "Z" for s in iso])}
+    for n in t.column_names:
+        if n != "time":
+            cols[n] = t.column(n)
+    pacsv.write_csv(pa.table(cols), p / "telemetry.csv")
+    return p / "telemetry.csv"
+
+
+def test_csv_input_equivalent_to_parquet(cli_run, good, tmp_path):
+    from recon.pipeline import run_pass
+
+    _, out_pq = cli_run
+    p = _copy_pass(good, tmp_path / "in")
+    _write_csv(p)
+    res = run_pass(p / "telemetry.csv", p / "tle.txt", p / "mission.toml", tmp_path / "out")
+    a, b = _columns(out_pq / "attitude.parquet"), _columns(res.attitude_path)
+    np.testing.assert_array_equal(a["time"], b["time"])
+    # raw counts are whole numbers and times exact to the ns: the same inputs -> the same answer
+    for c in FLOAT_COLUMNS:
+        np.testing.assert_allclose(b[c], a[c], rtol=1e-9, atol=1e-12, err_msg=c)
+    for c in ("disturbed", "eclipse"):
+        np.testing.assert_array_equal(a[c], b[c])
+
+
+# ----------------------------------------------------------------------------------------------
+# stage commands from a `recon calibrate` output
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def calibrated(good, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("stages")
+    cal = out / "calibration.json"
+    r = _cli(["calibrate", str(good / "telemetry.parquet"), "--tle", str(good / "tle.txt"),
+              "--mission", str(good / "mission.toml"), "-o", str(cal)])
+    assert r.exit_code == 0, r.stderr
+    return cal
+
+
+def test_calibrate_output_contract(calibrated):
+    d = json.loads(calibrated.read_text())
+    assert np.asarray(d["gain_nT_per_unit"]).shape == (3, 3)
+    assert np.asarray(d["offset_units"]).shape == (3,)
+    assert np.asarray(d["offset_sigma_units"]).shape == (3,)
+    assert d["residual_rms_nT"] >= 0
+
+
+def test_estimate_from_calibration(calibrated, good, tmp_path):
+    out = tmp_path / "est"
+    r = _cli(["estimate", str(good / "telemetry.parquet"), "--tle", str(good / "tle.txt"), "--mission",
+              str(good / "mission.toml"), "--calibration", str(calibrated), "--out", str(out)])
+    assert r.exit_code == 0, r.stderr
+    c = _columns(out / "attitude.parquet")
+    for col in CONTRACT_COLUMNS:
+        assert col in c
+    assert c["time"].size == _telemetry_times_ns(good).size
+    assert np.all(c["qw"] >= 0)
+    # the estimate stage used the given calibration: its gain is in the product's provenance
+    from recon.io.atomic import read_provenance
+
+    md = read_provenance(out / "attitude.parquet")
+    given = json.loads(calibrated.read_text())["gain_nT_per_unit"]
+    np.testing.assert_allclose(md["recon:calibration"]["gain_nT_per_unit"], given, rtol=1e-12)
+
+
+def test_detect_from_calibration(calibrated, good, tmp_path):
+    ev, flags = tmp_path / "events.parquet", tmp_path / "flags.parquet"
+    r = _cli(["detect", str(good / "telemetry.parquet"), "--tle", str(good / "tle.txt"), "--mission",
+              str(good / "mission.toml"), "--calibration", str(calibrated), "-o", str(ev), "--flags", str(flags)])
+    assert r.exit_code == 0, r.stderr
+    es = pq.read_schema(ev)
+    assert es.names[:4] == ["start", "stop", "kind", "detail"]
+    f = _columns(flags)
+    assert f["time"].size == _telemetry_times_ns(good).size
+    assert f["disturbed"].dtype == bool
+    for a in "xyz":
+        assert np.all(f[f"cusum_{a}"][np.isfinite(f[f"cusum_{a}"])] >= 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# robustness: each odd-but-valid input runs to exit status 0 with flags that say what happened
+# ----------------------------------------------------------------------------------------------
+def _run_ok(p: Path, out: Path, telemetry: str = "telemetry.parquet") -> dict:
+    r = _cli([*_args(p, out, telemetry), "--quiet"])
+    assert r.exit_code == 0, (r.exit_code, r.stderr[-2000:], r.exception)
+    c = _columns(out / "attitude.parquet")
+    q = np.stack([c["qx"], c["qy"], c["qz"], c["qw"]], 1)
+    assert np.all(np.isfinite(q)) and np.all(c["qw"] >= 0)
+    return c
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rate_hz", [
+    pytest.param(1.0, marks=pytest.mark.xfail(strict=False, reason=(
+        "freja seed 2, 600 s at 1 Hz: ConvergenceError 'cannot initialise the attitude: the body field does "
+        "not rotate steadily (no spin found ... coherent=False)', exit 2 (measured 2026-12-14)"))),
+    16.0, 64.0])
+def test_sample_rates(rate_hz, tmp_path):
+    """freja seed 2 at 1, 16 and 64 Hz (Freja had 16-128 Hz; 1 Hz is 6 samples per spin turn)."""
+    p = _simulate(tmp_path / "in", seed=2, duration_s=120.0 if rate_hz > 1 else 600.0, rate_hz=rate_hz)
+    c = _run_ok(p, tmp_path / "out")
+    assert c["time"].size == _telemetry_times_ns(p).size
+
+
+def _spoil_rows(src: Path, dst: Path, case: str) -> tuple[Path, dict]:
+    """Copy the pass in ``src`` with ``case`` applied to its telemetry rows: "gap" drops the
+    minute 120-180 s, "nan_spike" puts NaN in 3 samples and +1e5 counts (2e5 nT: no field near
+    the Earth is that strong) in 2, "unsorted" shuffles the rows, "all" does everything."""
+    p = _copy_pass(src, dst)
+    t = pq.read_table(p / "telemetry.parquet")
+    t_ns = t.column("time").cast(pa.timestamp("ns", tz="UTC")).cast(pa.int64()).to_numpy()
+    ts = (t_ns - t_ns[0]) * 1e-9
+    cols = {k: t.column(k).to_numpy().astype(float) for k in t.column_names if k != "time"}
+    keep = np.ones(ts.size, bool)
+    nan_idx, spike_idx = [10, 11, 1000], [20, 900]
+    if case in ("gap", "all"):
+        keep = (ts < 120.0) | (ts >= 180.0)
+    if case in ("nan_spike", "all"):
+        cols["mag_y"][nan_idx] = np.nan
+        cols["mag_x"][spike_idx] += 1.0e5
+    idx = np.flatnonzero(keep)
+    if case in ("unsorted", "all"):
+        idx = np.random.default_rng(7).permutation(idx)
+    tab = pa.table({"time": t.column("time").take(pa.array(idx)), **{k: pa.array(v[idx]) for k, v in cols.items()}})
+    pq.write_table(tab, p / "telemetry.parquet")
+    spoiled = case in ("nan_spike", "all")
+    return p, {"t_ns": t_ns, "keep": keep, "nan": [k for k in nan_idx if keep[k]] if spoiled else [],
+               "spike": [k for k in spike_idx if keep[k]] if spoiled else []}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["gap", "nan_spike", "unsorted", "all"])
+def test_gap_nan_spike_unsorted(case, good, cli_run, tmp_path):
+    """Exit 0; one row per surviving sample, in time order; NaN/spike samples flagged in
+    ``quality`` and not used; a gap event for the dropped minute; shuffled rows give the same
+    attitude as sorted ones."""
+    p, info = _spoil_rows(good, tmp_path / "in", case)
+    c = _run_ok(p, tmp_path / "out")
+    t_out = c["time"].astype("datetime64[ns]").astype(np.int64)
+    assert np.all(np.diff(t_out) > 0), "output must be in time order"
+    np.testing.assert_array_equal(t_out, info["t_ns"][info["keep"]])
+    from recon.ingest import Flag
+
+    for kind, bit in (("nan", Flag.NONFINITE), ("spike", Flag.SPIKE)):
+        if info[kind]:
+            at = np.searchsorted(t_out, info["t_ns"][info[kind]])
+            assert not np.any(c["used"][at]), f"{kind} samples must not be used"
+            assert np.all(c["quality"][at] & int(bit)), f"{kind} samples must carry the {bit.name} quality bit"
+    if case in ("gap", "all"):
+        ev = pq.read_table(tmp_path / "out" / "events.parquet").to_pydict()
+        assert "gap" in ev["kind"], ev["kind"]
+    if case == "unsorted":
+        ref = _columns(cli_run[1] / "attitude.parquet")
+        for k in ("qx", "qy", "qz", "qw", "sigma_x_deg", "res_x_nT"):
+            np.testing.assert_allclose(c[k], ref[k], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+@pytest.mark.slow
+def test_tle_file_with_several_epochs(good, tmp_path):
+    """The user TLE plus a copy 1.5 days later (epoch field edited, checksum recomputed): the
+    pipeline picks the nearest set per sample and runs to exit 0, citing the set it used."""
+    from recon.io.atomic import read_provenance
+
+    p = _copy_pass(good, tmp_path / "in")
+    lines = [ln for ln in (p / "tle.txt").read_text().splitlines() if ln.strip()]
+    name, l1, l2 = (lines if len(lines) == 3 else [None, *lines])
+    ep = float(l1[18:32])
+    l1b = l1[:18] + f"{ep + 1.5:014.8f}" + l1[32:68]
+    l1b += str(_checksum(l1b))
+    text = "\n".join(x for x in (name, l1, l2, name, l1b, l2) if x is not None) + "\n"
+    (p / "tle.txt").write_text(text)
+    _run_ok(p, tmp_path / "out")
+    md = read_provenance(tmp_path / "out" / "attitude.parquet")
+    assert l1 in md["recon:tle"]  # the pass starts 0.4 day after the original epoch, 1.1 day before the copy
+
+
+def _checksum(line68: str) -> int:
+    """TLE checksum (modulo-10 sum of digits, '-' counts 1; Hoots & Roehrich 1980, STR#3)."""
+    return sum(int(ch) if ch.isdigit() else 1 if ch == "-" else 0 for ch in line68) % 10
+
+
+@pytest.mark.slow
+def test_csv_input_real_process(good, tmp_path):
+    p = _copy_pass(good, tmp_path / "in")
+    _write_csv(p)
+    os.remove(p / "telemetry.parquet")
+    proc = _subprocess(_args(p, tmp_path / "out", "telemetry.csv") + ["--quiet"])
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "out" / "attitude.parquet").is_file()

@@ -1,0 +1,327 @@
+"""End-to-end scenario tests: simulate -> ``recon.pipeline.run_pass`` -> score against truth.
+
+These are the targets of recon issue 5 ("Targets" section), measured on the simulator with an
+unknown initial attitude, self-calibration, model error, orbit error, disturbances and the
+inertia change all present (the scenarios' defaults, ``docs/scenarios.md``; freja sampled at
+16 Hz instead of 32 Hz to halve the cost). The truth comes
+from the simulator (``truth.parquet`` / ``truth.json``), which shares no code with the
+estimator's dynamics or field-error models.
+
+A target the estimator meets today is asserted with its tolerance in physical units. A target it
+does not meet yet is still tested, marked ``xfail(strict=False)`` with the value measured on the
+date in the reason, so the gap stays visible (``pytest -rxX`` lists it) and the test turns into
+an XPASS the day the estimator reaches it. ``docs/validation.md`` has the numbers and commands.
+
+Each scenario is simulated and run once per module (fixtures below); the first test of a scenario
+pays ~20-30 s, the others reuse the product. Reproduce one pass by hand with::
+
+    recon simulate freja --out /tmp/f1 --seed 1 --rate-hz 16
+    recon run /tmp/f1/telemetry.parquet --tle /tmp/f1/tle.txt --mission /tmp/f1/mission.toml --out /tmp/f1/out
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pyarrow.parquet as pq
+
+from recon.validation import attitude_error_body_deg, detection_rates, score
+
+pytestmark = pytest.mark.slow
+
+MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
+MEASURED_ON = "2026-12-14"       # date of the numbers quoted in the xfail reasons
+
+
+# ----------------------------------------------------------------------------------------------
+# one pass per scenario, shared by the tests of this module
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Scored:
+    """A simulated pass, its ``run_pass`` product and the last :class:`recon.mekf.Estimate`."""
+
+    dir: Path
+    att: dict            # attitude.parquet columns as numpy arrays
+    truth: dict          # truth.parquet columns as numpy arrays
+    truth_json: dict
+    cal: dict            # calibration.json
+    summary: dict
+    estimate: object     # the final recon.mekf.Estimate of run_pass (forward filter + smoother)
+
+
+def _columns(path: Path) -> dict:
+    t = pq.read_table(path)
+    return {n: t.column(n).to_numpy() for n in t.column_names if not n.startswith("__")}
+
+
+def _run_scenario(root: Path, scenario: str, seed: int, **kw) -> Scored:
+    """Simulate and run the whole pipeline; capture the final Estimate by wrapping the
+    estimator entry point that ``recon.pipeline`` calls (run_pass itself is unchanged)."""
+    import recon.pipeline as pipeline
+    from recon.sim import simulate, write_simulation
+
+    d = root / f"{scenario}-{seed}"
+    write_simulation(simulate(scenario, seed=seed, **kw), d)
+    captured = []
+    real = pipeline.estimate
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        captured.append(est)
+        return est
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipeline, "estimate", spy)
+        res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
+    return Scored(dir=d, att=_columns(res.attitude_path), truth=_columns(d / "truth.parquet"),
+                  truth_json=json.loads((d / "truth.json").read_text()),
+                  cal=json.loads(res.calibration_path.read_text()), summary=res.summary, estimate=captured[-1])
+
+
+FREJA_RATE_HZ = 16.0  # the default pass (1800 s) at Freja's lowest rate instead of 32 Hz: half the cost
+
+
+@pytest.fixture(scope="module")
+def freja(tmp_path_factory) -> Scored:
+    """``freja`` seed 1, the default 1800 s pass (an eclipse entry and an auroral-oval crossing,
+    docs/scenarios.md) sampled at 16 Hz."""
+    return _run_scenario(tmp_path_factory.mktemp("scen"), "freja", 1, rate_hz=FREJA_RATE_HZ)
+
+
+@pytest.fixture(scope="module")
+def orsted(tmp_path_factory) -> Scored:
+    """``orsted`` seed 1 at its defaults: 4 orbits (23800 s) at 1 Hz, no prior attitude."""
+    return _run_scenario(tmp_path_factory.mktemp("scen"), "orsted", 1)
+
+
+def _q(cols: dict) -> np.ndarray:
+    return np.stack([cols[c] for c in ("qx", "qy", "qz", "qw")], axis=1).astype(float)
+
+
+def _sigma(cols: dict) -> np.ndarray:
+    return np.stack([cols[f"sigma_{a}_deg"] for a in "xyz"], axis=1).astype(float)
+
+
+def _t_s(cols: dict) -> np.ndarray:
+    t = cols["time"].astype("datetime64[ns]").astype(np.int64)
+    return (t - t[0]) * 1e-9
+
+
+def _iso_s(iso: str, cols: dict) -> float:
+    """Seconds from the first sample to an ISO UTC time from truth.json."""
+    t0 = cols["time"].astype("datetime64[ns]").astype(np.int64)[0]
+    return (np.datetime64(iso.rstrip("Z"), "ns").astype(np.int64) - t0) * 1e-9
+
+
+def _period_s(tj: dict) -> float:
+    return 2 * math.pi * math.sqrt(tj["orbit"]["a_km"] ** 3 / MU_KM3_S2)
+
+
+def _same_grid(s: Scored) -> None:
+    # the product has one row per telemetry sample, the truth one row per sample too
+    np.testing.assert_array_equal(s.att["time"].astype("datetime64[ns]"), s.truth["time"].astype("datetime64[ns]"))
+
+
+def _inertia_change_error(s: Scored) -> tuple[float, float]:
+    """RMS and max |dJ_est - dJ_true| (kg m^2) after the first eclipse transition, where dJ is the
+    change of the spin-axis moment from its mean over the 120 s before the transition. The change,
+    not the absolute value, is scored: the absolute moment of a torque-free spinner is not
+    observable (the mission file's moments are 0.65-1.95 % off by design)."""
+    tr = s.truth_json["eclipse_transitions"]
+    assert tr, "scenario has no eclipse transition"
+    t = _t_s(s.att)
+    t_tr = _iso_s(tr[0]["time"], s.att)
+    before = (t >= t_tr - 120.0) & (t < t_tr)
+    after = t >= t_tr + 180.0  # two thermal lag constants (2 x 90 s) into the change
+    assert before.sum() > 10 and after.sum() > 10, "transition too close to an end of the pass"
+    j_est, j_true = s.att["spin_inertia_kgm2"].astype(float), s.truth["spin_inertia_kgm2"].astype(float)
+    d = (j_est[after] - np.mean(j_est[before])) - (j_true[after] - np.mean(j_true[before]))
+    return float(np.sqrt(np.mean(d ** 2))), float(np.max(np.abs(d)))
+
+
+def _offset_error_nT(s: Scored) -> np.ndarray:
+    """(3,) RMS over the pass of the offset error in sensor-frame nT, ``G_true @ (o_est(T) -
+    o_true(T))`` with each side's own temperature model at the true sensor temperature."""
+    tj, cal = s.truth_json, s.cal
+    T = s.truth["sensor_temp_C"].astype(float)
+    o_true = np.asarray(tj["offset_units"]) + np.outer(T - tj["offset_reference_temp_C"],
+                                                       tj["offset_temp_units_per_C"])
+    tc = cal.get("offset_temp_coeff_units_per_C") or [0.0, 0.0, 0.0]
+    tref = cal.get("temp_ref_C") if cal.get("temp_ref_C") is not None else tj["offset_reference_temp_C"]
+    o_est = np.asarray(cal["offset_units"]) + np.outer(T - tref, tc)
+    e = (o_est - o_true) @ np.asarray(tj["gain_nT_per_unit"]).T
+    return np.sqrt(np.mean(e ** 2, axis=0))
+
+
+def _gain_error_rel(s: Scored) -> np.ndarray:
+    """(3,) per sensor axis: max over the row of |G_est - G_true| / G_true[i, i] (dimensionless)."""
+    g_t = np.asarray(s.truth_json["gain_nT_per_unit"], float)
+    g_e = np.asarray(s.cal["gain_nT_per_unit"], float)
+    return np.max(np.abs(g_e - g_t), axis=1) / np.abs(np.diag(g_t))
+
+
+# ----------------------------------------------------------------------------------------------
+# numbers measured on MEASURED_ON (seed 1, default scenario parameters), quoted in xfail reasons
+# ----------------------------------------------------------------------------------------------
+def _gap(measured: str, target: str):
+    return pytest.mark.xfail(strict=False, reason=f"measured {measured} on {MEASURED_ON} vs target {target}")
+
+
+# ----------------------------------------------------------------------------------------------
+# freja: spinner, eclipse entry (inertia change), auroral-oval crossing
+# ----------------------------------------------------------------------------------------------
+def test_freja_product_is_on_the_truth_grid(freja):
+    _same_grid(freja)
+    q = _q(freja.att)
+    assert np.all(np.isfinite(q))
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+
+
+@_gap("0.097 deg (0.084 deg in an earlier run the same day)", "<= 0.08 deg")
+def test_freja_total_error_rms(freja):
+    s = score(_q(freja.att), _q(freja.truth))
+    assert s["total_rms_deg"] <= 0.08, s
+
+
+@_gap("0.053 deg (0.039 deg in an earlier run the same day: borderline)", "<= 0.05 deg")
+def test_freja_spin_axis_error_rms(freja):
+    s = score(_q(freja.att), _q(freja.truth), spin_axis=2)
+    assert s["spin_axis_rms_deg"] <= 0.05, s
+
+
+# measured 0.05 kg m^2 RMS (max 0.10)
+def test_freja_inertia_change_tracked(freja):
+    rms, mx = _inertia_change_error(freja)
+    assert rms <= 0.3, (rms, mx)
+
+
+# measured 100 % (mean NEES 1.8-2.9)
+def test_freja_error_within_3_sigma(freja):
+    s = score(_q(freja.att), _q(freja.truth), _sigma(freja.att))
+    assert s["within_3sigma"] >= 0.95, s
+
+
+@_gap("90.1 % (86.9 % in an earlier run the same day: borderline)", ">= 90 %")
+def test_freja_detection_rate(freja):
+    r = detection_rates(freja.att["disturbed"], freja.truth["fac_nT"])
+    assert r["n_disturbed"] > 0
+    assert r["detected"] >= 0.90, r
+
+
+@_gap("4.7 % of quiet samples flagged (2.7 % earlier the same day)", "<= 2 %")
+def test_freja_false_alarms(freja):
+    r = detection_rates(freja.att["disturbed"], freja.truth["fac_nT"])
+    assert r["false_alarm"] <= 0.02, r
+
+
+@_gap("0.59, 0.06, 1.46 nT (x, y, z; z = spin axis 2.6 nT in an earlier run: borderline)",
+      "<= 2 nT on every axis")
+def test_freja_calibration_offsets(freja):
+    e = _offset_error_nT(freja)
+    assert np.all(e <= 2.0), e
+
+
+@_gap("0.056 %, 0.055 %, 0.013 % (x, y, z)", "<= 0.05 % on every axis")
+def test_freja_calibration_gains(freja):
+    # truth vs calibration.json: within 0.05 % of the axis scale on every sensor axis
+    e = _gain_error_rel(freja)
+    assert np.all(e <= 5e-4), e
+
+
+def test_freja_calibration_offset_sigma_honest(freja):
+    """The offset error at the reference temperature lies within the reported 3 sigma."""
+    err = np.abs(np.asarray(freja.cal["offset_units"]) - np.asarray(freja.truth_json["offset_units"]))
+    sig = np.asarray(freja.cal["offset_sigma_units"], float)
+    assert np.all(err <= 3 * sig), (err, sig)
+
+
+# ----------------------------------------------------------------------------------------------
+# orsted: gravity-gradient pointer, boom = body z (yaw), body y = orbit normal (pitch)
+# ----------------------------------------------------------------------------------------------
+def test_orsted_product_is_on_the_truth_grid(orsted):
+    _same_grid(orsted)
+    assert np.all(np.isfinite(_q(orsted.att)))
+
+
+def _orsted_axis_rms(s: Scored) -> np.ndarray:
+    return np.asarray(score(_q(s.att), _q(s.truth))["axis_rms_deg"])
+
+
+# measured roll 0.57 deg, pitch 0.62 deg (1.17 / 1.25 deg with the estimator of an hour earlier)
+def test_orsted_roll_pitch_rms(orsted):
+    rms = _orsted_axis_rms(orsted)
+    assert np.all(rms[:2] <= 1.0), rms
+
+
+def test_orsted_roll_pitch_within_orsted_requirement(orsted):
+    # the Orsted mission requirement (2 deg roll/pitch), twice the recon target: a regression guard
+    rms = _orsted_axis_rms(orsted)
+    assert np.all(rms[:2] <= 2.0), rms
+
+
+@_gap("yaw 3.5 deg (1.4-9.3 deg over the day's estimator versions)", "<= 2 deg")
+def test_orsted_yaw_rms(orsted):
+    rms = _orsted_axis_rms(orsted)
+    assert rms[2] <= 2.0, rms
+
+
+def _forward_rms_after_deg(s: Scored, t_after_s: float) -> np.ndarray:
+    """(3,) RMS about body x, y, z of the FORWARD filter's error (not the smoothed one) over the
+    samples from ``t_after_s`` to the end of the pass."""
+    err = attitude_error_body_deg(s.estimate.q_filt, _q(s.truth))
+    sel = _t_s(s.att) >= t_after_s
+    return np.sqrt(np.mean(err[sel] ** 2, axis=0))
+
+
+@_gap("forward RMS from T/4 on: roll 0.61, pitch 0.63, yaw 4.01 deg (the yaw excursions in the "
+      "disturbed stretches)", "2 / 2 / 4 deg")
+def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
+    """Converged within a quarter orbit: from T/4 to the end the forward filter's error RMS is
+    inside the Orsted requirement (2 deg roll/pitch, 4 deg yaw) - with no prior attitude."""
+    rms = _forward_rms_after_deg(orsted, _period_s(orsted.truth_json) / 4)
+    assert np.all(rms <= np.array([2.0, 2.0, 4.0])), rms
+
+
+@_gap("the pipeline reports no convergence (summary converged_after_s None; 23673 s of 23800 s "
+      "earlier): its filter sigma exceeds 2 deg in the disturbed stretches", "within 1/4 orbit (~1500 s)")
+def test_orsted_reported_convergence_within_quarter_orbit(orsted):
+    """The pipeline's own convergence report (summary.json) agrees with the truth above."""
+    tc = orsted.summary["converged_after_s"]
+    assert tc is not None and tc <= _period_s(orsted.truth_json) / 4, tc
+
+
+@_gap("42 % of samples (7-30 % earlier the same day)", ">= 95 %")
+def test_orsted_error_within_3_sigma(orsted):
+    s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
+    assert s["within_3sigma"] >= 0.95, s
+
+
+def test_orsted_detection_rate(orsted):
+    # measured 97-99 %
+    r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
+    assert r["n_disturbed"] > 0
+    assert r["detected"] >= 0.90, r
+
+
+@_gap("5.0 % of quiet samples flagged (5-20 % earlier the same day)", "<= 2 %")
+def test_orsted_false_alarms(orsted):
+    r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
+    assert r["false_alarm"] <= 0.02, r
+
+
+# measured 0.014 %, 0.026 %, 0.030 % (x, y, z)
+def test_orsted_calibration_gains(orsted):
+    e = _gain_error_rel(orsted)
+    assert np.all(e <= 5e-4), e
+
+
+@_gap("2.07, 1.75, 0.87 nT (x, y, z)", "<= 2 nT on every axis")
+def test_orsted_calibration_offsets(orsted):
+    e = _offset_error_nT(orsted)
+    assert np.all(e <= 2.0), e
