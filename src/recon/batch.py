@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from . import __version__
+from .products import file_sha256
 from .errors import ConfigError, InputError, ReconError
 from .io.dataset import STATE_DIR, orbit_number_from_tle, partition_dir, publish, remove_partition, verify_partition
 from .ledger import Ledger
@@ -168,21 +169,13 @@ def _unique(specs: list[PassSpec]) -> list[PassSpec]:
 
 
 # ------------------------------------------------------------------------------ keys
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def input_hashes(spec: PassSpec, eop: str | None = None) -> dict[str, str]:
     """SHA-256 of each input file by role (``missing`` for an absent one)."""
     d = {}
     for role, p in (("telemetry", spec.telemetry), ("tle", spec.tle), ("mission", spec.mission), ("eop", eop)):
         if role == "eop" and p is None:
             continue
-        d[role] = _sha256(p) if p is not None else "missing"
+        d[role] = file_sha256(p) if p is not None else "missing"
     if spec.telemetry is not None:
         d["telemetry_name"] = Path(spec.telemetry).name  # .csv and .parquet of the same bytes differ
     return d

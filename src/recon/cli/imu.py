@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -12,20 +11,13 @@ import numpy as np
 import pyarrow as pa
 
 from .. import __version__
+from ..products import file_sha256
 from ..gyro import IMU_METHODS, ImuOptions, estimate_imu
 from ..io.atomic import write_parquet_atomic
 from ..io.imu import read_imu_csv
 from . import main
 
 _AKF0 = ImuOptions().akf  # the IMU defaults (noise stated at 100 Hz)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @main.command("imu")
@@ -86,7 +78,7 @@ def imu_command(log, out, method, causal, incl_bw_rad_s, head_bw_rad_s, acc_sigm
         "mag_dip_deg": math.degrees(res.dip_rad),
         "mag_norm_input_unit": res.mag_norm,
         "mag_used_fraction": float(np.mean(res.mag_used)),
-        "input_sha256": _sha256(log),
+        "input_sha256": file_sha256(log),
         "input": str(log),
     }
     write_parquet_atomic(out, table, meta)
