@@ -366,7 +366,7 @@ def test_to_dict_is_json_and_apply_roundtrip():
 
 
 def _simulated(tmp_path_factory, name, seed, **kw):
-    sim_truth = pytest.importorskip("recon.sim.truth")
+    import recon.sim.truth as sim_truth
     from recon.sim.writer import write_simulation
 
     d = tmp_path_factory.mktemp(f"{name}{seed}")

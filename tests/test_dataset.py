@@ -108,7 +108,7 @@ def test_republish_replaces_and_drops_stale_files(tmp_path, dataset):
 def test_orbit_number_fallback_agrees_with_orbit_module():
     # two implementations: node count from the mean argument of latitude (dataset fallback) and
     # recon.orbit.orbit_number (SGP4 osculating argument of latitude, unwrapped)
-    orbit = pytest.importorskip("recon.orbit")
+    import recon.orbit as orbit
     from recon.io.tle import read_elements
 
     (es,) = read_elements(TLE)

@@ -157,3 +157,26 @@ def test_process_noise_layout():
     lay = make_layout(True, True, True, spin_axis=2)
     qd = nb_process_noise_diag(lay.as_array(), 1.0, 2.0, 3.0, 4.0, 5.0)
     assert qd.tolist() == [1, 1, 1, 2, 2, 2, 3, 4, 4, 4, 5, 5, 5]
+
+
+def test_inertia_torque_psd_matches_monte_carlo_of_inertia_errors():
+    """The per-axis variance behind ``nb_inertia_torque_psd`` against a Monte Carlo of the torque
+    error ``w x (dI w) + 3 mu/r^3 u x (dI u)`` with ``dI ~ N(0, (rel I)^2)`` per principal moment
+    (independent of the closed form); the spinner weight 0 leaves only the gravity-gradient part."""
+    from recon.dynamics import nb_inertia_torque_psd
+
+    rng = np.random.default_rng(5)
+    inertia = np.array([184.5, 178.9, 1.27])
+    w = np.array([2e-4, -1.1e-3, 3e-4])
+    q = rotvec_to_quat(np.array([0.2, -0.1, 0.4]))
+    r = np.array([7000.0, 300.0, -200.0])
+    rel, corr = 0.02, 300.0
+    u = quat_rotate(quat_conj(q), r)
+    u = u / np.linalg.norm(u)
+    k3 = 3.0 * 3.986004418e14 / (np.linalg.norm(r) * 1e3) ** 3
+    dI = rng.normal(0.0, 1.0, (200_000, 3)) * rel * inertia
+    for gw in (1.0, 0.0):
+        tau = gw**0.5 * np.cross(w, dI * w) + k3 * np.cross(u, dI * u)
+        var_mc = tau.var(axis=0)
+        psd = nb_inertia_torque_psd(q, inertia * w, inertia, r, True, rel, corr, gw)
+        np.testing.assert_allclose(psd / (2.0 * corr), var_mc, rtol=0.02)

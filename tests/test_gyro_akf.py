@@ -302,7 +302,7 @@ def test_simulated_cubesat_three_axis_error(method, bound_deg):
 
     Measured (seed 1, 30 min at 2 Hz): akf 0.20 deg, csmo 0.30 deg RMS 3-axis error.
     """
-    truth_mod = pytest.importorskip("recon.sim.truth")
+    import recon.sim.truth as truth_mod
     from recon.calibrate import apply_calibration, calibrate_scalar
     from recon.field import igrf_gcrs
     from recon.io.tle import read_elements

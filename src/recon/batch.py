@@ -306,20 +306,18 @@ def process_pass(spec: PassSpec, out_root: str, key: str, hashes: Mapping[str, s
 def _orbit_number(tle_text: str, first_ns: int) -> int | None:
     """Revolution number at the first sample: ``recon.orbit.orbit_number`` on the nearest-epoch
     set, else the element-set count of :func:`recon.io.dataset.orbit_number_from_tle`."""
+    import numpy as np
+
+    from .io.tle import read_elements
+    from .orbit import orbit_number
+
     try:
-        import numpy as np
-
-        from .io.tle import read_elements
-        from .orbit import orbit_number
-
         sets = read_elements(tle_text)
         best = min(sets, key=lambda s: abs(int(s.epoch_ns) - int(first_ns)))
         n = int(orbit_number(best, np.array([first_ns], dtype=np.int64))[0])
-        if n >= 0:
-            return n
-    except (ImportError, ReconError, ValueError):
-        pass
-    return orbit_number_from_tle(tle_text, first_ns)
+    except ReconError:  # element sets too far from the pass for a node count: fall back
+        n = -1
+    return n if n >= 0 else orbit_number_from_tle(tle_text, first_ns)
 
 
 # ------------------------------------------------------------------------------ the batch

@@ -50,6 +50,11 @@ class DetectorOptions:
     gate_sigma: float = 3.0        # innovation gate on |r| / sqrt(S), per axis
     start_after_s: float = 60.0    # no detection during the first seconds (filter transient)
     max_outage_s: float = 300.0    # rejected longer than this: declare divergence, resume updates
+    deweight: str = "auto"         # during an alarm, update with the H1 variance instead of not at all:
+                                   # "on" | "off" | "auto" (spinners only: measured on the simulator, a
+                                   # pointer's yaw absorbs the FAC, a spinner loses its phase without it)
+    deweight_after_s: float = 0.0  # ... once no full-weight update for this long
+    deweight_factor: float = 1.0   # ... with variance R + factor * max(s1^2, innovation^2)
     rewind: bool = True            # on an alarm, restart from the state at the change point
     rewind_max_s: float = 120.0    # ... if it is at most this far back
     nis_window_s: float = 120.0    # window of the innovation-consistency (divergence) monitor
@@ -61,11 +66,14 @@ class DetectorOptions:
     dilate_s: float = 5.0          # widen flagged stretches by this much on each side
 
     def __post_init__(self) -> None:
-        for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit"):
+        for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit",
+                     "deweight_factor"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.sigma1_nT <= self.sigma0_nT:
             raise ValueError(f"sigma1_nT ({self.sigma1_nT}) must exceed sigma0_nT ({self.sigma0_nT})")
+        if self.deweight not in ("auto", "on", "off"):
+            raise ValueError(f"deweight must be 'auto', 'on' or 'off', got {self.deweight!r}")
         if self.g_max_factor < 1.0:
             raise ValueError(f"g_max_factor must be >= 1, got {self.g_max_factor}")
 

@@ -459,11 +459,15 @@ def nb_sandwich(Phi, P, Q):
 
 
 @numba.njit(cache=True)
-def nb_inertia_torque_psd(q, h, inertia, r_gcrs_km, use_gg, rel_sigma, corr_s):
+def nb_inertia_torque_psd(q, h, inertia, r_gcrs_km, use_gg, rel_sigma, corr_s, gyro_weight):
     """Torque PSD (N^2 m^2 s, per body axis) from uncertain principal moments (thesis 5.4.2):
-    the torque error ``w x (dI w) + 3 mu/r^3 u x (dI u)`` has, per axis ``i`` (``j, k`` the
-    others), variance ``(w_j w_k)^2 (s_j^2 + s_k^2) + (3 n^2 u_j u_k)^2 (s_j^2 + s_k^2)`` with
-    ``s = rel_sigma * I``; it is slow, so as white noise its PSD is ``2 sigma^2 corr_s``."""
+    the torque error ``w x (dI w) + 3 mu/r^3 u x (dI u)`` is, per axis ``i`` (``j, k`` the
+    others), ``(w_j w_k + 3 n^2 u_j u_k)(dI_k - dI_j)``, of variance
+    ``(sqrt(g) w_j w_k + 3 n^2 u_j u_k)^2 (s_j^2 + s_k^2)`` with
+    ``s = rel_sigma * I``; it is slow, so as white noise its PSD is ``2 sigma^2 corr_s``.
+    ``gyro_weight`` ``g`` scales the gyroscopic part: 0 for a spinner, whose transverse rates
+    oscillate at the nutation frequency so that term only mis-sizes a bounded nutation instead
+    of driving a random walk."""
     out = np.zeros(3)
     if rel_sigma <= 0.0:
         return out
@@ -481,7 +485,7 @@ def nb_inertia_torque_psd(q, h, inertia, r_gcrs_km, use_gg, rel_sigma, corr_s):
         j = (i + 1) % 3
         k = (i + 2) % 3
         ss = sg[j] ** 2 + sg[k] ** 2
-        var = (w[j] * w[k]) ** 2 * ss + (k3 * u[j] * u[k]) ** 2 * ss
+        var = (np.sqrt(gyro_weight) * w[j] * w[k] + k3 * u[j] * u[k]) ** 2 * ss
         out[i] = 2.0 * var * corr_s
     return out
 

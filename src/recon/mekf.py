@@ -15,7 +15,12 @@ After each sample the error state is folded into the full state multiplicatively
 
 Disturbance handling (thesis 7.7): the CUSUM of :mod:`recon.detect` on the innovations
 normalised by the filter's predicted innovation variance plus a per-axis gate; while either
-fires, the sample is not used and the state propagates on the dynamics.
+fires, the sample is not used (flagged disturbed).  With ``DetectorOptions.deweight`` ("auto": spinners)
+a sample inside a CUSUM alarm still updates the state with the H1 variance
+``R + max(s1^2, r^2)`` instead of none, so a spinner whose inertia was just reset at an eclipse
+transition, or a pointer's yaw, stays locked through a minutes-long auroral crossing (measured:
+without it the freja seed-1 pass lost the spin phase for good); gated single samples, and
+everything with ``deweight="off"`` (thesis 7.7), propagate on the dynamics alone.
 
 Eclipse-synchronised inertia model (thesis 7.3.1): at each eclipse entry/exit the spin-axis
 inertia variance is increased by ``inertia_reset_sigma_kgm2^2`` (a new random constant), so the
@@ -68,8 +73,17 @@ class EstimatorOptions:
     att_noise_rad_rtHz: float = 1e-6          # small stabilising noise on attitude
     torque_noise_Nm_rtHz: float = -1.0        # unmodelled input torques; < 0: auto (spinner 1e-4, else 1e-5)
     inertia_noise_kgm2_rtHz: float = 0.0      # random-constant inertia (thesis eq. 7.7)
-    inertia_rel_sigma: float = 0.0            # principal-moment uncertainty mapped to torque noise (5.4.2)
-    inertia_noise_corr_s: float = 1000.0      # correlation time of that torque error
+    inertia_rel_sigma: float = 0.02           # 1-sigma relative error of the nominal principal moments,
+                                              # mapped to torque noise (thesis 5.4.2)
+    inertia_noise_corr_s: float = 300.0       # correlation time of that torque error (~ libration 1/2n)
+    aero_torque_sigma_Nm: float = -1.0        # slow unmodelled torque perpendicular to the boom (drag on a
+                                              # centre-of-pressure offset along it, thesis 5.4.1); < 0: auto
+                                              # = 0 (3e-6 on the orsted passes: honesty +0.05, yaw 30 % worse)
+    aero_torque_corr_s: float = 1500.0        # its correlation time (a quarter orbit: day/night density)
+    auroral_field_sigma_nT: float = -1.0      # extra field-error sigma inside the auroral zone; < 0: auto
+                                              # (gravity_gradient 100: its yaw cannot tell FAC from attitude
+                                              # there; spinners 0: keeps the CUSUM sharp for detection)
+    auroral_maglat_deg: tuple[float, float] = (60.0, 80.0)  # |magnetic latitude| range of that zone
     outage_att_noise_rad_rtHz: float = -1.0   # extra attitude noise while data are rejected; < 0: auto
                                               # (spinner 0: momentum carries it; else 5e-3)
     # measurement
@@ -105,6 +119,9 @@ class EstimatorOptions:
         for name in ("field_error_tau_s", "max_rot_per_substep_rad", "max_substep_s", "field_error_sigma_nT"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("aero_torque_corr_s",):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT",
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
                      "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s"):
@@ -121,7 +138,47 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         kw["torque_noise_Nm_rtHz"] = 1e-4 if kind == "spinner" else 1e-5
     if options.outage_att_noise_rad_rtHz < 0:
         kw["outage_att_noise_rad_rtHz"] = 0.0 if kind == "spinner" else 5e-3
+    if options.auroral_field_sigma_nT < 0:
+        kw["auroral_field_sigma_nT"] = 100.0 if kind == "gravity_gradient" else 0.0
+    if options.aero_torque_sigma_Nm < 0:
+        kw["aero_torque_sigma_Nm"] = 0.0
     return replace(options, **kw) if kw else options
+
+
+def field_error_variance_nT2(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, opts: EstimatorOptions) -> np.ndarray:
+    """(N,) steady-state variance (nT^2) of the Gauss-Markov reference-field error per GCRS axis:
+    ``field_error_sigma_nT^2`` plus, inside the auroral zone, ``auroral_field_sigma_nT^2`` (the
+    auroral-latitude prior: field-aligned currents, hundreds of nT perpendicular to B, live there).
+    Magnetic latitude from the model field's dip ``I`` (dipole relation ``tan I = 2 tan lat``,
+    Wertz 1978 H), so no geomagnetic frame is needed; a smooth 5-degree taper at the zone edges."""
+    b = np.asarray(b_ref_gcrs_nT, float)
+    r = np.asarray(r_gcrs_km, float)
+    base = np.full(b.shape[0], opts.field_error_sigma_nT**2)
+    if opts.auroral_field_sigma_nT <= 0:
+        return base
+    bn = np.linalg.norm(b, axis=1)
+    rn = np.linalg.norm(r, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sin_dip = np.clip(-np.sum(b * r, axis=1) / (bn * rn), -1.0, 1.0)
+    dip = np.arcsin(np.nan_to_num(sin_dip))
+    lat = np.degrees(np.abs(np.arctan(0.5 * np.tan(dip))))
+    lo, hi = opts.auroral_maglat_deg
+    w = np.clip((lat - lo) / 5.0 + 0.5, 0, 1) * np.clip((hi - lat) / 5.0 + 0.5, 0, 1)
+    return base + w * opts.auroral_field_sigma_nT**2
+
+
+def _aero_psd(opts: EstimatorOptions, inertia: np.ndarray) -> np.ndarray:
+    """Per-axis PSD (N^2 m^2 s) of a slow torque ``sigma`` of correlation time ``T`` seen as white,
+    ``2 sigma^2 T``, on the two axes perpendicular to the smallest-moment (boom) axis: drag on a
+    centre-of-pressure offset along the boom has no component about it."""
+    out = np.full(3, 2.0 * max(opts.aero_torque_sigma_Nm, 0.0) ** 2 * opts.aero_torque_corr_s)
+    out[int(np.argmin(inertia))] = 0.0
+    return out
+
+
+def _deweight_on(det: DetectorOptions, kind: str) -> bool:
+    """Whether samples inside a CUSUM alarm update the state with the H1 variance."""
+    return det.deweight == "on" or (det.deweight == "auto" and kind == "spinner")
 
 
 # index of the parameter vector ``par`` carried next to q and h (always 7 long: J, e(3), m(3))
@@ -176,7 +233,7 @@ class ForwardPass:
 # kernel parameters
 # --------------------------------------------------------------------------------------------
 def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_gg: bool, inertia: np.ndarray,
-            spin_axis: int) -> np.ndarray:
+            spin_axis: int, kind: str = "free") -> np.ndarray:
     """Flat float64 parameter vector of the compiled kernel (documented by the names below)."""
     tau = opts.field_error_tau_s
     p = np.array([
@@ -205,6 +262,10 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         opts.inertia_rel_sigma,                           # 22 relative principal-moment uncertainty
         opts.inertia_noise_corr_s,                        # 23 its torque's correlation time
         opts.outage_att_noise_rad_rtHz**2,                # 24 extra attitude noise while data are rejected
+        det.deweight_after_s if _deweight_on(det, kind) else -1.0,  # 25 tripped longer than this: H1-variance update
+        0.0 if kind == "spinner" else 1.0,                # 26 weight of the gyroscopic inertia-error torque
+        det.deweight_factor,                              # 27 H1-update variance multiplier
+        *_aero_psd(opts, inertia),                        # 28-30 slow torque PSD per body axis
     ], dtype=np.float64)
     return p
 
@@ -225,7 +286,7 @@ def _phi_q(F, qc, dt, nsub):
 
 
 @numba.njit(cache=True)
-def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, layout, q0, h0, par0, P0, prm):
+def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
     N = t_s.shape[0]
     n = layout[0]
     i_j = layout[1]
@@ -260,6 +321,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
     P = P0.copy()
     g = np.zeros(3)
     last_used_t = t_s[0]
+    last_full_t = t_s[0]
     inertia = inertia0.copy()
     # snapshot of the filtered state at the last sample where every CUSUM was 0 (k = -1: prior)
     snap_k = -1
@@ -282,9 +344,12 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
             nsub = nb_n_substeps(h, inertia, dt, prm[8], prm[9])
             if i_j >= 0:
                 qc[i_j] = prm[2] + jq[k]
-            qi = nb_inertia_torque_psd(q, h, inertia, r_km[k - 1], use_gg, prm[22], prm[23])
+            if i_e >= 0:
+                for i in range(3):
+                    qc[i_e + i] = 2.0 * ve[k] / prm[5]
+            qi = nb_inertia_torque_psd(q, h, inertia, r_km[k - 1], use_gg, prm[22], prm[23], prm[26])
             for i in range(3):
-                qc[3 + i] = prm[1] + qi[i]
+                qc[3 + i] = prm[1] + qi[i] + prm[28 + i]
                 # while the data are rejected the model alone carries the attitude: widen it
                 qc[i] = prm[0] + (prm[24] if rejecting else 0.0)
             F = nb_error_jacobian(q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, layout, prm[5])
@@ -295,6 +360,10 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
             P = nb_sandwich(Phi, P, Qd)
             if i_j >= 0 and transition[k]:
                 P[i_j, i_j] += prm[7]
+            if i_e >= 0 and ve[k] > ve[k - 1]:
+                # entering a zone of larger field error: its variance at once, not after tau
+                for i in range(3):
+                    P[i_e + i, i_e + i] += ve[k] - ve[k - 1]
             phi[k - 1] = Phi
         q_pred[k] = q
         h_pred[k] = h
@@ -327,6 +396,8 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
                         Hm[i, i_e + j] = A[j, i]
             res = z[k] - zhat
             S = np.empty(3)
+            Rk = np.full(3, Rm)
+            dewt = False
             for i in range(3):
                 acc = 0.0
                 for a in range(n):
@@ -341,6 +412,10 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
                 # re-run after a rewind: the stretch from the change point to the alarm
                 tripped[k] = True
                 use = False
+                if prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]:
+                    dewt = True
+                    for i in range(3):
+                        Rk[i] = Rm + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
             elif det_on and t_s[k] - t_s[0] >= prm[12]:
                 trip = False
                 gate = False
@@ -362,13 +437,21 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
                     par = snap_par.copy()
                     P = snap_P.copy()
                     last_used_t = snap_t
+                    last_full_t = min(last_full_t, snap_t)
                     k = snap_k + 1
                     continue
                 prev_trip = trip
                 tripped[k] = trip
                 gated[k] = gate
                 use = not (trip or gate)
-                if not use and t_s[k] - last_used_t > prm[18]:
+                if trip and prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]:
+                    # long disturbance (H1): update with the H1 variance (or the innovation's own
+                    # size if larger) so the state stays locked instead of coasting for minutes
+                    dewt = True
+                    last_used_t = t_s[k]
+                    for i in range(3):
+                        Rk[i] = Rm + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
+                if not use and not dewt and t_s[k] - last_used_t > prm[18]:
                     # persistent rejection: the filter, not the field, is wrong; resume
                     use = True
                     forced[k] = True
@@ -383,10 +466,12 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
                                 acc += Hm[i, a] * P[a, b] * Hm[i, b]
                         S[i] = acc + Rm
             gout[k] = g
-            rejecting = not use
-            if use:
-                used[k] = True
-                last_used_t = t_s[k]
+            rejecting = not (use or dewt)
+            if use or dewt:
+                if use:
+                    used[k] = True
+                    last_used_t = t_s[k]
+                    last_full_t = t_s[k]
                 dx = np.zeros(n)
                 v = np.empty(n)
                 K = np.empty(n)
@@ -399,7 +484,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
                             if hv[b] != 0.0:
                                 acc += P[a, b] * hv[b]
                         v[a] = acc
-                    s = Rm
+                    s = Rk[i]
                     for a in range(n):
                         s += hv[a] * v[a]
                     e = res[i]
@@ -420,7 +505,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
                         w[a] = acc
                     for a in range(n):
                         for b in range(n):
-                            P[a, b] += -w[a] * K[b] + Rm * K[a] * K[b]
+                            P[a, b] += -w[a] * K[b] + Rk[i] * K[a] * K[b]
                 for a in range(n):
                     for b in range(a + 1, n):
                         sym = 0.5 * (P[a, b] + P[b, a])
@@ -457,7 +542,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, l
 # --------------------------------------------------------------------------------------------
 # plain-Python reference of the same algorithm (readable matrix form)
 # --------------------------------------------------------------------------------------------
-def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0, layout, q0, h0, par0, P0, prm):
+def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
     """Readable numpy version of :func:`_forward_kernel`; physics from the dynamics kernels'
     interpreted ``py_func``."""
     jac = nb_error_jacobian.py_func
@@ -475,7 +560,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0,
     phis = np.zeros((N, n, n))
     q, h, par, P = q0.copy(), h0.copy(), par0.copy(), P0.copy()
     g = np.zeros(3)
-    last_used_t = t_s[0]
+    last_used_t = last_full_t = t_s[0]
     inertia = inertia0.copy()
     snap = (-1, q.copy(), h.copy(), par.copy(), P.copy(), last_used_t)
     block_until = -1
@@ -494,7 +579,10 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0,
             nsub = nsubf(h, inertia, dt, prm[8], prm[9])
             if i_j >= 0:
                 qc[i_j] = prm[2] + jq[k]
-            qc[3:6] = prm[1] + nb_inertia_torque_psd.py_func(q, h, inertia, r_km[k - 1], prm[10] > 0.5, prm[22], prm[23])
+            if i_e >= 0:
+                qc[i_e:i_e + 3] = 2.0 * ve[k] / prm[5]
+            qc[3:6] = prm[1] + nb_inertia_torque_psd.py_func(q, h, inertia, r_km[k - 1], prm[10] > 0.5, prm[22], prm[23],
+                                                             prm[26]) + prm[28:31]
             qc[0:3] = prm[0] + (prm[24] if rejecting else 0.0)
             F = jac(q, h, inertia, r_km[k - 1], bg, dip_tot, prm[10] > 0.5, layout, prm[5])
             levels = int(math.ceil(math.log2(nsub))) if nsub > 1 else 0
@@ -508,6 +596,8 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0,
             P = Phi @ P @ Phi.T + Qd
             if i_j >= 0 and transition[k]:
                 P[i_j, i_j] += prm[7]
+            if i_e >= 0 and ve[k] > ve[k - 1]:
+                P[i_e:i_e + 3, i_e:i_e + 3] += (ve[k] - ve[k - 1]) * np.eye(3)
             P = 0.5 * (P + P.T)
             phis[k - 1] = Phi
         out["qp"].append(q.copy()); out["hp"].append(h.copy()); out["pp"].append(par.copy()); out["Pp"].append(P.copy())
@@ -523,9 +613,17 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0,
                 H[:, i_e:i_e + 3] = A.T
             res = z[k] - zhat
             S = np.einsum("ia,ab,ib->i", H, P, H) + Rm
+            Rk = np.full(3, Rm)
+            dewt = False
             use = True
+
+            def h1_variance():
+                return Rm + prm[27] * np.maximum(np.maximum(S, prm[14]) * prm[15], res**2)
+            long_trip = prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]
             if prm[11] > 0.5 and k <= block_until:
                 trip, use = True, False
+                if long_trip:
+                    dewt, Rk = True, h1_variance()
             elif prm[11] > 0.5 and t_s[k] - t_s[0] >= prm[12]:
                 s0 = np.maximum(S, prm[14])
                 s1 = s0 * prm[15]
@@ -537,26 +635,30 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, inertia0,
                     prev_trip = True
                     block_until = k
                     k, q, h, par, P, last_used_t = snap[0] + 1, snap[1].copy(), snap[2].copy(), snap[3].copy(), snap[4].copy(), snap[5]
+                    last_full_t = min(last_full_t, snap[5])
                     continue
                 prev_trip = trip
                 use = not (trip or gate)
-                if not use and t_s[k] - last_used_t > prm[18]:
+                if trip and long_trip:
+                    dewt, Rk, last_used_t = True, h1_variance(), t_s[k]
+                if not use and not dewt and t_s[k] - last_used_t > prm[18]:
                     use, frc = True, True
                     g = np.zeros(3)
                     P[0:3, 0:3] += prm[19] * np.eye(3)
                     P[3:6, 3:6] += prm[21] * np.diag(inertia**2)
-            rejecting = not use
-            if use:
-                used = True
-                last_used_t = t_s[k]
+            rejecting = not (use or dewt)
+            if use or dewt:
+                if use:
+                    used = True
+                    last_used_t = last_full_t = t_s[k]
                 dx = np.zeros(n)
                 for i in range(3):
                     hv = H[i]
-                    s = hv @ P @ hv + Rm
+                    s = hv @ P @ hv + Rk[i]
                     K = P @ hv / s
                     dx = dx + K * (res[i] - hv @ dx)
                     IKH = np.eye(n) - np.outer(K, hv)
-                    P = IKH @ P @ IKH.T + Rm * np.outer(K, K)
+                    P = IKH @ P @ IKH.T + Rk[i] * np.outer(K, K)
                 P = 0.5 * (P + P.T)
                 q = qmul(q, expq(dx[0:3]))
                 q = q / np.linalg.norm(q)
@@ -640,8 +742,12 @@ def choose_layout(kind: str, inertia_kgm2: np.ndarray, opts: EstimatorOptions) -
 
 
 def initial_covariance(layout: Layout, inertia: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
-                       opts: EstimatorOptions) -> np.ndarray:
-    """Diagonal initial error covariance (rates mapped to momentum, ``sigma_h = I sigma_w``)."""
+                       opts: EstimatorOptions, w0_body_rad_s=None) -> np.ndarray:
+    """Initial error covariance: attitude and rates independent, rates mapped to momentum
+    (``sigma_h = I sigma_w``).  With a spin-axis inertia state, ``h_s = J w_s`` with ``J`` and
+    ``w_s`` independent, so ``var h_s = (J sigma_w)^2 + (w_s sigma_J)^2`` and
+    ``cov(h_s, J) = w_s sigma_J^2``: only ``h/J`` is known from the spin rate, and a prior on
+    ``h`` alone would pin ``J`` to ``sigma_w / w`` (overconfident inertia)."""
     d = np.zeros(layout.n)
     d[0:3] = att_sigma_rad**2
     d[3:6] = (inertia * rate_sigma_rad_s) ** 2
@@ -651,7 +757,13 @@ def initial_covariance(layout: Layout, inertia: np.ndarray, att_sigma_rad: float
         d[layout.i_e:layout.i_e + 3] = opts.field_error_sigma_nT**2
     if layout.i_m >= 0:
         d[layout.i_m:layout.i_m + 3] = opts.dipole_sigma_Am2**2
-    return np.diag(d)
+    P = np.diag(d)
+    if layout.i_j >= 0 and w0_body_rad_s is not None:
+        s, ij = layout.spin_axis, layout.i_j
+        ws = float(np.asarray(w0_body_rad_s, float)[s])
+        P[3 + s, 3 + s] += (ws * opts.inertia_sigma_kgm2) ** 2
+        P[3 + s, ij] = P[ij, 3 + s] = ws * opts.inertia_sigma_kgm2**2
+    return P
 
 
 def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, inertia_kgm2, *,
@@ -684,7 +796,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
         # the initial rate guess keeps its meaning w = h / I with the initial inertia
         h0[lay.spin_axis] = par0[_PJ] * np.asarray(w0_body_rad_s, float)[lay.spin_axis]
     if P0 is None:
-        P0 = initial_covariance(lay, inr, att_sigma0_rad, rate_sigma0_rad_s, options)
+        P0 = initial_covariance(lay, inr, att_sigma0_rad, rate_sigma0_rad_s, options, w0_body_rad_s)
     t_s = (t - t[0]) * 1e-9
     transition = np.zeros(t.size, bool)
     transition[1:] = ecl[1:] != ecl[:-1]
@@ -697,10 +809,11 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
         for k in np.flatnonzero(transition):
             sel = (t_s >= t_s[k]) & (t_s < t_s[k] + options.inertia_window_s)
             jq[sel] += options.inertia_reset_sigma_kgm2**2 / options.inertia_window_s
-    prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis)
+    ve = field_error_variance_nT2(bref, r, options)
+    prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind)
     kern = _reference_kernel if reference else _forward_kernel
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
-                np.ascontiguousarray(dip), use, transition, jq, inr.copy(), lay.as_array(), q0, h0, par0,
+                np.ascontiguousarray(dip), use, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
                 np.ascontiguousarray(P0, dtype=float), prm)
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
@@ -763,6 +876,12 @@ class Estimate:
     converged_ns: int | None
     forward: ForwardPass = field(repr=False)
     smoothed: object = field(repr=False)
+
+
+def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
+                   opts: EstimatorOptions) -> np.ndarray:
+    """Initial covariance for a hypothesis (momentum prior correlated with J, see initial_covariance)."""
+    return initial_covariance(lay, inr, att_sigma_rad, rate_sigma_rad_s, opts, hy.w_body_rad_s)
 
 
 def _score(fw: ForwardPass) -> float:
@@ -831,8 +950,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         scores = []
         for hy in hyps:
             fw = run_forward(t[win], z[win], bref[win], r[win], ecl[win], use[win], inr, q0=hy.q_gcrs_from_body,
-                             w0_body_rad_s=hy.w_body_rad_s, att_sigma0_rad=hy.att_sigma_rad,
-                             rate_sigma0_rad_s=hy.rate_sigma_rad_s, detector=replace(detector, enabled=False),
+                             w0_body_rad_s=hy.w_body_rad_s,
+                             P0=_hypothesis_P0(hy, lay, inr, hy.att_sigma_rad, hy.rate_sigma_rad_s, options),
+                             detector=replace(detector, enabled=False),
                              **{**common, "dipole_Am2": None if dip_in is None else dip_in[win]})
             scores.append(_score(fw))
         best = int(np.nanargmin(scores))
@@ -845,9 +965,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     att0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hy.att_sigma_rad
     rate0 = options.rate_sigma0_rad_s if options.rate_sigma0_rad_s > 0 else hy.rate_sigma_rad_s
 
+    P0 = _hypothesis_P0(hy, lay, inr, att0, rate0, options)
+
     def one_pass(use_mask):
         fw = run_forward(t, z, bref, r, ecl, use_mask, inr, q0=hy.q_gcrs_from_body, w0_body_rad_s=hy.w_body_rad_s,
-                         att_sigma0_rad=att0, rate_sigma0_rad_s=rate0, detector=detector, **common)
+                         P0=P0, detector=detector, **common)
         return fw, rts(fw)
 
     fw, sm = one_pass(use)

@@ -372,6 +372,32 @@ def refine_stage(inp: PassInputs, est: Estimate, scalar: Calibration) -> Calibra
     return cal
 
 
+def merge_refinement(scalar: Calibration, vec: Calibration) -> Calibration:
+    """Complete the scalar calibration with what the attitude-dependent fit determines better.
+
+    Per axis, the offset with the smaller 1-sigma is kept (typically the spin-axis offset of a
+    spinner, which the field magnitude cannot see). The gain stays the scalar one: the
+    attitude-dependent fit's gain includes the sensor rotation, which the attitude estimated from
+    the same magnetometer absorbs, and its residual fit also absorbs the slowly varying reference
+    error. Returns ``scalar`` itself when nothing is taken from ``vec``.
+    """
+    take = np.isfinite(vec.offset_sigma) & (vec.offset_sigma < scalar.offset_sigma)
+    if not take.any():
+        return scalar
+    off = np.where(take, vec.offset, scalar.offset)
+    sig = np.where(take, vec.offset_sigma, scalar.offset_sigma)
+    axes = ", ".join("xyz"[i] for i in np.flatnonzero(take))
+    extra = dict(scalar.extra)
+    extra["refinement"] = {"offset_axes_from_attitude_dependent_fit": [bool(x) for x in take],
+                           "attitude_dependent_offset_units": vec.offset.tolist(),
+                           "attitude_dependent_offset_sigma_units": vec.offset_sigma.tolist(),
+                           "attitude_dependent_residual_rms_nT": vec.residual_rms_after_nT}
+    return dataclasses.replace(
+        scalar, offset=off, offset_sigma=sig, kind="scalar+attitude-dependent offsets",
+        warnings=scalar.warnings + (f"offset {axes} taken from the attitude-dependent fit (smaller sigma)",),
+        extra=extra)
+
+
 def _stages(recipe) -> tuple[str, ...]:
     from .recipe import DEFAULT_STAGES
 
@@ -413,19 +439,24 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                         "attitude cannot serve as a reference")
         else:
             vec = refine_stage(inp, est, scalar)
-            # re-estimate with the refined calibration, starting from the converged state
-            est2 = estimate_stage(inp, vec, detect="detect" in stages, q0=est.q_gcrs_from_body[0],
-                                  w0_body_rad_s=est.w_body_rad_s[0])
-            both = est.used & est2.used
-            r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
-            if est2.converged_ns is not None and r2 <= r1:
-                log.info("refined calibration adopted: residual RMS %.2f -> %.2f nT on %d common samples",
-                         r1, r2, int(both.sum()))
-                est, cal = est2, vec
+            merged = merge_refinement(scalar, vec)
+            if merged is scalar:
+                log.info("calibration refinement: no offset is better determined by the attitude-dependent fit "
+                         "than by the scalar one; keeping the scalar calibration")
             else:
-                log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
-                            "calibration) on %d common samples; keeping the scalar calibration", r2, r1,
-                            int(both.sum()))
+                # re-estimate with the refined calibration, starting from the converged state
+                est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[0],
+                                      w0_body_rad_s=est.w_body_rad_s[0])
+                both = est.used & est2.used
+                r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
+                if est2.converged_ns is not None and r2 <= r1:
+                    log.info("refined calibration adopted: residual RMS %.2f -> %.2f nT on %d common samples",
+                             r1, r2, int(both.sum()))
+                    est, cal = est2, merged
+                else:
+                    log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
+                                "calibration) on %d common samples; keeping the scalar calibration", r2, r1,
+                                int(both.sum()))
     tick(4, "products")
     result = write_products(inp, scalar, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start,
                             aem=aem, report=report)
