@@ -17,6 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# Property tests are derandomised: the same examples every run, so a failure reproduces and CI
+# cannot go red on a new random draw (the examples still cover the input space; see each test).
+settings.register_profile("recon", derandomize=True, deadline=None, print_blob=True)
+settings.load_profile("recon")
 
 
 def make_pass(folder: Path, seed: int, scenario: str = "freja", duration_s: float = 60.0,

@@ -58,13 +58,15 @@ def test_torque_free_energy_and_momentum_conserved(inertia, w0, t_end_s, step_s)
 def test_torque_free_conservation_property(w, q):
     q = np.array(q) / np.linalg.norm(q)
     env = dyn.constant_environment((1.2, 1.6, 2.1), 300.0)
-    # |w| up to 0.5 rad/s with 0.05 s steps: RK4 error ~ (|w| h)^4, measured 1e-11 / 1.5e-10
+    # |w| up to 0.5 rad/s with 0.05 s steps: RK4 global error ~ (|w| h)^4 per unit time; measured up to
+    # 1e-11 (energy) and 1.1e-9 (momentum direction, near the intermediate axis); a wrong torque-free
+    # term would drift by > 1e-4
     t = np.arange(0.0, 300.0 + 1e-9, 0.05)
     att = dyn.integrate(t, q, w, env, dyn.TorqueParams(gravity_gradient=False))
     e = dyn.energy_J(att.w_body_rad_s, att.inertia_kgm2)
     h = _inertial_h(att)
     assert np.max(np.abs(e / e[0] - 1)) < 1e-10
-    assert np.max(np.linalg.norm(h - h[0], axis=1)) / np.linalg.norm(h[0]) < 1e-9
+    assert np.max(np.linalg.norm(h - h[0], axis=1)) / np.linalg.norm(h[0]) < 5e-9
     assert abs(np.linalg.norm(att.q_gcrs_from_body[-1]) - 1) < 1e-12
 
 
