@@ -492,3 +492,30 @@ def test_csv_input_real_process(good, tmp_path):
     proc = _subprocess(_args(p, tmp_path / "out", "telemetry.csv") + ["--quiet"])
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "out" / "attitude.parquet").is_file()
+
+
+# ----------------------------------------------------------------------------------------------
+# recipe [outputs] residuals = "columns" | "table" | "none"
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("mode", ["columns", "table", "none"])
+def test_residual_outputs(mode, good, tmp_path):
+    """The residual detail goes where the recipe says, and measured - modelled = res_* exactly."""
+    import pyarrow.parquet as pq
+
+    from recon.pipeline import run_pass
+    from recon.recipe import recipe_from_mapping
+
+    recipe = recipe_from_mapping({"recipe": {"name": f"res-{mode}"}, "outputs": {"residuals": mode}})
+    out = tmp_path / "out"
+    run_pass(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml", out, recipe=recipe)
+    att = pq.read_table(out / "attitude.parquet")
+    detail = [f"b_{k}_body_{a}_nT" for k in ("meas", "model") for a in "xyz"]
+    assert all(c in att.column_names for c in ("res_x_nT", "res_y_nT", "res_z_nT"))  # contract, always
+    assert all(c in att.column_names for c in detail) == (mode == "columns")
+    assert (out / "residuals.parquet").exists() == (mode == "table")
+    src = att if mode == "columns" else pq.read_table(out / "residuals.parquet") if mode == "table" else None
+    if src is not None:
+        d = src.to_pandas()
+        for a in "xyz":
+            diff = d[f"b_meas_body_{a}_nT"] - d[f"b_model_body_{a}_nT"] - d[f"res_{a}_nT"]
+            assert np.nanmax(np.abs(diff)) < 1e-6  # nT

@@ -40,7 +40,7 @@ from .field import field_model_id, igrf_itrs
 from .frames import apply, itrs_to_gcrs_matrix
 from .ingest import Flag, IngestOptions, RawTelemetry
 from .init import PriorOptions
-from .io.atomic import staged_dir, write_json_atomic
+from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
 from .mekf import Estimate, EstimatorOptions, estimate
@@ -480,8 +480,16 @@ def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: 
     used_sets = sorted(set(int(i) for i in np.unique(inp.ephemeris.set_index) if i >= 0))
     cal_dict = cal.to_dict()
     cal_dict.pop("covariance", None)
-    extra_cols = {"quality": inp.quality.astype(np.uint32)} if outputs is None or outputs.residuals == "columns" else {}
-    extra_cols["used"] = est.used
+    # residual detail beyond the contract's res_* columns: measured and modelled body field, as
+    # extra attitude columns ("columns", the default), a residuals.parquet table ("table") or not at all
+    residuals_mode = outputs.residuals if outputs is not None else "columns"
+    z = body_field(inp, cal)
+    b_model = quat_rotate(quat_conj(est.q_gcrs_from_body), inp.b_ref_gcrs_nT)
+    detail = {f"b_{kind}_body_{a}_nT": v[:, i] for kind, v in (("meas", z), ("model", b_model))
+              for i, a in enumerate("xyz")}
+    extra_cols = {"quality": inp.quality.astype(np.uint32), "used": est.used}
+    if residuals_mode == "columns":
+        extra_cols.update(detail)
     cusum = getattr(est, "cusum", None)
     if cusum is not None:
         extra_cols["cusum"] = np.nanmax(np.asarray(cusum, float), axis=1)  # CUSUM statistic g, max over axes
@@ -540,6 +548,14 @@ def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: 
             aem_from_attitude(stage / "attitude.parquet", stage / "attitude.aem", object_name=m.name,
                               object_id=international_designator("\n".join(tle_lines)) or "UNKNOWN",
                               ref_frame=outputs.aem_frame if outputs is not None else "ICRF", split_gap_s=60.0)
+        if residuals_mode == "table":
+            import pyarrow as pa
+
+            cols = {"time": pa.array(t, pa.int64()).cast(P.TIME_TYPE)}
+            cols.update({f"res_{a}_nT": pa.array(est.residual_body_nT[:, i]) for i, a in enumerate("xyz")})
+            cols.update({k: pa.array(v) for k, v in detail.items()})
+            cols["used"] = pa.array(est.used)
+            write_parquet_atomic(stage / "residuals.parquet", pa.table(cols), meta)
         write_json_atomic(stage / "summary.json", summary)
         if report or (outputs is not None and outputs.report):
             from .report import make_report
