@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .rotations_nb import nb_cross, nb_dcm, nb_quat_mul, nb_quat_rotvec, nb_rotvec_quat, nb_to_body  # noqa: F401
+
 MU_EARTH_M3_S2 = 3.986004418e14  # WGS84 / EGM96 GM, m^3 s^-2
 
 __all__ = [
@@ -104,89 +106,8 @@ def euler_hdot_Nm(h_body_Nms: np.ndarray, inertia_kgm2: np.ndarray, torque_Nm: n
 
 
 # --------------------------------------------------------------------------------------------
-# compiled per-sample kernels
+# compiled per-sample kernels (quaternion algebra in recon.rotations_nb)
 # --------------------------------------------------------------------------------------------
-@numba.njit(cache=True)
-def nb_quat_mul(p, q):
-    """Hamilton product ``p ⊗ q`` (scalar-last)."""
-    out = np.empty(4)
-    out[0] = p[3] * q[0] + q[3] * p[0] + p[1] * q[2] - p[2] * q[1]
-    out[1] = p[3] * q[1] + q[3] * p[1] + p[2] * q[0] - p[0] * q[2]
-    out[2] = p[3] * q[2] + q[3] * p[2] + p[0] * q[1] - p[1] * q[0]
-    out[3] = p[3] * q[3] - p[0] * q[0] - p[1] * q[1] - p[2] * q[2]
-    return out
-
-
-@numba.njit(cache=True)
-def nb_rotvec_quat(phi):
-    """Exponential map of a rotation vector (rad) to a unit quaternion (scalar-last)."""
-    a = np.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
-    out = np.empty(4)
-    if a < 1e-6:
-        k = 0.5 - a * a / 48.0
-    else:
-        k = np.sin(0.5 * a) / a
-    out[0] = k * phi[0]
-    out[1] = k * phi[1]
-    out[2] = k * phi[2]
-    out[3] = np.cos(0.5 * a)
-    return out
-
-
-@numba.njit(cache=True)
-def nb_quat_rotvec(q):
-    """Logarithmic map (rad), shortest rotation (w >= 0 taken)."""
-    x, y, z, w = q[0], q[1], q[2], q[3]
-    if w < 0:
-        x, y, z, w = -x, -y, -z, -w
-    s = np.sqrt(x * x + y * y + z * z)
-    out = np.empty(3)
-    if s < 1e-9:
-        k = 2.0 / max(w, 1e-300)
-    else:
-        k = 2.0 * np.arctan2(s, w) / s
-    out[0] = k * x
-    out[1] = k * y
-    out[2] = k * z
-    return out
-
-
-@numba.njit(cache=True)
-def nb_dcm(q):
-    """Rotation matrix ``R(q)`` (body -> GCRS for ``q_gcrs_from_body``)."""
-    x, y, z, w = q[0], q[1], q[2], q[3]
-    m = np.empty((3, 3))
-    m[0, 0] = 1 - 2 * (y * y + z * z)
-    m[0, 1] = 2 * (x * y - w * z)
-    m[0, 2] = 2 * (x * z + w * y)
-    m[1, 0] = 2 * (x * y + w * z)
-    m[1, 1] = 1 - 2 * (x * x + z * z)
-    m[1, 2] = 2 * (y * z - w * x)
-    m[2, 0] = 2 * (x * z - w * y)
-    m[2, 1] = 2 * (y * z + w * x)
-    m[2, 2] = 1 - 2 * (x * x + y * y)
-    return m
-
-
-@numba.njit(cache=True)
-def nb_to_body(q, v):
-    """``R(q)^T v``: a GCRS vector in body axes."""
-    m = nb_dcm(q)
-    out = np.empty(3)
-    for i in range(3):
-        out[i] = m[0, i] * v[0] + m[1, i] * v[1] + m[2, i] * v[2]
-    return out
-
-
-@numba.njit(cache=True)
-def nb_cross(a, b):
-    out = np.empty(3)
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
-
-
 @numba.njit(cache=True)
 def nb_torque(q, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg):
     """Total modelled torque (N m, body): gravity gradient (if ``use_gg``) + ``m x B``."""

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from .. import rotations as rot
 from ..errors import InputError
+from ..rotations_nb import nb_dcm, nb_quat_mul, nb_quat_normalize, nb_rotvec_quat
 
 __all__ = [
     "F_UP_NED",
@@ -129,49 +129,9 @@ def propagate_quat(q_nav_from_body: np.ndarray, w_body_rad_s: np.ndarray, dt_s: 
 
 # --- compiled scalar helpers shared by the numba loops (scalar-last, nav_from_body) ---
 
-@numba.njit(cache=True)
-def _qmul(p, q):
-    px, py, pz, pw = p[0], p[1], p[2], p[3]
-    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
-    return np.array([pw * qx + qw * px + py * qz - pz * qy,
-                     pw * qy + qw * py + pz * qx - px * qz,
-                     pw * qz + qw * pz + px * qy - py * qx,
-                     pw * qw - px * qx - py * qy - pz * qz])
+# compiled quaternion algebra shared with the estimator kernels
+_qmul, _qexp, _qnorm, _qdcm = nb_quat_mul, nb_rotvec_quat, nb_quat_normalize, nb_dcm
 
-
-@numba.njit(cache=True)
-def _qexp(phi):
-    a = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
-    if a < 1e-6:
-        k = 0.5 - a * a / 48.0
-    else:
-        k = math.sin(0.5 * a) / a
-    return np.array([k * phi[0], k * phi[1], k * phi[2], math.cos(0.5 * a)])
-
-
-@numba.njit(cache=True)
-def _qnorm(q):
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return q / n
-
-
-@numba.njit(cache=True)
-def _qdcm(q):
-    x, y, z, w = q[0], q[1], q[2], q[3]
-    m = np.empty((3, 3))
-    m[0, 0] = 1 - 2 * (y * y + z * z)
-    m[0, 1] = 2 * (x * y - w * z)
-    m[0, 2] = 2 * (x * z + w * y)
-    m[1, 0] = 2 * (x * y + w * z)
-    m[1, 1] = 1 - 2 * (x * x + z * z)
-    m[1, 2] = 2 * (y * z - w * x)
-    m[2, 0] = 2 * (x * z - w * y)
-    m[2, 1] = 2 * (y * z + w * x)
-    m[2, 2] = 1 - 2 * (x * x + y * y)
-    return m
-
-
-# --- scoring against a reference (BROAD; Laidig et al., Data 6(7) 2021) ---
 
 def ned_to_enu(q_ned_from_body: np.ndarray) -> np.ndarray:
     """Re-express ``q_ned_from_body (..., 4)`` as ``q_enu_from_body`` (same body frame)."""
