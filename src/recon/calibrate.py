@@ -94,7 +94,7 @@ class CalibrationOptions:
     external_field: bool = True         # fit a uniform field along the dipole axis (ring current), CLI
     high_mlat_deg: float = 60.0         # |magnetic latitude| above which samples are down-weighted
     high_mlat_weight: float = 0.1       # their prior weight (auroral zone)
-    max_samples: int = 20000            # uniform decimation above this: the reference error is correlated over
+    max_samples: int = 8000             # uniform decimation above this: the reference error is correlated over
                                         # minutes, so more samples add cost (FFT covariance per iteration), not information
     min_samples: int = 30
 
