@@ -438,7 +438,8 @@ def test_orsted_scenario(tmp_path_factory):
     truth = json.loads((d / "truth.json").read_text())
     _check_against_truth(out, truth, observable_offsets=())
     assert out["residual_rms_nT"] < 15.0                     # unmodelled field level, not 100s of nT
-    assert out["n_used"] > 0.8 * out["data"]["n_usable"]
+    # robust loss keeps most of the (decimated) samples: the disturbances are few at Orsted's latitudes
+    assert out["n_used"] > 0.8 * min(out["data"]["n_usable"], CalibrationOptions().max_samples)
 
 
 def test_cli_reports_bad_telemetry_in_one_line(tmp_path):
