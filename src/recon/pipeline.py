@@ -376,12 +376,15 @@ def merge_refinement(scalar: Calibration, vec: Calibration) -> Calibration:
     """Complete the scalar calibration with what the attitude-dependent fit determines better.
 
     Per axis, the offset with the smaller 1-sigma is kept (typically the spin-axis offset of a
-    spinner, which the field magnitude cannot see). The gain stays the scalar one: the
+    spinner, which the field magnitude cannot see) if it moves by more than half the scalar sigma. The gain stays the scalar one: the
     attitude-dependent fit's gain includes the sensor rotation, which the attitude estimated from
     the same magnetometer absorbs, and its residual fit also absorbs the slowly varying reference
     error. Returns ``scalar`` itself when nothing is taken from ``vec``.
     """
-    take = np.isfinite(vec.offset_sigma) & (vec.offset_sigma < scalar.offset_sigma)
+    # an axis is taken when the attitude-dependent fit determines it better AND moves it by a
+    # meaningful amount (> half the scalar sigma); a negligible change is not worth a second estimation
+    take = (np.isfinite(vec.offset_sigma) & (vec.offset_sigma < scalar.offset_sigma)
+            & (np.abs(vec.offset - scalar.offset) > 0.5 * scalar.offset_sigma))
     if not take.any():
         return scalar
     off = np.where(take, vec.offset, scalar.offset)
