@@ -1,14 +1,16 @@
 """recon.init: spin fit, TRIAD and the initial hypotheses on synthetic truth."""
 
 import math
+import re
 
 import numpy as np
 import pytest
+from hypothesis import given, strategies as st
 from scipy.spatial.transform import Rotation
 
 from recon import init
 from recon.config import options_from_mapping
-from recon.errors import ConfigError
+from recon.errors import ConfigError, ConvergenceError
 from recon.rotations import quat_angle_rad, quat_rotate, quat_to_dcm
 from test_mekf import INERTIA, synth_spinner
 
@@ -85,3 +87,144 @@ def test_free_body_bank_covers_rotation_about_field(spinner):
     hyps, _ = init.hypotheses(d["t_ns"][:n], z, d["b"][:n], d["r"][:n], np.ones(n, bool), INERTIA, "free")
     errs = [math.degrees(quat_angle_rad(h.q_gcrs_from_body, q[0])) for h in hyps]
     assert min(errs) < 15.0
+
+
+# --- spin-rate fit at low sample rates, with gaps and disturbances ------------------------------
+# The body field of a spinner turns in the spin plane at -w (minus the slow inertial drift of the
+# field, ~0.007 rad/s in this pass; the existing test uses 0.01), so the fitted rate must match the truth at
+# any sample rate with >= ~3 samples per spin (10 rpm = 0.167 Hz spin: 1 Hz is 6, 0.5 Hz is 3).
+RATE_TOL_RAD_S = 0.01
+T0_NS = 765_000_000_000_000_000  # an arbitrary epoch (as in test_mekf)
+
+
+@pytest.mark.parametrize("decim, rate_hz", [(8, 1.0), (16, 0.5)])
+def test_spin_fit_at_low_sample_rate(spinner, decim, rate_hz):
+    d = spinner
+    s = slice(None, None, decim)
+    f = init.fit_spin(d["t_ns"][s], d["z"][s], d["b"][s], np.ones(d["t_ns"][s].size, bool), 2, 600.0)
+    assert f.coherent, f.message
+    assert f.rate_rad_s == pytest.approx(d["w"][0, 2], abs=RATE_TOL_RAD_S)
+    h_gcrs = quat_rotate(d["q"], d["w"] * INERTIA)
+    s_true = h_gcrs.mean(axis=0) / np.linalg.norm(h_gcrs.mean(axis=0))
+    assert math.degrees(math.acos(np.clip(f.s_gcrs @ s_true, -1, 1))) < 1.0
+
+
+def test_spin_fit_tolerates_gaps_spikes_and_a_disturbed_first_window(spinner):
+    d = spinner
+    rng = np.random.default_rng(11)
+    s = slice(None, None, 8)  # 1 Hz
+    t, z, b = d["t_ns"][s], d["z"][s].copy(), d["b"][s]
+    use = rng.random(t.size) > 0.3          # 30 % random gaps
+    use[30:90] = False                      # and a 60 s outage
+    k = rng.random(t.size) < 0.05
+    z[k] += rng.normal(0.0, 3000.0, (k.sum(), 3))  # 5 % spikes of 3000 nT
+    f = init.fit_spin(t, z, b, use, 2, 600.0)
+    assert f.coherent, f.message
+    assert f.rate_rad_s == pytest.approx(d["w"][0, 2], abs=RATE_TOL_RAD_S)
+    # first 120 s swamped by 20000 nT noise: the fit must widen its window and still find the spin
+    z2 = d["z"][s].copy()
+    z2[:120] += rng.normal(0.0, 20000.0, (120, 3))
+    f2 = init.fit_spin(t, z2, b, np.ones(t.size, bool), 2, 600.0)
+    assert f2.coherent, f2.message
+    assert f2.rate_rad_s == pytest.approx(d["w"][0, 2], abs=RATE_TOL_RAD_S)
+    span_s = float(re.search(r"turns in (\d+) s", f2.message).group(1))
+    assert span_s > 200.0, f2.message
+
+
+def _rotating_field(rate_rad_s, fs_hz, duration_s, seed, gap_frac=0.0, noise_nT=5.0):
+    """Exact body field of a body spinning at ``rate_rad_s`` about z in a constant inertial field
+    (b_body = Rz(-w t) b0): the fitted rate must equal ``rate_rad_s`` (no drift term)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s, 1.0 / fs_hz)
+    b0 = np.array([18000.0, 0.0, 25000.0])
+    a = -rate_rad_s * t
+    z = np.stack([np.cos(a) * b0[0], np.sin(a) * b0[0], np.full(t.size, b0[2])], 1)
+    z += noise_nT * rng.standard_normal(z.shape)
+    use = rng.random(t.size) >= gap_frac
+    use[0] = True
+    return np.round(t * 1e9).astype(np.int64) + T0_NS, z, np.tile(b0, (t.size, 1)), use
+
+
+
+@given(rpm=st.floats(1.0, 30.0), samples_per_spin=st.floats(3.0, 40.0), sign=st.sampled_from([-1.0, 1.0]),
+       gap_frac=st.floats(0.0, 0.4), seed=st.integers(0, 2**16))
+def test_spin_fit_rate_property(rpm, samples_per_spin, sign, gap_frac, seed):
+    w = sign * rpm * 2 * math.pi / 60
+    fs = samples_per_spin * abs(w) / (2 * math.pi)
+    dur = max(600.0, 30 / fs)
+    t, z, b, use = _rotating_field(w, fs, dur, seed, gap_frac)
+    f = init.fit_spin(t, z, b, use, 2, dur)
+    assert f.coherent, f.message
+    # resolution of the refined peak is far below 1/T; 1e-4 rad/s is ~1/100 of a bin at 600 s
+    assert f.rate_rad_s == pytest.approx(w, abs=1e-4)
+
+
+def test_no_rotation_is_not_coherent_and_spinner_init_raises(spinner):
+    d = spinner
+    n = 2000
+    rng = np.random.default_rng(5)
+    z = np.tile(d["z"][0], (n, 1)) + 1.5 * rng.standard_normal((n, 3))
+    f = init.fit_spin(d["t_ns"][:n], z, d["b"][:n], np.ones(n, bool), 2, 600.0)
+    assert not f.coherent
+    with pytest.raises(ConvergenceError, match="does not rotate"):
+        init.hypotheses(d["t_ns"][:n], z, d["b"][:n], d["r"][:n], np.ones(n, bool), INERTIA, "spinner")
+    # a libration (+-30 deg about z, 20 s period) is an oscillation, not a spin
+    ang = np.radians(30) * np.sin(2 * np.pi * 0.05 * (d["t_ns"][:n] - d["t_ns"][0]) * 1e-9)
+    zl = np.stack([np.cos(ang) * z[:, 0] - np.sin(ang) * z[:, 1], np.sin(ang) * z[:, 0] + np.cos(ang) * z[:, 1],
+                   z[:, 2]], 1)
+    assert not init.fit_spin(d["t_ns"][:n], zl, d["b"][:n], np.ones(n, bool), 2, 600.0).coherent
+
+
+def test_spin_about_other_axis_is_found_when_largest_inertia_axis_does_not_spin(spinner):
+    d = spinner
+    s = slice(None, None, 8)
+    use = np.ones(d["t_ns"][s].size, bool)
+    # about body x the spin-plane field is a one-dimensional oscillation (mirror peak): not a spin
+    assert not init.fit_spin(d["t_ns"][s], d["z"][s], d["b"][s], use, 0, 600.0).coherent
+    # inertia declared with x largest: the initialiser must fall back to the axis that spins (z)
+    hyps, msgs = init.hypotheses(d["t_ns"][s], d["z"][s], d["b"][s], d["r"][s], use,
+                                 np.array([200.0, 150.0, 100.0]), "spinner")
+    assert hyps[0].w_body_rad_s[2] == pytest.approx(d["w"][0, 2], abs=RATE_TOL_RAD_S)
+    assert abs(hyps[0].w_body_rad_s[0]) == 0.0
+    err = math.degrees(quat_angle_rad(hyps[0].q_gcrs_from_body, d["q"][0]))
+    assert err < math.degrees(hyps[0].att_sigma_rad) * 3
+
+
+def test_grid_spectrum_matches_direct_dft():
+    # reference path: the gridded FFT periodogram equals the direct sum at its own frequencies
+    rng = np.random.default_rng(3)
+    t = np.arange(200) * 0.5
+    keep = rng.random(200) > 0.2
+    u = rng.normal(size=200) + 1j * rng.normal(size=200)
+    f, p = init._grid_spectrum(t[keep], u[keep], 1.0)
+    for i in rng.choice(f.size, 10, replace=False):
+        assert p[i] == pytest.approx(init._power(t[keep], u[keep], f[i]) * keep.sum(), rel=1e-9)
+
+
+def test_second_hypothesis_is_mirror_only_when_it_fits_as_well(spinner):
+    d = spinner
+    use = np.ones(d["t_ns"].size, bool)
+    f = init.fit_spin(d["t_ns"], d["z"], d["b"], use, 2, 600.0)
+    assert f.rms <= f.rms_alt
+    hyps, _ = init.hypotheses(d["t_ns"], d["z"], d["b"], d["r"], use, INERTIA, "spinner")
+    s2 = quat_to_dcm(hyps[1].q_gcrs_from_body)[:, 2]
+    if f.rms_alt > init.ALT_RMS_RATIO * f.rms:  # here 0.017 vs 0.0032: the mirror is not offered
+        np.testing.assert_allclose(s2, -f.s_gcrs, atol=1e-9)
+    # field directions exactly on a great circle (the x-y plane): s and its mirror (z flipped)
+    # give identical direction cosines, so both must be offered and one must be the truth
+    n, w, om = 2400, 1.0, 2 * math.pi / 6000.0
+    t = np.arange(n) * 0.25
+    B = 30000.0 * np.stack([np.cos(om * t), np.sin(om * t), np.zeros(n)], 1)
+    s_true = np.array([math.sin(math.radians(50)), 0.0, math.cos(math.radians(50))])
+    R_al = Rotation.align_vectors([s_true], [[0.0, 0.0, 1.0]])[0]
+    R_t = R_al * Rotation.from_rotvec(np.outer(w * t, [0.0, 0.0, 1.0]))
+    z = R_t.inv().apply(B)
+    tn = np.round(t * 1e9).astype(np.int64) + T0_NS
+    r = 7000.0 * np.stack([np.cos(om * t), np.sin(om * t), np.zeros(n)], 1)
+    hyps, _ = init.hypotheses(tn, z, B, r, np.ones(n, bool), INERTIA, "spinner")
+    axes = [quat_to_dcm(h.q_gcrs_from_body)[:, 2] for h in hyps]
+    mirror = s_true * np.array([1.0, 1.0, -1.0])
+    assert min(math.degrees(math.acos(np.clip(a @ s_true, -1, 1))) for a in axes) < 0.5
+    assert min(math.degrees(math.acos(np.clip(a @ mirror, -1, 1))) for a in axes) < 0.5
+    q_true = R_t[0].as_quat()
+    assert min(math.degrees(quat_angle_rad(h.q_gcrs_from_body, q_true)) for h in hyps) < 1.0

@@ -396,10 +396,7 @@ def _run_ok(p: Path, out: Path, telemetry: str = "telemetry.parquet") -> dict:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("rate_hz", [
-    pytest.param(1.0, marks=pytest.mark.xfail(strict=False, reason=(
-        "freja seed 2, 600 s at 1 Hz: ConvergenceError 'cannot initialise the attitude: the body field does "
-        "not rotate steadily (no spin found ... coherent=False)', exit 2 (measured 2026-12-14)"))),
-    16.0, 64.0])
+    1.0, 16.0, 64.0])
 def test_sample_rates(rate_hz, tmp_path):
     """freja seed 2 at 1, 16 and 64 Hz (Freja had 16-128 Hz; 1 Hz is 6 samples per spin turn)."""
     p = _simulate(tmp_path / "in", seed=2, duration_s=120.0 if rate_hz > 1 else 600.0, rate_hz=rate_hz)

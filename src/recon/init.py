@@ -6,13 +6,20 @@ the first minutes and keeps the one with the highest innovation likelihood (a ba
 hypotheses, Magill 1965 / Bar-Shalom et al. 2001 sec. 11.6).
 
 * Spinners (``kind = "spinner"``, or any body whose field rotates steadily): the body field
-  turns in the spin plane at the spin rate, so the unwrapped azimuth of the field about the
-  spin axis gives the rate; the component along the spin axis, ``c = b_body . e_s / |b|``,
-  equals ``s_gcrs . B_ref / |B_ref|`` for the inertial spin axis ``s``, which is found by
-  least squares on the unit sphere over the window (global grid, then Gauss-Newton).  The
+  turns in the spin plane at minus the spin rate, so the spin-plane field ``b_j + i b_k`` is a
+  complex sinusoid whose signed frequency is the rate: periodogram peak below the Nyquist
+  frequency, sub-bin refinement at the real time stamps, robust least-squares sinusoid fit
+  (works down to ~3 samples per spin, with gaps and disturbed samples; the window widens when
+  the first one is disturbed; coherence is judged on the fitted model).  The largest-inertia
+  axis is used unless the field does not rotate about it.  The component along the spin
+  axis, ``c = b_body . e_s / |b|``, equals ``s_gcrs . B_ref / |B_ref|`` for the inertial spin
+  axis ``s``, which is found by least squares on the unit sphere over the window (global grid,
+  then Gauss-Newton, then robust refits without samples beyond 8 MAD).  The
   attitude follows by TRIAD with the spin axis as the primary vector (Shuster & Oh 1981) and
-  the field as the secondary.  Both signs of ``s`` are offered (a field nearly perpendicular to
-  the spin axis leaves the sign ambiguous, thesis 7.4 orbit 7281).
+  the field as the secondary.  A second hypothesis is offered: the other direction-cosine
+  minimum (the mirror of ``s`` about the plane the field directions sweep) when it fits about
+  as well, else ``-s`` (a field nearly perpendicular to the spin axis leaves the sign
+  ambiguous, thesis 7.4 orbit 7281).  No rotation at all raises ``ConvergenceError``.
 * Gravity-gradient pointers: the minimum-inertia (boom) axis along +-zenith, field as the
   secondary vector (TRIAD), orbit-rate body rates.
 * Anything else: the attitude that maps the measured field direction onto the reference field,
@@ -29,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ConfigError, InputError
+from .errors import ConfigError, ConvergenceError, InputError
 from .rotations import dcm_to_quat, quat_normalize, quat_rotate, quat_conj, rotvec_to_quat, quat_multiply
 
 __all__ = ["PriorOptions", "Hypothesis", "SpinFit", "fit_spin", "hypotheses", "triad_dcm"]
@@ -125,33 +132,138 @@ def _refine_axis(s, A, c, iters=20):
     return s, float(np.sqrt(np.mean((A @ s - c) ** 2)))
 
 
-def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
-             rate_window_s: float = 120.0) -> SpinFit:
-    """Spin rate from the body-field azimuth about body ``axis`` and the inertial spin axis from
-    the direction cosines over the first ``window_s`` seconds (see module doc)."""
-    t = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
-    sel = np.asarray(usable, bool) & (t <= t[0] + window_s)
-    if sel.sum() < 20:
-        raise InputError(f"initialisation needs >= 20 usable samples in the first {window_s:.0f} s, got "
-                         f"{int(sel.sum())}; lengthen [estimator] init_window_s or give a [prior]")
-    tt, bb, br = t[sel], np.asarray(b_body_nT, float)[sel], np.asarray(b_ref_gcrs_nT, float)[sel]
-    j, k = (axis + 1) % 3, (axis + 2) % 3
-    perp = np.hypot(bb[:, j], bb[:, k])
-    psi = np.unwrap(np.arctan2(bb[:, k], bb[:, j]))
-    dpsi = np.diff(psi)
-    # aliasing guard: needs several samples per spin
-    coherent = bool(np.median(perp / np.linalg.norm(bb, axis=1)) > 0.1 and np.median(np.abs(dpsi)) < 1.0)
-    # rate from the first rate_window_s only: the spin rate may change later (inertia change)
-    rw = tt - tt[0] <= rate_window_s
-    if rw.sum() < 10:
-        rw[:] = True
-    slope, icpt = np.polyfit(tt[rw] - tt[0], psi[rw], 1)
-    resid = psi[rw] - (icpt + slope * (tt[rw] - tt[0]))
-    turns = abs(slope) * (tt[rw][-1] - tt[0]) / (2 * math.pi)
-    coherent = coherent and turns >= 2.0 and float(np.std(resid)) < 0.5
-    rate = -slope  # the body field turns against the body's spin
-    c = bb[:, axis] / np.linalg.norm(bb, axis=1)
-    A = _unit(br)
+# largest rms of the direction-cosine fit (a fixed inertial spin axis) for a coherent spin:
+# 0.1 ~ 6 deg; Freja passes give 0.002-0.01, a 1-3 deg/s tumble 0.44
+SPIN_AXIS_RMS_MAX = 0.1
+# direction-cosine residuals beyond this many median absolute residuals are disturbances (a
+# Gaussian's 8 MAD is ~12 sigma: clean passes keep every sample)
+AXIS_OUTLIER_MAD = 8.0
+
+
+def _grid_spectrum(t_s, u, f_max_hz):
+    """Coarse periodogram of the complex series ``u (N,)`` at times ``t_s (N,)`` [s]: the
+    samples are placed on the median-step grid (gaps stay empty) and zero-padded 8x, so one FFT
+    gives ``|sum u_n exp(-2 pi i f t_n)|^2`` on a grid finer than ``1/T``.  Returns signed
+    frequencies [Hz] (``|f| <= f_max_hz``) and powers."""
+    dt = float(np.median(np.diff(t_s)))
+    m = np.rint((t_s - t_s[0]) / dt).astype(np.int64)
+    nfft = 1 << int(math.ceil(math.log2(8 * (int(m[-1]) + 1))))
+    x = np.zeros(nfft, complex)
+    np.add.at(x, m, u)
+    f = np.fft.fftfreq(nfft, dt)
+    p = np.abs(np.fft.fft(x)) ** 2
+    keep = np.abs(f) <= f_max_hz
+    return f[keep], p[keep]
+
+
+def _power(t_s, u, f_hz):
+    """Exact periodogram ``|sum u_n exp(-2 pi i f t_n)|^2 / N`` at the real time stamps."""
+    return float(np.abs(np.exp(-2j * math.pi * f_hz * t_s) @ u) ** 2) / u.size
+
+
+def _explained(t_s, u, f_hz):
+    """Variance of ``u`` explained by the least-squares fit ``a exp(2 pi i f t) + c``: the
+    periodogram with the constant fitted jointly (a plain mean removal biases the peak when the
+    window holds a non-integer number of turns)."""
+    e = np.exp(2j * math.pi * f_hz * t_s)
+    e = e - e.mean()
+    return float(np.abs(np.vdot(e, u - u.mean())) ** 2) / max(float(np.vdot(e, e).real), 1e-300)
+
+
+def _refine_peak(t_s, u, f0_hz, half_width_hz, iters=40):
+    """Golden-section search of the maximum of :func:`_explained` in ``f0 +- half_width`` (sub-bin)."""
+    g = (math.sqrt(5) - 1) / 2
+    a, b = f0_hz - half_width_hz, f0_hz + half_width_hz
+    c, d = b - g * (b - a), a + g * (b - a)
+    pc, pd = _explained(t_s, u, c), _explained(t_s, u, d)
+    for _ in range(iters):
+        if pc > pd:
+            b, d, pd = d, c, pc
+            c = b - g * (b - a)
+            pc = _explained(t_s, u, c)
+        else:
+            a, c, pc = c, d, pd
+            d = a + g * (b - a)
+            pd = _explained(t_s, u, d)
+    return 0.5 * (a + b)
+
+
+def _sinusoid_fit(t_s, u, f_hz, x=None):
+    """Least squares ``u(t) = (a0 + a1 x) exp(2 pi i f t) + c0 + c1 x`` (complex coefficients,
+    ``x`` the centred time scaled to +-1: the slow drift of the field over the window is absorbed
+    so that the residual is sensor noise plus disturbances).  Returns the mean rotating amplitude
+    ``|a0|`` [nT], the residual ``(N,)`` and the fraction of the variance the model explains."""
+    if x is None:
+        x = (t_s - 0.5 * (t_s[0] + t_s[-1])) / max(0.5 * (t_s[-1] - t_s[0]), 1e-9)
+    e = np.exp(2j * math.pi * f_hz * t_s)
+    X = np.stack([e, x * e, np.ones_like(e), x + 0j], axis=1)
+    coef, *_ = np.linalg.lstsq(X, u, rcond=None)
+    res = u - X @ coef
+    tss = float(np.sum(np.abs(u - u.mean()) ** 2))
+    r2 = 1.0 - float(np.sum(np.abs(res) ** 2)) / max(tss, 1e-300)
+    return abs(coef[0]), coef, res, r2
+
+
+@dataclass(frozen=True)
+class _RateFit:
+    rate_rad_s: float
+    r2: float
+    mirror: float
+    inlier_frac: float
+    turns: float
+    span_s: float
+    coherent: bool
+
+
+def _fit_rate(t_s, u, b_norm_nT, min_turns=2.0):
+    """Spin rate from the spin-plane field ``u = b_j + i b_k`` (complex, nT) at times ``t_s``.
+
+    The body field turns at ``-w`` in the spin plane (it is fixed inertially while the body
+    spins), so ``u`` is a complex sinusoid whose *signed* frequency gives rate and sign.  Coarse
+    peak from the gridded FFT over ``|f| <`` Nyquist of the median step, sub-bin refinement of
+    the sinusoid-plus-constant fit at the real time stamps (:func:`_explained`), then a
+    least-squares sinusoid fit with slow drift (:func:`_sinusoid_fit`) and robust passes
+    (samples beyond 5 median absolute residuals are dropped: spikes, field-aligned currents).  Coherence is judged on the fitted model: variance explained, a mirror peak
+    ``-f`` much weaker than ``f`` (a planar, not a one-dimensional, oscillation), a spin-plane
+    component that is not negligible, and at least ``min_turns`` turns in the window."""
+    n = u.size
+    span = float(t_s[-1] - t_s[0])
+    dt = float(np.median(np.diff(t_s)))
+    f_nyq = 0.5 / dt
+    uc = u - u.mean()
+    f, p = _grid_spectrum(t_s, uc, f_nyq)
+    # a rotation slower than min_turns per window cannot be told from the orbital field drift
+    p = np.where(np.abs(f) * span < min_turns, 0.0, p)
+    if not np.any(p > 0):
+        return _RateFit(0.0, 0.0, 1.0, 0.0, 0.0, span, False)
+    f0 = float(f[int(np.argmax(p))])
+    inl = np.ones(n, bool)
+    fr = f0
+    x = (t_s - 0.5 * (t_s[0] + t_s[-1])) / max(0.5 * span, 1e-9)
+    for _ in range(6):
+        fr = _refine_peak(t_s[inl], u[inl], fr, 0.5 / max(span, dt))
+        amp, coef, _, r2 = _sinusoid_fit(t_s[inl], u[inl], fr, x[inl])
+        e = np.exp(2j * math.pi * fr * t_s)
+        full = u - ((coef[0] + coef[1] * x) * e + coef[2] + coef[3] * x)
+        mad = float(np.median(np.abs(full[inl])))
+        new = np.abs(full) <= max(5.0 * mad, 1e-9 * float(np.median(b_norm_nT)))
+        if new.sum() < max(10, n // 3) or np.array_equal(new, inl):
+            break
+        inl = new
+    pm = _power(t_s[inl], uc[inl], -fr)
+    pp = _power(t_s[inl], uc[inl], fr)
+    mirror = pm / max(pp, 1e-300)
+    turns = abs(fr) * span
+    perp = amp / float(np.median(b_norm_nT))
+    coherent = bool(r2 > 0.7 and mirror < 0.3 and perp > 0.05 and turns >= min_turns
+                    and inl.mean() >= 0.5 and abs(fr) < 0.95 * f_nyq)
+    return _RateFit(-2 * math.pi * fr, r2, mirror, float(inl.mean()), turns, span, coherent)
+
+
+def _axis_search(A, c):
+    """Inertial spin axis ``s`` minimising ``|A s - c|^2`` on the unit sphere (``A (N,3)`` unit
+    reference field, ``c (N,)`` body direction cosines): global Fibonacci grid, Gauss-Newton,
+    and the best solution in the opposite hemisphere.  Returns ``s, rms, s_alt, rms_alt``."""
     # decimate the sphere search to <= 2000 samples (the direction cosines vary slowly)
     step = max(1, len(c) // 2000)
     Ad, cd = A[::step], c[::step]
@@ -164,11 +276,95 @@ def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
     s_alt, rms_alt = _refine_axis(s1, A, c)
     if s_alt @ s_best > 0.9:  # converged back to the same minimum
         s_alt, rms_alt = -s_best, float(np.sqrt(np.mean((A @ -s_best - c) ** 2)))
+    return s_best, rms, s_alt, rms_alt
+
+
+def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
+             rate_window_s: float = 120.0) -> SpinFit:
+    """Spin rate about body ``axis`` from the spin-plane body field and the inertial spin axis
+    from the direction cosines over the first ``window_s`` seconds (see module doc).
+
+    ``t_ns (N,)`` UTC ns; ``b_body_nT (N,3)`` calibrated field, body; ``b_ref_gcrs_nT (N,3)``
+    reference field, GCRS; ``usable (N,)``.  The rate is fitted (:func:`_fit_rate`) over the
+    first ``rate_window_s`` (the spin rate may change later, e.g. an inertia change); when that
+    window is too short or disturbed the window is doubled up to ``window_s``.  Works at any
+    sample rate down to ~3 samples per spin and with gaps (actual time stamps are used)."""
+    t = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    bb_all = np.asarray(b_body_nT, float)
+    fin = np.all(np.isfinite(bb_all), axis=1) & np.all(np.isfinite(np.asarray(b_ref_gcrs_nT, float)), axis=1)
+    sel = np.asarray(usable, bool) & fin & (t <= t[0] + window_s)
+    if sel.sum() < 20:
+        raise InputError(f"initialisation needs >= 20 usable samples in the first {window_s:.0f} s, got "
+                         f"{int(sel.sum())}; lengthen [estimator] init_window_s or give a [prior]")
+    tt, bb, br = t[sel], bb_all[sel], np.asarray(b_ref_gcrs_nT, float)[sel]
+    j, k = (axis + 1) % 3, (axis + 2) % 3
+    bn = np.linalg.norm(bb, axis=1)
+    u = bb[:, j] + 1j * bb[:, k]
+    rw_s = min(rate_window_s, window_s)
+    tries = []
+    while True:
+        rw = tt - tt[0] <= rw_s
+        if rw.sum() >= 10:
+            tries.append(_fit_rate(tt[rw], u[rw], bn[rw]))
+            if tries[-1].coherent and tries[-1].inlier_frac >= 0.8:
+                break
+        if rw_s >= window_s or rw.all():
+            break
+        rw_s = min(2 * rw_s, window_s)  # short window disturbed or too few turns: widen it
+    if not tries:
+        tries.append(_fit_rate(tt, u, bn))
+    good = [x for x in tries if x.coherent]
+    if good and good[-1].inlier_frac >= 0.8:
+        rf = good[-1]  # the shortest clean window (the loop stopped there)
+    elif good:
+        rf = max(good, key=lambda x: x.r2 * x.inlier_frac)
+    else:  # no spin: report the best-explained attempt
+        rf = max(tries, key=lambda x: x.r2)
+    rate, coherent, turns = rf.rate_rad_s, rf.coherent, rf.turns
+    c = bb[:, axis] / bn
+    A = _unit(br)
+    s_best, rms, s_alt, rms_alt = _axis_search(A, c)
+    # robust passes: disturbed samples (field-aligned currents, spikes) bias the direction
+    # cosines; drop those beyond AXIS_OUTLIER_MAD of the fit (floor 1e-3, ~0.06 deg) and refit
+    ok = np.ones(c.size, bool)
+    for _ in range(4):
+        r = np.abs(A @ s_best - c)
+        new = r <= max(AXIS_OUTLIER_MAD * float(np.median(r[ok])), 1e-3)
+        if new.sum() < max(20, c.size // 3) or np.array_equal(new, ok):
+            break
+        ok = new
+        s_best, rms, s_alt, rms_alt = _axis_search(A[ok], c[ok])
+    if rms_alt < rms:  # after refinement the other minimum fits better: it is the solution
+        s_best, rms, s_alt, rms_alt = s_alt, rms_alt, s_best, rms
+    # a spin keeps the axis fixed inertially: a tumble's spin-plane field may look periodic for
+    # a few turns, but no fixed axis then explains the direction cosines
+    coherent = coherent and rms < SPIN_AXIS_RMS_MAX
     msg = (f"spin fit: rate {rate:+.5f} rad/s ({rate * 60 / (2 * math.pi):+.3f} rpm) about body axis {axis}, "
-           f"{turns:.1f} turns in {tt[rw][-1] - tt[0]:.0f} s, coherent={coherent}; spin axis GCRS "
-           f"{np.array2string(s_best, precision=4)} (rms {rms:.4f}), alternative rms {rms_alt:.4f}")
+           f"{turns:.1f} turns in {rf.span_s:.0f} s, sinusoid explains {100 * rf.r2:.1f}% of the spin-plane "
+           f"variance (mirror/peak {rf.mirror:.3f}, {100 * rf.inlier_frac:.0f}% inliers), coherent={coherent}; "
+           f"spin axis GCRS {np.array2string(s_best, precision=4)} (rms {rms:.4f}), alternative rms {rms_alt:.4f}")
     return SpinFit(rate_rad_s=float(rate), axis=axis, s_gcrs=s_best, s_alt_gcrs=s_alt, rms=rms, rms_alt=rms_alt,
                    coherent=coherent, message=msg)
+
+
+def _fit_spin_any_axis(t_ns, b_body_nT, b_ref_gcrs_nT, usable, inertia_kgm2, window_s) -> SpinFit:
+    """Spin fit about the largest-inertia axis (the stable spin axis, and the choice whenever
+    the signal is ambiguous); only when the field does not rotate about it are the other
+    principal axes tried, in order of decreasing inertia, and the first coherent one kept."""
+    order = np.argsort(-np.asarray(inertia_kgm2, float), kind="stable")
+    first = fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, int(order[0]), window_s)
+    if first.coherent:
+        return first
+    for ax in order[1:]:
+        sf = fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, int(ax), window_s)
+        if sf.coherent:
+            return sf
+    return first
+
+
+# a second spin-axis minimum whose direction-cosine rms is within this factor of the best one
+# is kept as a hypothesis (freja passes: wrong mirror minima fit 2.1-3.7x worse, see tests)
+ALT_RMS_RATIO = 1.5
 
 
 def _first_usable(usable):
@@ -204,7 +400,7 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
         if w is None:
             w = np.zeros(3)
             if kind == "spinner":
-                sf = fit_spin(t, b, br, use, int(np.argmax(inr)), window_s)
+                sf = _fit_spin_any_axis(t, b, br, use, inr, window_s)
                 msgs.append(sf.message)
                 w[sf.axis] = sf.rate_rad_s
         msgs.append("initial attitude from the mission [prior] section")
@@ -212,8 +408,8 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
 
     out: list[Hypothesis] = []
     if kind in ("spinner", "free"):
-        axis = int(np.argmax(inr))
-        sf = fit_spin(t, b, br, use, axis, window_s)
+        sf = _fit_spin_any_axis(t, b, br, use, inr, window_s)
+        axis = sf.axis
         msgs.append(sf.message)
         if sf.coherent:
             w = np.zeros(3)
@@ -221,7 +417,14 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
             e = np.zeros(3)
             e[axis] = 1.0
             att_sig = max(math.radians(5.0), min(math.radians(30.0), 3.0 * sf.rms))
-            for lab, s in (("spin axis", sf.s_gcrs), ("opposite spin axis", sf.s_alt_gcrs)):
+            # The field directions of a short pass lie near a great circle, so the direction
+            # cosines admit a second (mirror) minimum.  The filter's innovation likelihood over
+            # the init window hardly tells the two apart (both keep the field residual small
+            # for minutes), the direction-cosine fit does: offer the other minimum only when it
+            # fits about as well (rms within 1.5x), else the exact opposite axis (the sign
+            # ambiguity of a field nearly perpendicular to the spin axis, thesis 7.4).
+            s_other = sf.s_alt_gcrs if sf.rms_alt <= ALT_RMS_RATIO * sf.rms else -sf.s_gcrs
+            for lab, s in (("spin axis", sf.s_gcrs), ("opposite spin axis", s_other)):
                 R = triad_dcm(e, s, b[k0], br[k0])
                 q = _propagate_back(dcm_to_quat(R), w, dt0)
                 out.append(Hypothesis(q, w, att_sig, 0.02 * abs(sf.rate_rad_s) + 1e-3, lab))
@@ -245,9 +448,9 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
             out.append(Hypothesis(dcm_to_quat(Rz @ R0), np.zeros(3), math.radians(25.0), 5e-3,
                                   f"field-aligned {np.degrees(psi):.0f} deg"))
     if not out:
-        raise InputError(
-            "cannot initialise the attitude: the body field does not rotate steadily (no spin found, "
-            f"{sf.message}); set [spacecraft] kind, or give [prior] q_gcrs_from_body_xyzw")
+        raise ConvergenceError(
+            "cannot initialise the attitude: the body field does not rotate steadily about any body axis (no spin "
+            f"found, {sf.message}); check [spacecraft] kind and inertia_kgm2, or give [prior] q_gcrs_from_body_xyzw")
     msgs.append(f"{len(out)} initial hypotheses: " + ", ".join(h.label for h in out))
     return out, msgs
 
