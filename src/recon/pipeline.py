@@ -226,8 +226,11 @@ def calibrate_stage(inp: PassInputs) -> Calibration:
     return cal
 
 
-def calibration_document(inp: PassInputs, cal: Calibration) -> dict[str, Any]:
-    """The ``calibration.json`` mapping: contract keys, diagnostics, data used, provenance."""
+def calibration_document(inp: PassInputs, cal: Calibration, hashes: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """The ``calibration.json`` mapping: contract keys, diagnostics, data used, provenance.
+
+    ``hashes`` (role -> SHA-256) when the caller has already hashed the inputs.
+    """
     from .ingest import describe_flags
     from .products import file_sha256
 
@@ -242,7 +245,8 @@ def calibration_document(inp: PassInputs, cal: Calibration) -> dict[str, Any]:
     out["provenance"] = {
         "recon_version": __version__, "field_model": field_model_id(),
         "eop": inp.eop.source if inp.eop is not None else "none (UT1 = UTC, no polar motion)",
-        "inputs": {role: {"path": p, "sha256": file_sha256(p)} for role, p in inp.paths.items()},
+        "inputs": {role: {"path": p, "sha256": (hashes or {}).get(role) or file_sha256(p)}
+                   for role, p in inp.paths.items()},
         "options": dataclasses.asdict(_options(CalibrationOptions, m, "calibration")),
     }
     return out
@@ -540,7 +544,7 @@ def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: 
     meta["inputs"] = dict(inp.paths)
     with staged_dir(out) as stage:
         P.write_attitude(stage / "attitude.parquet", table, meta)
-        cal_out = calibration_document(inp, cal)
+        cal_out = calibration_document(inp, cal, hashes)
         if cal is not scalar:
             cal_out["scalar_calibration"] = {k: v for k, v in scalar.to_dict().items() if k != "covariance"}
         write_json_atomic(stage / "calibration.json", cal_out)
