@@ -180,3 +180,39 @@ def test_inertia_torque_psd_matches_monte_carlo_of_inertia_errors():
         var_mc = tau.var(axis=0)
         psd = nb_inertia_torque_psd(q, inertia * w, inertia, r, True, rel, corr, gw)
         np.testing.assert_allclose(psd / (2.0 * corr), var_mc, rtol=0.02)
+
+
+def test_in_place_kernels_match_allocating_ones():
+    """``nb_propagate_state_into`` and ``nb_error_jacobian_into`` (the filter's allocation-free
+    forms) give exactly what ``nb_propagate_state`` / ``nb_error_jacobian`` give, the latter
+    also into a matrix whose dynamic rows held other values."""
+    from recon.dynamics import nb_error_jacobian_into, nb_propagate_state_into
+
+    rng = np.random.default_rng(11)
+    q, h, r, b, m = _state(rng)
+    for use_gg in (True, False):
+        q1, h1 = nb_propagate_state(q, h, INERTIA, r, b, m, use_gg, 7.0, 5)
+        q2, h2 = q.copy(), h.copy()
+        nb_propagate_state_into(q2, h2, INERTIA, r, b, m, use_gg, 7.0, 5)
+        np.testing.assert_array_equal(q2, q1)
+        np.testing.assert_array_equal(h2, h1)
+        for blocks in ((True, True, True), (False, True, False), (True, False, True)):
+            lay = make_layout(*blocks, spin_axis=2)
+            F = nb_error_jacobian(q, h, INERTIA, r, b, m, use_gg, lay.as_array(), 300.0)
+            G = np.zeros((lay.n, lay.n))
+            G[:6] = rng.normal(size=(6, lay.n))
+            nb_error_jacobian_into(G, q, h, INERTIA, r, b, m, use_gg, lay.as_array(), 300.0)
+            np.testing.assert_array_equal(G, F)
+
+
+def test_substeps_capped_for_diverged_states():
+    """A diverged hypothesis can reach absurd or non-finite rates; the substep count must stay
+    bounded (an unbounded count hung the orsted seed-19 hypothesis bank for minutes)."""
+    from recon.dynamics import MAX_SUBSTEPS, nb_n_substeps
+
+    inr = np.array([181.0, 182.0, 1.3])
+    assert nb_n_substeps(np.array([0.0, 0.0, 1e30]), inr, 1.0, 0.1, 10.0) == MAX_SUBSTEPS
+    assert nb_n_substeps(np.array([0.0, 0.0, np.inf]), inr, 1.0, 0.1, 10.0) == MAX_SUBSTEPS
+    assert nb_n_substeps(np.array([np.nan, 0.0, 0.0]), inr, 1.0, 0.1, 10.0) == 1
+    # a normal state: 1 rad/s for 1 s at 0.1 rad per substep -> 10
+    assert nb_n_substeps(np.array([0.0, 0.0, 1.3]), inr, 1.0, 0.1, 10.0) == 10

@@ -245,3 +245,83 @@ def test_auroral_field_error_variance_follows_dipole_latitude():
     np.testing.assert_allclose(v, expect, rtol=1e-9, atol=1e-6)
     off = mekf.field_error_variance_nT2(dipole_field_nT(r), r, mekf.EstimatorOptions(auroral_field_sigma_nT=0.0))
     np.testing.assert_allclose(off, 900.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the compiled kernel's block-structured pieces against dense matrix algebra
+# --------------------------------------------------------------------------------------------
+_LAYOUTS = [(j, e, m) for j in (False, True) for e in (False, True) for m in (False, True)]
+
+
+def _internal_jacobian(lay, seed):
+    """A realistic F (gravity gradient, magnetic torque) in the kernel's internal order, and the
+    permutation back to the original order."""
+    from recon.dynamics import nb_error_jacobian_into
+
+    rng = np.random.default_rng(seed)
+    lay2, perm, m = mekf._kernel_order(lay.as_array())
+    q = rotvec_to_quat(rng.normal(size=3))
+    h = INERTIA * np.array([0.02, -0.03, 1.05])
+    args = (q, h, INERTIA, np.array([6500.0, 2100.0, 1700.0]), np.array([21000.0, -9000.0, 30000.0]),
+            np.array([2.0, -1.5, 3.0]), True)
+    F = np.zeros((lay.n, lay.n))
+    F[:6] = rng.normal(size=(6, lay.n))  # junk the into-version must overwrite
+    nb_error_jacobian_into(F, *args, lay2, 300.0)
+    return F, mekf.nb_error_jacobian(*args, lay.as_array(), 300.0), perm, m
+
+
+@pytest.mark.parametrize("blocks", _LAYOUTS)
+def test_internal_order_is_a_permutation_of_the_jacobian(blocks):
+    """The kernel works in the order [dtheta, dh, dJ, dm, de]: its Jacobian must be the
+    original one permuted (exactly: same arithmetic), with zero rows for the constants and a
+    diagonal field-error block, which the structured products rely on."""
+    lay = mekf.make_layout(*blocks, spin_axis=2)
+    F2, F, perm, m = _internal_jacobian(lay, 1)
+    np.testing.assert_array_equal(F2, F[np.ix_(perm, perm)])
+    assert not F2[6:m].any()
+    assert not F2[:m, m:].any() and not (F2[m:] - np.diag(np.diag(F2))[m:]).any()
+
+
+@pytest.mark.parametrize("blocks", _LAYOUTS)
+@pytest.mark.parametrize("nsub", [1, 3, 8])
+def test_structured_phi_q_and_sandwich_match_dense_algebra(blocks, nsub):
+    """``_phi_q`` (series + doubling on the blocks) against the dense reference formulas
+    (``nb_discretise`` then ``Q <- Phi Q Phi^T + Q``, ``Phi <- Phi^2``), and ``_sandwich_blocks``
+    against ``Phi P Phi^T + Qd``; rounding-level agreement (1e-13 of each matrix's scale)."""
+    from recon.dynamics import nb_discretise
+
+    lay = mekf.make_layout(*blocks, spin_axis=2)
+    n = lay.n
+    Fi, _, perm, m = _internal_jacobian(lay, 2)
+    rng = np.random.default_rng(3)
+    qc = rng.uniform(0.1, 2.0, n) * 1e-6
+    dt = 2.0  # s; |F dt| ~ 2 rad at nsub = 1 would be outside the series' range, but the
+    # comparison is of two implementations of the same formula, not of its accuracy
+    work = [np.zeros((n, n)) for _ in range(4)] + [np.zeros((6, n)), np.zeros((n, 6)), np.zeros(n)]
+    Phi, Qd, F2, W, T, U, acc = work
+    for _ in range(2):  # twice: the work arrays' zero patterns must survive a call
+        mekf._phi_q(Fi, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc)
+    levels = int(math.ceil(math.log2(nsub))) if nsub > 1 else 0
+    Phi_ref, Qd_ref = nb_discretise.py_func(Fi, qc, dt / 2**levels)
+    for _ in range(levels):
+        Qd_ref = Phi_ref @ Qd_ref @ Phi_ref.T + Qd_ref
+        Phi_ref = Phi_ref @ Phi_ref
+    np.testing.assert_allclose(Phi, Phi_ref, rtol=0, atol=1e-13 * np.abs(Phi_ref).max())
+    np.testing.assert_allclose(Qd, Qd_ref, rtol=0, atol=1e-13 * np.abs(Qd_ref).max())
+    A = rng.normal(size=(n, n))
+    P = A @ A.T
+    expect = Phi_ref @ P @ Phi_ref.T + Qd_ref
+    mekf._sandwich_blocks(Phi, P, Qd, m, T, U, acc)
+    np.testing.assert_allclose(P, expect, rtol=0, atol=1e-13 * np.abs(expect).max())
+    np.testing.assert_array_equal(P, P.T)
+
+
+def test_compiled_covariances_exactly_symmetric():
+    """The compiled kernel keeps P exactly symmetric (its row-wise ``P h`` relies on it)."""
+    d = synth_spinner(duration_s=30.0, rate_hz=4.0, seed=6)
+    fw = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, q0=d["q"][0],
+                          w0_body_rad_s=d["w"][0], kind="spinner", noise_nT=1.5,
+                          options=mekf.EstimatorOptions(dipole_states="on"))
+    np.testing.assert_array_equal(fw.P_pred, np.swapaxes(fw.P_pred, 1, 2))
+    np.testing.assert_array_equal(fw.P_filt, np.swapaxes(fw.P_filt, 1, 2))
+    assert not fw.phi[-1].any()  # the last transition is unused and zero

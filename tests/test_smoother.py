@@ -80,3 +80,21 @@ def test_smoothing_improves_and_corrections_are_multiplicative(forward):
     # the first quarter is where the forward filter is still converging
     assert np.sqrt(np.mean(es[:n] ** 2)) < 0.5 * np.sqrt(np.mean(ef[:n] ** 2))
     np.testing.assert_allclose(np.linalg.norm(s.q_gcrs_from_body, axis=1), 1.0, atol=1e-12)
+
+
+def test_indefinite_prediction_keeps_filtered_values_like_reference(forward):
+    """A predicted covariance that is not positive definite (here one made indefinite on
+    purpose) is counted, and the smoother keeps the filtered state there, in both paths."""
+    from dataclasses import replace
+
+    _, fw = forward
+    Pp = fw.P_pred.copy()
+    k = len(Pp) // 2
+    Pp[k] = -np.eye(fw.layout.n)  # no jitter can make this positive definite
+    bad = replace(fw, P_pred=Pp)
+    a = smoother.rts(bad)
+    b = smoother.rts(bad, reference=True)
+    np.testing.assert_allclose(a.q_gcrs_from_body[k - 1], fw.q_filt[k - 1] * np.sign(fw.q_filt[k - 1, 3]), atol=1e-12)
+    np.testing.assert_array_equal(a.P[k - 1], fw.P_filt[k - 1])
+    np.testing.assert_allclose(a.q_gcrs_from_body, b.q_gcrs_from_body, atol=1e-9)
+    np.testing.assert_allclose(a.P / np.abs(b.P).max(), b.P / np.abs(b.P).max(), atol=1e-9)

@@ -42,7 +42,9 @@ __all__ = [
     "magnetic_torque_Nm",
     "euler_hdot_Nm",
     "nb_propagate_state",
+    "nb_propagate_state_into",
     "nb_error_jacobian",
+    "nb_error_jacobian_into",
     "nb_discretise",
     "nb_process_noise_diag",
 ]
@@ -108,21 +110,52 @@ def euler_hdot_Nm(h_body_Nms: np.ndarray, inertia_kgm2: np.ndarray, torque_Nm: n
 # --------------------------------------------------------------------------------------------
 # compiled per-sample kernels (quaternion algebra in recon.rotations_nb)
 # --------------------------------------------------------------------------------------------
+@numba.njit(cache=True, inline="always")
+def _to_body3(q, v0, v1, v2):
+    """``R(q)^T v`` on scalars, the same arithmetic as ``nb_to_body`` (no heap allocation)."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    m00 = 1 - 2 * (y * y + z * z)
+    m01 = 2 * (x * y - w * z)
+    m02 = 2 * (x * z + w * y)
+    m10 = 2 * (x * y + w * z)
+    m11 = 1 - 2 * (x * x + z * z)
+    m12 = 2 * (y * z - w * x)
+    m20 = 2 * (x * z - w * y)
+    m21 = 2 * (y * z + w * x)
+    m22 = 1 - 2 * (x * x + y * y)
+    return (m00 * v0 + m10 * v1 + m20 * v2, m01 * v0 + m11 * v1 + m21 * v2, m02 * v0 + m12 * v1 + m22 * v2)
+
+
+@numba.njit(cache=True, inline="always")
+def _torque3(q, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg):
+    """:func:`nb_torque` on scalars (same arithmetic order, no heap allocation)."""
+    t0 = 0.0
+    t1 = 0.0
+    t2 = 0.0
+    if use_gg:
+        r0, r1, r2 = _to_body3(q, r_gcrs_km[0], r_gcrs_km[1], r_gcrs_km[2])
+        rn = np.sqrt(r0 ** 2 + r1 ** 2 + r2 ** 2)
+        if rn > 0:
+            u0, u1, u2 = r0 / rn, r1 / rn, r2 / rn
+            iu0, iu1, iu2 = inertia[0] * u0, inertia[1] * u1, inertia[2] * u2
+            k = 3.0 * MU_EARTH_M3_S2 / (rn * 1e3) ** 3
+            t0 += k * (u1 * iu2 - u2 * iu1)
+            t1 += k * (u2 * iu0 - u0 * iu2)
+            t2 += k * (u0 * iu1 - u1 * iu0)
+    if dipole_Am2[0] != 0.0 or dipole_Am2[1] != 0.0 or dipole_Am2[2] != 0.0:
+        b0, b1, b2 = _to_body3(q, b_gcrs_nT[0], b_gcrs_nT[1], b_gcrs_nT[2])
+        b0, b1, b2 = b0 * 1e-9, b1 * 1e-9, b2 * 1e-9
+        t0 += dipole_Am2[1] * b2 - dipole_Am2[2] * b1
+        t1 += dipole_Am2[2] * b0 - dipole_Am2[0] * b2
+        t2 += dipole_Am2[0] * b1 - dipole_Am2[1] * b0
+    return t0, t1, t2
+
+
 @numba.njit(cache=True)
 def nb_torque(q, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg):
     """Total modelled torque (N m, body): gravity gradient (if ``use_gg``) + ``m x B``."""
-    tau = np.zeros(3)
-    if use_gg:
-        rb = nb_to_body(q, r_gcrs_km)
-        rn = np.sqrt(rb[0] ** 2 + rb[1] ** 2 + rb[2] ** 2)
-        if rn > 0:
-            u = rb / rn
-            iu = inertia * u
-            k = 3.0 * MU_EARTH_M3_S2 / (rn * 1e3) ** 3
-            tau += k * nb_cross(u, iu)
-    if dipole_Am2[0] != 0.0 or dipole_Am2[1] != 0.0 or dipole_Am2[2] != 0.0:
-        bb = nb_to_body(q, b_gcrs_nT) * 1e-9
-        tau += nb_cross(dipole_Am2, bb)
+    tau = np.empty(3)
+    tau[0], tau[1], tau[2] = _torque3(q, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg)
     return tau
 
 
@@ -133,15 +166,21 @@ def nb_hdot(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg):
     return nb_cross(h, w) + nb_torque(q, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg)
 
 
+MAX_SUBSTEPS = 4096
+
+
 @numba.njit(cache=True)
 def nb_n_substeps(h, inertia, dt_s, max_rot_rad, max_substep_s):
-    """Number of integration substeps so that each turns the body by <= max_rot_rad."""
-    w = h / inertia
-    wn = np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
-    n1 = int(np.ceil(wn * abs(dt_s) / max_rot_rad))
-    n2 = int(np.ceil(abs(dt_s) / max_substep_s))
-    n = max(n1, n2)
-    return max(n, 1)
+    """Number of integration substeps so that each turns the body by <= max_rot_rad, capped at
+    :data:`MAX_SUBSTEPS` (a diverged hypothesis can reach absurd rates; NaN rates give 1)."""
+    w0, w1, w2 = h[0] / inertia[0], h[1] / inertia[1], h[2] / inertia[2]
+    wn = np.sqrt(w0 ** 2 + w1 ** 2 + w2 ** 2)
+    x1 = wn * abs(dt_s) / max_rot_rad
+    x2 = abs(dt_s) / max_substep_s
+    x = max(x1, x2) if x1 == x1 else x2
+    if not x < MAX_SUBSTEPS:
+        return MAX_SUBSTEPS
+    return max(int(np.ceil(x)), 1)
 
 
 SQRT3_6 = math.sqrt(3.0) / 6.0
@@ -165,15 +204,22 @@ def nb_propagate_state(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg, 
     for a constant rate and unit norm by construction, so the spin phase of a 10 rpm spinner
     does not drift as RK4 on ``q`` would.  Position and field are held at the step start.
     """
-    hs = dt_s / nsub
     qq = q.copy()
+    hh = h.copy()
+    nb_propagate_state_into(qq, hh, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg, dt_s, nsub)
+    return qq, hh
+
+
+@numba.njit(cache=True)
+def nb_propagate_state_into(qq, hh, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg, dt_s, nsub):
+    """:func:`nb_propagate_state` updating ``qq (4,)`` and ``hh (3,)`` in place (no allocation)."""
+    hs = dt_s / nsub
     i0, i1, i2 = inertia[0], inertia[1], inertia[2]
-    h0, h1, h2 = h[0], h[1], h[2]
+    h0, h1, h2 = hh[0], hh[1], hh[2]
     ga = 0.5 - SQRT3_6
     gb = 0.5 + SQRT3_6
     for _ in range(nsub):
-        tau = nb_torque(qq, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg)
-        t0, t1, t2 = tau[0], tau[1], tau[2]
+        t0, t1, t2 = _torque3(qq, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg)
         a0, a1, a2 = _hdot3(h0, h1, h2, i0, i1, i2, t0, t1, t2)
         b0, b1, b2 = _hdot3(h0 + 0.5 * hs * a0, h1 + 0.5 * hs * a1, h2 + 0.5 * hs * a2, i0, i1, i2, t0, t1, t2)
         c0, c1, c2 = _hdot3(h0 + 0.5 * hs * b0, h1 + 0.5 * hs * b1, h2 + 0.5 * hs * b2, i0, i1, i2, t0, t1, t2)
@@ -218,9 +264,7 @@ def nb_propagate_state(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, use_gg, 
         nq = math.sqrt(nx * nx + ny * ny + nz * nz + nw * nw)
         qq[0], qq[1], qq[2], qq[3] = nx / nq, ny / nq, nz / nq, nw / nq
         h0, h1, h2 = n0, n1, n2
-    hh = np.empty(3)
     hh[0], hh[1], hh[2] = h0, h1, h2
-    return qq, hh
 
 
 @numba.njit(cache=True)
@@ -250,63 +294,96 @@ def nb_error_jacobian(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_g
     + dtau_gg/dJ dJ - [B x] dm``;  ``d(de)/dt = -de / tau_e``.
     ``dipole_tot_Am2`` is telemetry + residual-dipole estimate (the torque's lever).
     """
+    F = np.zeros((layout[0], layout[0]))
+    nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s)
+    return F
+
+
+@numba.njit(cache=True)
+def nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s):
+    """:func:`nb_error_jacobian` written into ``F`` without heap allocation (the filter's hot
+    loop).  Only rows 0-5 and the field-error diagonal are written: the other rows of ``F`` (the
+    constant states J, m) must already be zero, e.g. ``F`` allocated once with ``np.zeros``."""
     n = layout[0]
     i_j = layout[1]
     i_e = layout[2]
     i_m = layout[3]
     s = layout[4]
-    F = np.zeros((n, n))
-    w = h / inertia
-    # attitude kinematics
-    _skew_into(F, 0, 0, w, -1.0)
-    for i in range(3):
-        F[i, 3 + i] = 1.0 / inertia[i]
+    for i in range(6):
+        for j in range(n):
+            F[i, j] = 0.0
+    i0, i1, i2 = inertia[0], inertia[1], inertia[2]
+    h0, h1, h2 = h[0], h[1], h[2]
+    w0, w1, w2 = h0 / i0, h1 / i1, h2 / i2
+    # attitude kinematics: -[w x] dtheta + I^-1 dh
+    F[0, 1] = w2
+    F[0, 2] = -w1
+    F[1, 0] = -w2
+    F[1, 2] = w0
+    F[2, 0] = w1
+    F[2, 1] = -w0
+    F[0, 3] = 1.0 / i0
+    F[1, 4] = 1.0 / i1
+    F[2, 5] = 1.0 / i2
     # Euler: d(h x w)/dh = [h x] I^-1 - [w x]
-    hx = _sk(h)
-    for i in range(3):
-        for j in range(3):
-            F[3 + i, 3 + j] += hx[i, j] / inertia[j]
-    _skew_into(F, 3, 3, w, -1.0)
+    F[3, 4] = -h2 / i1 + w2
+    F[3, 5] = h1 / i2 - w1
+    F[4, 3] = h2 / i0 - w2
+    F[4, 5] = -h0 / i2 + w0
+    F[5, 3] = -h1 / i0 + w1
+    F[5, 4] = h0 / i1 - w0
+    # [h x] as a flat row-major tuple (runtime-indexable, no allocation)
+    hx = (0.0, -h2, h1, h2, 0.0, -h0, -h1, h0, 0.0)
     if i_j >= 0:
         J = inertia[s]
-        F[s, i_j] = -w[s] / J
+        ws = h[s] / J
+        F[s, i_j] = -ws / J
         for i in range(3):
-            F[3 + i, i_j] += -(w[s] / J) * hx[i, s]
+            F[3 + i, i_j] += -(ws / J) * hx[3 * i + s]
     if use_gg:
-        rb = nb_to_body(q, r_gcrs_km)
-        rn = np.sqrt(rb[0] ** 2 + rb[1] ** 2 + rb[2] ** 2)
+        r0, r1, r2 = _to_body3(q, r_gcrs_km[0], r_gcrs_km[1], r_gcrs_km[2])
+        rn = np.sqrt(r0 ** 2 + r1 ** 2 + r2 ** 2)
         if rn > 0:
-            u = rb / rn
+            u0, u1, u2 = r0 / rn, r1 / rn, r2 / rn
             k = 3.0 * MU_EARTH_M3_S2 / (rn * 1e3) ** 3
-            ux = _sk(u)
-            iux = _sk(inertia * u)
+            ux = (0.0, -u2, u1, u2, 0.0, -u0, -u1, u0, 0.0)
+            v0, v1, v2 = i0 * u0, i1 * u1, i2 * u2
+            iux = (0.0, -v2, v1, v2, 0.0, -v0, -v1, v0, 0.0)
             # dtau/du = k([u x] I - [(I u) x]); du/ddtheta = [u x]
-            A = np.empty((3, 3))
             for i in range(3):
-                for j in range(3):
-                    A[i, j] = k * (ux[i, j] * inertia[j] - iux[i, j])
-            for i in range(3):
+                a0 = k * (ux[3 * i] * i0 - iux[3 * i])
+                a1 = k * (ux[3 * i + 1] * i1 - iux[3 * i + 1])
+                a2 = k * (ux[3 * i + 2] * i2 - iux[3 * i + 2])
                 for j in range(3):
                     acc = 0.0
-                    for l in range(3):
-                        acc += A[i, l] * ux[l, j]
+                    acc += a0 * ux[j]
+                    acc += a1 * ux[3 + j]
+                    acc += a2 * ux[6 + j]
                     F[3 + i, j] += acc
             if i_j >= 0:
+                us = u0 if s == 0 else (u1 if s == 1 else u2)
                 for i in range(3):
-                    F[3 + i, i_j] += k * u[s] * ux[i, s]
-    bb = nb_to_body(q, b_gcrs_nT) * 1e-9
-    has_m = dipole_tot_Am2[0] != 0.0 or dipole_tot_Am2[1] != 0.0 or dipole_tot_Am2[2] != 0.0
-    if has_m:
-        mx = _sk(dipole_tot_Am2)
-        bx = _sk(bb)
+                    F[3 + i, i_j] += k * us * ux[3 * i + s]
+    b0, b1, b2 = _to_body3(q, b_gcrs_nT[0], b_gcrs_nT[1], b_gcrs_nT[2])
+    b0, b1, b2 = b0 * 1e-9, b1 * 1e-9, b2 * 1e-9
+    m0, m1, m2 = dipole_tot_Am2[0], dipole_tot_Am2[1], dipole_tot_Am2[2]
+    if m0 != 0.0 or m1 != 0.0 or m2 != 0.0:
+        mx = (0.0, -m2, m1, m2, 0.0, -m0, -m1, m0, 0.0)
+        bx = (0.0, -b2, b1, b2, 0.0, -b0, -b1, b0, 0.0)
         for i in range(3):
             for j in range(3):
                 acc = 0.0
                 for l in range(3):
-                    acc += mx[i, l] * bx[l, j]
+                    acc += mx[3 * i + l] * bx[3 * l + j]
                 F[3 + i, j] += acc
     if i_m >= 0:
-        _skew_into(F, 3, i_m, bb, -1.0)
+        # -[B x] dm
+        F[3, i_m + 1] = b2
+        F[3, i_m + 2] = -b1
+        F[4, i_m] = -b2
+        F[4, i_m + 2] = b0
+        F[5, i_m] = b1
+        F[5, i_m + 1] = -b0
     if i_e >= 0:
         for i in range(3):
             F[i_e + i, i_e + i] = -1.0 / tau_e_s
@@ -389,26 +466,31 @@ def nb_inertia_torque_psd(q, h, inertia, r_gcrs_km, use_gg, rel_sigma, corr_s, g
     ``gyro_weight`` ``g`` scales the gyroscopic part: 0 for a spinner, whose transverse rates
     oscillate at the nutation frequency so that term only mis-sizes a bounded nutation instead
     of driving a random walk."""
-    out = np.zeros(3)
+    out = np.empty(3)
+    out[0], out[1], out[2] = _inertia_torque_psd3(q, h, inertia, r_gcrs_km, use_gg, rel_sigma, corr_s, gyro_weight)
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _inertia_torque_psd3(q, h, inertia, r_gcrs_km, use_gg, rel_sigma, corr_s, gyro_weight):
+    """:func:`nb_inertia_torque_psd` on scalars (same arithmetic, no heap allocation)."""
     if rel_sigma <= 0.0:
-        return out
-    w = h / inertia
-    sg = rel_sigma * inertia
-    u = np.zeros(3)
+        return 0.0, 0.0, 0.0
+    w = (h[0] / inertia[0], h[1] / inertia[1], h[2] / inertia[2])
+    sg = (rel_sigma * inertia[0], rel_sigma * inertia[1], rel_sigma * inertia[2])
+    u = (0.0, 0.0, 0.0)
     k3 = 0.0
     if use_gg:
-        rb = nb_to_body(q, r_gcrs_km)
-        rn = np.sqrt(rb[0] ** 2 + rb[1] ** 2 + rb[2] ** 2)
+        r0, r1, r2 = _to_body3(q, r_gcrs_km[0], r_gcrs_km[1], r_gcrs_km[2])
+        rn = np.sqrt(r0 ** 2 + r1 ** 2 + r2 ** 2)
         if rn > 0:
-            u = rb / rn
+            u = (r0 / rn, r1 / rn, r2 / rn)
             k3 = 3.0 * MU_EARTH_M3_S2 / (rn * 1e3) ** 3
-    for i in range(3):
-        j = (i + 1) % 3
-        k = (i + 2) % 3
-        ss = sg[j] ** 2 + sg[k] ** 2
-        var = (np.sqrt(gyro_weight) * w[j] * w[k] + k3 * u[j] * u[k]) ** 2 * ss
-        out[i] = 2.0 * var * corr_s
-    return out
+    sgw = np.sqrt(gyro_weight)
+    o0 = 2.0 * ((sgw * w[1] * w[2] + k3 * u[1] * u[2]) ** 2 * (sg[1] ** 2 + sg[2] ** 2)) * corr_s
+    o1 = 2.0 * ((sgw * w[2] * w[0] + k3 * u[2] * u[0]) ** 2 * (sg[2] ** 2 + sg[0] ** 2)) * corr_s
+    o2 = 2.0 * ((sgw * w[0] * w[1] + k3 * u[0] * u[1]) ** 2 * (sg[0] ** 2 + sg[1] ** 2)) * corr_s
+    return o0, o1, o2
 
 
 @numba.njit(cache=True)

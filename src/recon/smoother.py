@@ -10,19 +10,20 @@ Backward recursion, with the forward pass's stored ``x_k|k, P_k|k, x_k+1|k, P_k+
 
 so the smoothed corrections are applied multiplicatively; ``P^s <= P_k|k`` because
 ``P^s_k+1 <= P_k+1|k``.  The same kernel with ``manifold=False`` is the textbook linear RTS
-(tested against filterpy's ``rts_smoother``).
+(tested against filterpy's ``rts_smoother``).  :func:`_rts_kernel` is compiled with numba and
+allocation-free per step; :func:`_rts_reference` is the same recursion in readable numpy
+(``rts(..., reference=True)``; the tests compare them).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 
-from .dynamics import Layout, nb_mmt, nb_quat_mul, nb_quat_rotvec, nb_rotvec_quat, nb_sandwich
+from .dynamics import Layout, nb_quat_mul, nb_quat_rotvec, nb_rotvec_quat
 from .errors import ConvergenceError
 from .rotations import quat_positive
 
@@ -52,103 +53,271 @@ class Smoothed:
     dipole_body_Am2: np.ndarray
 
 
-@numba.njit(cache=True)
-def _chol_solve_T(Pp, B):
-    """``X = B Pp^-1`` for symmetric positive definite ``Pp`` (Cholesky); returns (X, ok)."""
-    n = Pp.shape[0]
-    L = np.zeros((n, n))
+@numba.njit(cache=True, error_model="numpy")
+def _chol_into(A, L, Linv, jitter):
+    """Lower Cholesky factor of symmetric ``A`` into ``L`` (lower triangle written) and the
+    reciprocals of its diagonal into ``Linv`` (the solves multiply instead of divide); with
+    ``jitter`` the diagonal is first raised by ``jitter |A_ii| + 1e-300``.  False if a pivot is
+    not positive (or NaN)."""
+    n = A.shape[0]
     for j in range(n):
-        s = Pp[j, j]
+        s = A[j, j]
+        if jitter > 0.0:
+            s = s + (jitter * abs(A[j, j]) + 1e-300)
         for k in range(j):
             s -= L[j, k] * L[j, k]
-        if s <= 0.0:
-            return B * np.nan, False
-        L[j, j] = np.sqrt(s)
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        L[j, j] = d
+        r = 1.0 / d
+        Linv[j] = r
         for i in range(j + 1, n):
-            s = Pp[i, j]
+            s = A[i, j]
             for k in range(j):
                 s -= L[i, k] * L[j, k]
-            L[i, j] = s / L[j, j]
-    # solve Pp X^T = B^T  ->  X = (Pp^-1 B^T)^T
-    m = B.shape[0]
-    X = np.empty((m, n))
-    y = np.empty(n)
-    for r in range(m):
-        for i in range(n):
-            s = B[r, i]
-            for k in range(i):
-                s -= L[i, k] * y[k]
-            y[i] = s / L[i, i]
-        for i in range(n - 1, -1, -1):
-            s = y[i]
-            for k in range(i + 1, n):
-                s -= L[k, i] * X[r, k]
-            X[r, i] = s / L[i, i]
-    return X, True
+            L[i, j] = s * r
+    return True
 
 
-@numba.njit(cache=True)
-def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout):
-    """Backward pass.  ``xf, xp (N, d)``: for ``manifold`` the full state rows
-    ``[q(4), h(3), par(7)]``, else the linear state.  Returns ``(xs, Ps, ok)``."""
+@numba.njit(cache=True, error_model="numpy")
+def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
+    """Backward pass (eq. 7.4-7.5) into the preallocated ``xs`` (= ``xf`` on entry) and ``Ps``
+    (its last matrix = ``Pf[-1]``).  ``xf, xp (N, d)``: for ``manifold`` the full state rows
+    ``[q(4), h(3), par(7)]``, else the linear state.  Returns the number of steps whose ``P-``
+    was not positive definite (there ``C = 0``: the filtered values are kept).
+
+    Per step, without heap allocation: ``X = C^T = P-^-1 (Phi P)`` by one Cholesky factorisation
+    and two triangular solves on the rows of ``Phi P`` (``P`` symmetric), then
+    ``P^s = P + X^T ((P^s_k+1 - P-_k+1) X)`` on the upper triangle (mirrored, so exactly
+    symmetric).  All inner loops run along contiguous rows (the two ``n^3`` products two rows at
+    a time); at ``n = 10`` short dot products would be latency bound."""
     N = xf.shape[0]
     n = Pf.shape[1]
-    xs = xf.copy()
-    Ps = Pf.copy()
+    L = np.zeros((n, n))
+    Linv = np.empty(n)
+    X = np.empty((n, n))
+    W = np.empty((n, n))
+    d = np.empty(n)
+    dx = np.empty(n)
+    acc = np.empty(n)
+    i_j = layout[1]
+    i_e = layout[2]
+    i_m = layout[3]
     nbad = 0
     for k in range(N - 2, -1, -1):
-        B = nb_mmt(Pf[k], phi[k])
-        C, good = _chol_solve_T(Pp[k + 1], B)
+        F = phi[k]
+        P = Pf[k]
+        Pn = Pp[k + 1]
+        Sn = Ps[k + 1]
+        good = _chol_into(Pn, L, Linv, 0.0)
         if not good:
             # rounding made P- indefinite: retry with a relative jitter, else keep the filtered value
-            J = Pp[k + 1].copy()
+            good = _chol_into(Pn, L, Linv, 1e-9)
+        if good:
+            # X = Phi P (rows), skipping the zeros of Phi
+            for r in range(n):
+                for c in range(n):
+                    X[r, c] = 0.0
+                for l in range(n):
+                    a = F[r, l]
+                    if a != 0.0:
+                        for c in range(n):
+                            X[r, c] += a * P[l, c]
+            # solve L Y = X, then L^T X = Y
             for i in range(n):
-                J[i, i] += 1e-9 * abs(J[i, i]) + 1e-300
-            C, good = _chol_solve_T(J, B)
-            if not good:
-                nbad += 1
-                C = np.zeros((n, n))
-        d = np.empty(n)
-        if manifold:
-            qp = xp[k + 1, 0:4]
-            qs = xs[k + 1, 0:4]
-            qpc = np.array([-qp[0], -qp[1], -qp[2], qp[3]])
-            d[0:3] = nb_quat_rotvec(nb_quat_mul(qpc, qs))
-            d[3:6] = xs[k + 1, 4:7] - xp[k + 1, 4:7]
-            if layout[1] >= 0:
-                d[layout[1]] = xs[k + 1, 7 + _PJ] - xp[k + 1, 7 + _PJ]
-            if layout[2] >= 0:
-                for i in range(3):
-                    d[layout[2] + i] = xs[k + 1, 7 + _PE + i] - xp[k + 1, 7 + _PE + i]
-            if layout[3] >= 0:
-                for i in range(3):
-                    d[layout[3] + i] = xs[k + 1, 7 + _PM + i] - xp[k + 1, 7 + _PM + i]
-            dx = C @ d
-            q = nb_quat_mul(xf[k, 0:4], nb_rotvec_quat(dx[0:3]))
-            q = q / np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-            xs[k, 0:4] = q
-            xs[k, 4:7] = xf[k, 4:7] + dx[3:6]
-            if layout[1] >= 0:
-                xs[k, 7 + _PJ] = xf[k, 7 + _PJ] + dx[layout[1]]
-            if layout[2] >= 0:
-                for i in range(3):
-                    xs[k, 7 + _PE + i] = xf[k, 7 + _PE + i] + dx[layout[2] + i]
-            if layout[3] >= 0:
-                for i in range(3):
-                    xs[k, 7 + _PM + i] = xf[k, 7 + _PM + i] + dx[layout[3] + i]
+                for l in range(i):
+                    a = L[i, l]
+                    for c in range(n):
+                        X[i, c] -= a * X[l, c]
+                dd = Linv[i]
+                for c in range(n):
+                    X[i, c] *= dd
+            for i in range(n - 1, -1, -1):
+                for l in range(i + 1, n):
+                    a = L[l, i]
+                    for c in range(n):
+                        X[i, c] -= a * X[l, c]
+                dd = Linv[i]
+                for c in range(n):
+                    X[i, c] *= dd
         else:
-            d = xs[k + 1] - xp[k + 1]
-            xs[k] = xf[k] + C @ d
-        Ps[k] = nb_sandwich(C, Ps[k + 1] - Pp[k + 1], Pf[k])
+            nbad += 1
+            for r in range(n):
+                for c in range(n):
+                    X[r, c] = 0.0
+        if manifold:
+            # attitude: rotvec(q_pred^-1 ⊗ q_s) (body); the rest additive
+            px, py, pz, pw = -xp[k + 1, 0], -xp[k + 1, 1], -xp[k + 1, 2], xp[k + 1, 3]
+            sx, sy, sz, sw = xs[k + 1, 0], xs[k + 1, 1], xs[k + 1, 2], xs[k + 1, 3]
+            rx = pw * sx + sw * px + py * sz - pz * sy
+            ry = pw * sy + sw * py + pz * sx - px * sz
+            rz = pw * sz + sw * pz + px * sy - py * sx
+            rw = pw * sw - px * sx - py * sy - pz * sz
+            if rw < 0:
+                rx, ry, rz, rw = -rx, -ry, -rz, -rw
+            sn = np.sqrt(rx * rx + ry * ry + rz * rz)
+            if sn < 1e-9:
+                kk = 2.0 / max(rw, 1e-300)
+            else:
+                kk = 2.0 * np.arctan2(sn, rw) / sn
+            d[0] = kk * rx
+            d[1] = kk * ry
+            d[2] = kk * rz
+            for i in range(3):
+                d[3 + i] = xs[k + 1, 4 + i] - xp[k + 1, 4 + i]
+            if i_j >= 0:
+                d[i_j] = xs[k + 1, 7 + _PJ] - xp[k + 1, 7 + _PJ]
+            if i_e >= 0:
+                for i in range(3):
+                    d[i_e + i] = xs[k + 1, 7 + _PE + i] - xp[k + 1, 7 + _PE + i]
+            if i_m >= 0:
+                for i in range(3):
+                    d[i_m + i] = xs[k + 1, 7 + _PM + i] - xp[k + 1, 7 + _PM + i]
+        else:
+            for i in range(n):
+                d[i] = xs[k + 1, i] - xp[k + 1, i]
+        # dx = C d = X^T d
+        for c in range(n):
+            dx[c] = 0.0
+        for r in range(n):
+            a = d[r]
+            for c in range(n):
+                dx[c] += X[r, c] * a
+        if manifold:
+            p0, p1, p2 = dx[0], dx[1], dx[2]
+            ang = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+            if ang < 1e-6:
+                ke = 0.5 - ang * ang / 48.0
+            else:
+                ke = np.sin(0.5 * ang) / ang
+            ex, ey, ez, ew = ke * p0, ke * p1, ke * p2, np.cos(0.5 * ang)
+            x, y, z, w = xf[k, 0], xf[k, 1], xf[k, 2], xf[k, 3]
+            nx = w * ex + ew * x + y * ez - z * ey
+            ny = w * ey + ew * y + z * ex - x * ez
+            nz = w * ez + ew * z + x * ey - y * ex
+            nw = w * ew - x * ex - y * ey - z * ez
+            qn = np.sqrt(nx ** 2 + ny ** 2 + nz ** 2 + nw ** 2)
+            xs[k, 0], xs[k, 1], xs[k, 2], xs[k, 3] = nx / qn, ny / qn, nz / qn, nw / qn
+            for i in range(3):
+                xs[k, 4 + i] = xf[k, 4 + i] + dx[3 + i]
+            if i_j >= 0:
+                xs[k, 7 + _PJ] = xf[k, 7 + _PJ] + dx[i_j]
+            if i_e >= 0:
+                for i in range(3):
+                    xs[k, 7 + _PE + i] = xf[k, 7 + _PE + i] + dx[i_e + i]
+            if i_m >= 0:
+                for i in range(3):
+                    xs[k, 7 + _PM + i] = xf[k, 7 + _PM + i] + dx[i_m + i]
+        else:
+            for i in range(n):
+                xs[k, i] = xf[k, i] + dx[i]
+        # W = (P^s_k+1 - P-_k+1) X, two rows at a time (each X row loaded once per pair)
+        r = 0
+        while r + 1 < n:
+            for c in range(n):
+                W[r, c] = 0.0
+                W[r + 1, c] = 0.0
+            for l in range(n):
+                a0 = Sn[r, l] - Pn[r, l]
+                a1 = Sn[r + 1, l] - Pn[r + 1, l]
+                for c in range(n):
+                    x = X[l, c]
+                    W[r, c] += a0 * x
+                    W[r + 1, c] += a1 * x
+            r += 2
+        if r < n:
+            for c in range(n):
+                W[r, c] = 0.0
+            for l in range(n):
+                a = Sn[r, l] - Pn[r, l]
+                for c in range(n):
+                    W[r, c] += a * X[l, c]
+        # P^s_k = P_k|k + X^T W (upper triangle, mirrored)
+        Sk = Ps[k]
+        for i in range(n):
+            for c in range(n):
+                acc[c] = 0.0
+            for l in range(n):
+                a = X[l, i]
+                for c in range(n):
+                    acc[c] += a * W[l, c]
+            for c in range(i, n):
+                Sk[i, c] = acc[c] + P[i, c]
+        for i in range(n):
+            for c in range(i + 1, n):
+                Sk[c, i] = Sk[i, c]
+    return nbad
+
+
+def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout):
+    """Allocate the outputs with numpy (huge-page backed: fewer page faults than numba's
+    allocator for ``N x n x n``) and run the compiled kernel.  Returns ``(xs, Ps, nbad)``."""
+    xf = np.ascontiguousarray(xf, float)
+    Pf = np.ascontiguousarray(Pf, float)
+    xs = xf.copy()
+    Ps = np.empty_like(Pf)
+    Ps[-1] = Pf[-1]
+    nbad = _rts_kernel(xf, Pf, np.ascontiguousarray(xp, float), np.ascontiguousarray(Pp, float),
+                       np.ascontiguousarray(phi, float), manifold, np.asarray(layout, np.int64), xs, Ps)
+    return xs, Ps, nbad
+
+
+def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout):
+    """Readable numpy form of :func:`_rts_kernel` (the compiled-vs-reference test): eq. 7.4
+    with a Cholesky solve, the same jitter retry, eq. 7.5 in matrix form."""
+    qmul, rotvec, expq = nb_quat_mul.py_func, nb_quat_rotvec.py_func, nb_rotvec_quat.py_func
+    N, n = Pf.shape[0], Pf.shape[1]
+    i_j, i_e, i_m = int(layout[1]), int(layout[2]), int(layout[3])
+    xs = np.array(xf, float)
+    Ps = np.array(Pf, float)
+    nbad = 0
+    for k in range(N - 2, -1, -1):
+        B = Pf[k] @ phi[k].T
+        C = None
+        for jit in (0.0, 1e-9):
+            A = Pp[k + 1] + np.diag(jit * np.abs(np.diag(Pp[k + 1])) + (1e-300 if jit > 0 else 0.0))
+            try:
+                Lc = np.linalg.cholesky(A)
+            except np.linalg.LinAlgError:
+                continue
+            C = np.linalg.solve(Lc.T, np.linalg.solve(Lc, B.T)).T   # B A^-1
+            break
+        if C is None:
+            nbad += 1
+            C = np.zeros((n, n))
+        if manifold:
+            d = np.zeros(n)
+            qpc = xp[k + 1, 0:4] * np.array([-1.0, -1.0, -1.0, 1.0])
+            d[0:3] = rotvec(qmul(qpc, xs[k + 1, 0:4]))
+            d[3:6] = xs[k + 1, 4:7] - xp[k + 1, 4:7]
+            if i_j >= 0:
+                d[i_j] = xs[k + 1, 7 + _PJ] - xp[k + 1, 7 + _PJ]
+            if i_e >= 0:
+                d[i_e:i_e + 3] = xs[k + 1, 7 + _PE:10 + _PE] - xp[k + 1, 7 + _PE:10 + _PE]
+            if i_m >= 0:
+                d[i_m:i_m + 3] = xs[k + 1, 7 + _PM:10 + _PM] - xp[k + 1, 7 + _PM:10 + _PM]
+            dx = C @ d
+            q = qmul(xf[k, 0:4], expq(dx[0:3]))
+            xs[k, 0:4] = q / np.linalg.norm(q)
+            xs[k, 4:7] = xf[k, 4:7] + dx[3:6]
+            if i_j >= 0:
+                xs[k, 7 + _PJ] = xf[k, 7 + _PJ] + dx[i_j]
+            if i_e >= 0:
+                xs[k, 7 + _PE:10 + _PE] = xf[k, 7 + _PE:10 + _PE] + dx[i_e:i_e + 3]
+            if i_m >= 0:
+                xs[k, 7 + _PM:10 + _PM] = xf[k, 7 + _PM:10 + _PM] + dx[i_m:i_m + 3]
+        else:
+            xs[k] = xf[k] + C @ (xs[k + 1] - xp[k + 1])
+        Pk = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
+        Ps[k] = 0.5 * (Pk + Pk.T)
     return xs, Ps, nbad
 
 
 def rts_linear(x_filt, P_filt, x_pred, P_pred, phi):
-    """Textbook linear RTS (compiled).  ``x_filt, x_pred (N,n)``, ``P_* (N,n,n)``, ``phi[k]`` the
-    transition k -> k+1.  Returns ``(x_smooth (N,n), P_smooth (N,n,n))``."""
-    xs, Ps, nbad = _rts_kernel(np.ascontiguousarray(x_filt, float), np.ascontiguousarray(P_filt, float),
-                               np.ascontiguousarray(x_pred, float), np.ascontiguousarray(P_pred, float),
-                               np.ascontiguousarray(phi, float), False, np.array([0, -1, -1, -1, 0], np.int64))
+    """Textbook linear RTS (compiled).  ``x_filt, x_pred (N,n)``, ``P_* (N,n,n)`` (symmetric),
+    ``phi[k]`` the transition k -> k+1.  Returns ``(x_smooth (N,n), P_smooth (N,n,n))``."""
+    xs, Ps, nbad = _run_rts(x_filt, P_filt, x_pred, P_pred, phi, False, np.array([0, -1, -1, -1, 0], np.int64))
     if nbad:
         raise ConvergenceError("RTS smoother: a predicted covariance is not positive definite; "
                                "increase the process noise")
@@ -172,11 +341,11 @@ def _pack(q, h, par):
 
 def rts(forward, reference: bool = False) -> Smoothed:
     """Smooth a :class:`recon.mekf.ForwardPass` (thesis 7.3.1).  ``reference=True`` runs the
-    interpreted kernel (same code, not compiled) for the compiled-vs-reference test."""
+    readable numpy recursion :func:`_rts_reference` for the compiled-vs-reference test."""
     lay: Layout = forward.layout
     xf = _pack(forward.q_filt, forward.h_filt, forward.par_filt)
     xp = _pack(forward.q_pred, forward.h_pred, forward.par_pred)
-    kern = _rts_kernel.py_func if reference else _rts_kernel
+    kern = _rts_reference if reference else _run_rts
     xs, Ps, nbad = kern(xf, forward.P_filt, xp, forward.P_pred, forward.phi, True, lay.as_array())
     if nbad:
         # a bad sample becomes a flag, not a crash: those steps keep their filtered values
