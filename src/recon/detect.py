@@ -48,7 +48,7 @@ class DetectorOptions:
     threshold: float = 20.0        # h of eq. 7.12 (thesis: 20)
     g_max_factor: float = 2.0      # cap g at g_max_factor * threshold
     gate_sigma: float = 3.0        # innovation gate on |r| / sqrt(S), per axis
-    start_after_s: float = 60.0    # no detection during the first seconds (filter transient)
+    start_after_s: float = 5.0    # no detection during the first seconds (filter transient)
     max_outage_s: float = 300.0    # rejected longer than this: declare divergence, resume updates
     deweight: str = "auto"         # during an alarm, update with the H1 variance instead of not at all:
                                    # "on" | "off" | "auto" (spinners only: measured on the simulator, a

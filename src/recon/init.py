@@ -93,6 +93,7 @@ class SpinFit:
     rms_alt: float
     coherent: bool
     message: str
+    minima: tuple = ()  # ((s_gcrs (3,), rms), ...) local minima of the axis fit, best first
 
 
 def _unit(v):
@@ -260,23 +261,66 @@ def _fit_rate(t_s, u, b_norm_nT, min_turns=2.0):
     return _RateFit(-2 * math.pi * fr, r2, mirror, float(inl.mean()), turns, span, coherent)
 
 
+# grid for the global spin-axis search: 100,000 directions (~0.65 deg apart).  The cost is the
+# quadratic form s^T M s - 2 b.s + <c^2>, so the grid costs O(grid), not O(grid x samples).
+AXIS_GRID = 100_000
+# local minima of the direction-cosine cost kept as spin-axis candidates: the field directions of
+# a short pass sweep a narrow arc, so the cost has a long valley with several minima that fit
+# within a few 1e-3 (freja 600 s seed 6: the true axis 21 deg from the Gauss-Newton minimum of a
+# coarse grid, rms 0.0018 vs 0.0028); the filter's innovation likelihood tells them apart
+AXIS_MINIMA_MAX = 6
+AXIS_MINIMA_SEP_DEG = 4.0
+AXIS_MINIMA_RMS_RATIO = 3.0
+
+
+def _axis_cost_grid(A, c, grid):
+    M = A.T @ A / len(c)
+    bv = A.T @ c / len(c)
+    return np.einsum("ij,jk,ik->i", grid, M, grid) - 2.0 * grid @ bv + float(np.mean(c * c))
+
+
+def _axis_minima(A, c, grid=None):
+    """Local minima of ``|A s - c|^2`` on the unit sphere, best first: ``[(s, rms), ...]``.
+
+    Grid seeds (the lowest grid directions at least :data:`AXIS_MINIMA_SEP_DEG` apart, cost
+    within :data:`AXIS_MINIMA_RMS_RATIO`^2 of the best), each refined by Gauss-Newton and
+    de-duplicated (refined solutions within 1 deg are one minimum)."""
+    grid = _fibonacci_sphere(AXIS_GRID) if grid is None else grid
+    cost = np.maximum(_axis_cost_grid(A, c, grid), 0.0)
+    order = np.argsort(cost)
+    lim = cost[order[0]] * AXIS_MINIMA_RMS_RATIO**2 + 1e-12
+    cs = math.cos(math.radians(AXIS_MINIMA_SEP_DEG))
+    seeds: list[np.ndarray] = []
+    for i in order[:5000]:
+        if cost[i] > lim or len(seeds) >= 4 * AXIS_MINIMA_MAX:
+            break
+        g = grid[i]
+        if all(float(g @ x) < cs for x in seeds):
+            seeds.append(g)
+    out: list[tuple[np.ndarray, float]] = []
+    for g in seeds:
+        s, rms = _refine_axis(g, A, c)
+        if all(float(s @ x) < math.cos(math.radians(1.0)) for x, _ in out):
+            out.append((s, rms))
+    out.sort(key=lambda x: x[1])
+    return out[:AXIS_MINIMA_MAX]
+
+
 def _axis_search(A, c):
     """Inertial spin axis ``s`` minimising ``|A s - c|^2`` on the unit sphere (``A (N,3)`` unit
-    reference field, ``c (N,)`` body direction cosines): global Fibonacci grid, Gauss-Newton,
-    and the best solution in the opposite hemisphere.  Returns ``s, rms, s_alt, rms_alt``."""
-    # decimate the sphere search to <= 2000 samples (the direction cosines vary slowly)
-    step = max(1, len(c) // 2000)
-    Ad, cd = A[::step], c[::step]
-    grid = _fibonacci_sphere(4000)
-    cost = np.mean((Ad @ grid.T - cd[:, None]) ** 2, axis=0)
-    s0 = grid[int(np.argmin(cost))]
-    s_best, rms = _refine_axis(s0, A, c)
+    reference field, ``c (N,)`` body direction cosines): global grid, Gauss-Newton, and the best
+    solution in the opposite hemisphere.  Returns ``s, rms, s_alt, rms_alt, minima`` with
+    ``minima`` the list of :func:`_axis_minima`."""
+    grid = _fibonacci_sphere(AXIS_GRID)
+    minima = _axis_minima(A, c, grid)
+    s_best, rms = minima[0]
+    cost = _axis_cost_grid(A, c, grid)
     opp = grid @ s_best < 0
     s1 = grid[opp][int(np.argmin(cost[opp]))]
     s_alt, rms_alt = _refine_axis(s1, A, c)
     if s_alt @ s_best > 0.9:  # converged back to the same minimum
         s_alt, rms_alt = -s_best, float(np.sqrt(np.mean((A @ -s_best - c) ** 2)))
-    return s_best, rms, s_alt, rms_alt
+    return s_best, rms, s_alt, rms_alt, minima
 
 
 def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
@@ -323,7 +367,7 @@ def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
     rate, coherent, turns = rf.rate_rad_s, rf.coherent, rf.turns
     c = bb[:, axis] / bn
     A = _unit(br)
-    s_best, rms, s_alt, rms_alt = _axis_search(A, c)
+    s_best, rms, s_alt, rms_alt, minima = _axis_search(A, c)
     # robust passes: disturbed samples (field-aligned currents, spikes) bias the direction
     # cosines; drop those beyond AXIS_OUTLIER_MAD of the fit (floor 1e-3, ~0.06 deg) and refit
     ok = np.ones(c.size, bool)
@@ -333,9 +377,10 @@ def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
         if new.sum() < max(20, c.size // 3) or np.array_equal(new, ok):
             break
         ok = new
-        s_best, rms, s_alt, rms_alt = _axis_search(A[ok], c[ok])
+        s_best, rms, s_alt, rms_alt, minima = _axis_search(A[ok], c[ok])
     if rms_alt < rms:  # after refinement the other minimum fits better: it is the solution
         s_best, rms, s_alt, rms_alt = s_alt, rms_alt, s_best, rms
+        minima = [(s_best, rms)] + [m for m in minima if float(m[0] @ s_best) < 0.9998]
     # a spin keeps the axis fixed inertially: a tumble's spin-plane field may look periodic for
     # a few turns, but no fixed axis then explains the direction cosines
     coherent = coherent and rms < SPIN_AXIS_RMS_MAX
@@ -343,8 +388,11 @@ def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
            f"{turns:.1f} turns in {rf.span_s:.0f} s, sinusoid explains {100 * rf.r2:.1f}% of the spin-plane "
            f"variance (mirror/peak {rf.mirror:.3f}, {100 * rf.inlier_frac:.0f}% inliers), coherent={coherent}; "
            f"spin axis GCRS {np.array2string(s_best, precision=4)} (rms {rms:.4f}), alternative rms {rms_alt:.4f}")
+    if len(minima) > 1:
+        msg += "; other minima " + ", ".join(
+            f"{math.degrees(math.acos(min(1.0, float(m @ s_best)))):.1f} deg away (rms {r:.4f})" for m, r in minima[1:])
     return SpinFit(rate_rad_s=float(rate), axis=axis, s_gcrs=s_best, s_alt_gcrs=s_alt, rms=rms, rms_alt=rms_alt,
-                   coherent=coherent, message=msg)
+                   coherent=coherent, message=msg, minima=tuple((np.asarray(m), float(r)) for m, r in minima))
 
 
 def _fit_spin_any_axis(t_ns, b_body_nT, b_ref_gcrs_nT, usable, inertia_kgm2, window_s) -> SpinFit:
@@ -424,7 +472,13 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
             # fits about as well (rms within 1.5x), else the exact opposite axis (the sign
             # ambiguity of a field nearly perpendicular to the spin axis, thesis 7.4).
             s_other = sf.s_alt_gcrs if sf.rms_alt <= ALT_RMS_RATIO * sf.rms else -sf.s_gcrs
-            for lab, s in (("spin axis", sf.s_gcrs), ("opposite spin axis", s_other)):
+            cands = [("spin axis", sf.s_gcrs), ("opposite spin axis", s_other)]
+            # the other local minima along the valley of a narrow field sweep (see _axis_minima)
+            for i, (s_m, r_m) in enumerate(sf.minima[1:]):
+                if r_m <= AXIS_MINIMA_RMS_RATIO * sf.rms and all(float(s_m @ x) < 0.9998 for _, x in cands):
+                    ang = math.degrees(math.acos(min(1.0, float(s_m @ sf.s_gcrs))))
+                    cands.append((f"spin axis minimum {i + 2} ({ang:.0f} deg away)", s_m))
+            for lab, s in cands:
                 R = triad_dcm(e, s, b[k0], br[k0])
                 q = _propagate_back(dcm_to_quat(R), w, dt0)
                 out.append(Hypothesis(q, w, att_sig, 0.02 * abs(sf.rate_rad_s) + 1e-3, lab))

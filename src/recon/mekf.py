@@ -8,8 +8,9 @@ Full state: ``q_gcrs_from_body``, body angular momentum ``h`` (``w = h / I``), s
 Measurement (thesis eq. 4.88): ``z = R(q)^T (b_ref + e) + v``, ``v`` white with variance
 ``noise_nT^2 + ref_white_nT^2``; linearised ``H = [[zhat x], 0, 0, R^T, 0]``; the three
 components are processed as sequential scalars (valid because ``R`` is isotropic) with the
-Joseph-form covariance update evaluated in ``O(n^2)`` per scalar
-(``P1 = P - K v^T``, ``P2 = P1 - (P1 h) K^T + r K K^T`` = ``(I - K h^T) P (I - K h^T)^T + r K K^T``).
+Joseph-form covariance update evaluated in ``O(n^2)`` per scalar as ``P - K v^T - v K^T + s K K^T``
+(``v = P h``, ``s = h^T P h + R``; algebraically ``(I - K h^T) P (I - K h^T)^T + R K K^T`` for
+any gain).
 After each sample the error state is folded into the full state multiplicatively
 (``q <- q ⊗ exp(dtheta/2)``) and reset to zero.
 
@@ -28,6 +29,17 @@ filter, and the smoother through ``P-``, estimate a new constant after each tran
 
 :func:`run_forward` is compiled with numba; :func:`run_forward_reference` is the same algorithm in
 readable numpy (the tests compare them to 1e-9).
+
+:func:`estimate` around the filter: a bank of initial hypotheses (:mod:`recon.init`) scored by
+innovation likelihood tempered for correlated errors (:func:`hypothesis_weights`); a pass that
+starts inside the auroral zone is started where it leaves the zone, filtered and smoothed forward
+to the end, then backward in time from the smoothed state there to the start (rigid-body
+dynamics are time-reversible: the same filter on reversed samples with the rates negated); a
+second pass excludes anomalies found against the smoothed attitude; and the reported attitude
+covariance adds what the filter does not carry -- the spread of hypotheses the data cannot tell
+apart (a Gaussian-mixture second moment about the chosen one) and the calibration offset
+directions the field magnitude left poorly determined (consider analysis by central
+differences, Bierman 1977 ch. VIII).
 """
 
 from __future__ import annotations
@@ -47,17 +59,18 @@ from .dynamics import (
     nb_dcm,
     nb_discretise,
     nb_error_jacobian,
+    nb_error_jacobian_into,
     nb_inertia_torque_psd,
-    nb_mm,
     nb_n_substeps,
-    nb_sandwich,
     nb_process_noise_diag,
     nb_propagate_state,
+    nb_propagate_state_into,
     nb_quat_mul,
     nb_rotvec_quat,
+    _inertia_torque_psd3,
 )
-from .errors import ConvergenceError, InputError
-from .rotations import quat_positive, quat_rotate, quat_conj
+from .errors import InputError
+from .rotations import quat_conj, quat_multiply, quat_positive, quat_rotate, quat_to_rotvec
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +97,8 @@ class EstimatorOptions:
                                               # (gravity_gradient 100: its yaw cannot tell FAC from attitude
                                               # there; spinners 0: keeps the CUSUM sharp for detection)
     auroral_maglat_deg: tuple[float, float] = (60.0, 80.0)  # |magnetic latitude| range of that zone
+    initial_auroral_sigma_nT: float = 200.0   # extra field-error sigma while a pass that starts in the auroral
+                                              # zone is still in it (see initial_auroral_variance_nT2)
     outage_att_noise_rad_rtHz: float = -1.0   # extra attitude noise while data are rejected; < 0: auto
                                               # (spinner 0: momentum carries it; else 5e-3)
     # measurement
@@ -110,6 +125,17 @@ class EstimatorOptions:
     # initialisation
     init_window_s: float = 600.0              # data window the initialiser and the hypothesis bank use
     init_hypotheses: bool = True              # score initial hypotheses by innovation likelihood
+    quiet_start: bool = True                  # a pass that starts in the auroral zone: start the filter where it
+                                              # leaves the zone and run backward in time from there to the start
+    hypothesis_corr_s: float = 60.0           # correlation time of the innovation errors (field-model error,
+                                              # unflagged disturbances) that tempers the hypothesis likelihood:
+                                              # the bank's weights count one independent innovation per axis
+                                              # per this many seconds, not one per sample
+    hypothesis_min_weight: float = 0.01       # alternatives above this posterior weight are run to the end and
+                                              # their spread added to the reported covariance (mixture)
+    consider_bias_min_nT: float = 3.0         # calibration offset directions with a 1-sigma above this (field
+                                              # equivalent) are propagated into the attitude covariance
+                                              # (consider analysis by central differences)
 
     def __post_init__(self) -> None:
         if self.inertia_state not in ("auto", "on", "off"):
@@ -119,10 +145,10 @@ class EstimatorOptions:
         for name in ("field_error_tau_s", "max_rot_per_substep_rad", "max_substep_s", "field_error_sigma_nT"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("aero_torque_corr_s",):
+        for name in ("aero_torque_corr_s", "hypothesis_corr_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT",
+        for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT", "initial_auroral_sigma_nT",
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
                      "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s"):
             if getattr(self, name) < 0:
@@ -145,17 +171,19 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
     return replace(options, **kw) if kw else options
 
 
-def field_error_variance_nT2(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, opts: EstimatorOptions) -> np.ndarray:
-    """(N,) steady-state variance (nT^2) of the Gauss-Markov reference-field error per GCRS axis:
-    ``field_error_sigma_nT^2`` plus, inside the auroral zone, ``auroral_field_sigma_nT^2`` (the
-    auroral-latitude prior: field-aligned currents, hundreds of nT perpendicular to B, live there).
-    Magnetic latitude from the model field's dip ``I`` (dipole relation ``tan I = 2 tan lat``,
-    Wertz 1978 H), so no geomagnetic frame is needed; a smooth 5-degree taper at the zone edges."""
+def auroral_weight(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, opts: EstimatorOptions,
+                   mag_lat_deg=None) -> np.ndarray:
+    """(N,) weight in [0, 1] of the auroral zone ``opts.auroral_maglat_deg`` with a smooth 5-degree
+    taper at the zone edges.  ``mag_lat_deg (N,)`` the geomagnetic (dipole) latitude when the
+    caller has it (the pipeline does); else the dip latitude of the model field (``tan I = 2 tan
+    lat``, Wertz 1978 H), which at auroral latitudes reads 5-8 deg lower than the dipole latitude
+    the oval is ordered by."""
+    lo, hi = opts.auroral_maglat_deg
+    if mag_lat_deg is not None:
+        lat = np.abs(np.asarray(mag_lat_deg, float))
+        return np.clip((lat - lo) / 5.0 + 0.5, 0, 1) * np.clip((hi - lat) / 5.0 + 0.5, 0, 1)
     b = np.asarray(b_ref_gcrs_nT, float)
     r = np.asarray(r_gcrs_km, float)
-    base = np.full(b.shape[0], opts.field_error_sigma_nT**2)
-    if opts.auroral_field_sigma_nT <= 0:
-        return base
     bn = np.linalg.norm(b, axis=1)
     rn = np.linalg.norm(r, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -163,8 +191,38 @@ def field_error_variance_nT2(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, o
     dip = np.arcsin(np.nan_to_num(sin_dip))
     lat = np.degrees(np.abs(np.arctan(0.5 * np.tan(dip))))
     lo, hi = opts.auroral_maglat_deg
-    w = np.clip((lat - lo) / 5.0 + 0.5, 0, 1) * np.clip((hi - lat) / 5.0 + 0.5, 0, 1)
-    return base + w * opts.auroral_field_sigma_nT**2
+    return np.clip((lat - lo) / 5.0 + 0.5, 0, 1) * np.clip((hi - lat) / 5.0 + 0.5, 0, 1)
+
+
+def field_error_variance_nT2(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, opts: EstimatorOptions,
+                             mag_lat_deg=None) -> np.ndarray:
+    """(N,) steady-state variance (nT^2) of the Gauss-Markov reference-field error per GCRS axis:
+    ``field_error_sigma_nT^2`` plus, inside the auroral zone (:func:`auroral_weight`),
+    ``auroral_field_sigma_nT^2`` (the auroral-latitude prior: field-aligned currents, hundreds of
+    nT perpendicular to B, live there)."""
+    base = np.full(np.asarray(b_ref_gcrs_nT).shape[0], opts.field_error_sigma_nT**2)
+    if opts.auroral_field_sigma_nT <= 0:
+        return base
+    return base + auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg) * opts.auroral_field_sigma_nT**2
+
+
+def initial_auroral_variance_nT2(t_ns, b_ref_gcrs_nT, r_gcrs_km, opts: EstimatorOptions, mag_lat_deg=None) -> np.ndarray:
+    """(N,) extra field-error variance (nT^2) while a pass that starts inside the auroral zone is
+    still in it: ``initial_auroral_sigma_nT^2`` times the zone weight, up to the first sample
+    outside the zone (and at most ``init_window_s``).  A filter that starts with a wide attitude
+    covariance cannot tell field-aligned currents from attitude (its predicted innovations are
+    large, the CUSUM stays quiet) and would lock onto the disturbed field; measured on freja
+    600 s passes that start at 71 deg magnetic latitude: 1.1 deg spin-axis error with a 0.05 deg
+    sigma (seed 12) without this."""
+    w = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg)
+    out = np.zeros(w.size)
+    if opts.initial_auroral_sigma_nT <= 0 or w.size == 0 or w[0] < 0.5:
+        return out
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    outside = np.flatnonzero((w < 0.5) | (t_s > opts.init_window_s))
+    end = int(outside[0]) if outside.size else w.size
+    out[:end] = w[:end] * opts.initial_auroral_sigma_nT**2
+    return out
 
 
 def _aero_psd(opts: EstimatorOptions, inertia: np.ndarray) -> np.ndarray:
@@ -270,120 +328,353 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
     return p
 
 
-@numba.njit(cache=True)
-def _phi_q(F, qc, dt, nsub):
-    """Transition and discrete noise over dt: second-order series on dt/2^k, then doubling
-    (``Phi_2h = Phi_h^2``, ``Q_2h = Phi_h Q_h Phi_h^T + Q_h``)."""
+@numba.njit(cache=True, error_model="numpy")
+def _kernel_order(layout):
+    """Internal error-state order of the compiled kernel, ``[dtheta, dh | dJ, dm | de]``: the six
+    dynamic states, then the constants (zero rows of ``F``, identity rows of ``Phi``), then the
+    Gauss-Markov field error (diagonal block, coupled to nothing in ``F``).  ``Phi`` and ``Qd`` are
+    then block diagonal ``[m x m | diag]`` with identity rows ``6..m-1``, which the kernel
+    exploits.  Returns ``(layout2, perm, m)``: the layout in that order (for
+    :func:`recon.dynamics.nb_error_jacobian_into`), ``perm[internal] = original index``."""
+    n = layout[0]
+    perm = np.empty(n, np.int64)
+    for i in range(6):
+        perm[i] = i
+    c = 6
+    ij2 = -1
+    if layout[1] >= 0:
+        ij2 = c
+        perm[c] = layout[1]
+        c += 1
+    im2 = -1
+    if layout[3] >= 0:
+        im2 = c
+        for i in range(3):
+            perm[c + i] = layout[3] + i
+        c += 3
+    m = c
+    ie2 = -1
+    if layout[2] >= 0:
+        ie2 = c
+        for i in range(3):
+            perm[c + i] = layout[2] + i
+        c += 3
+    lay2 = np.empty(5, np.int64)
+    lay2[0] = n
+    lay2[1] = ij2
+    lay2[2] = ie2
+    lay2[3] = im2
+    lay2[4] = layout[4]
+    return lay2, perm, m
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _sandwich_blocks(Phi, P, Qadd, m, T, U, acc):
+    """``P <- Phi P Phi^T + Qadd`` in place for the kernel's structure (internal order):
+    ``Phi`` rows 0-5 dense over columns ``0..m-1``, rows ``6..m-1`` identity, rows ``m..n-1``
+    diagonal; ``Qadd`` zero between the two blocks and diagonal in the second.  ``P`` symmetric
+    on entry; the upper triangle is formed and mirrored (exactly symmetric).  Work: ``T (6, n)``,
+    ``U (n, 6)``, ``acc (n,)``.  Cost ``6 m n + 36 m`` multiply-adds instead of ``2 n^3``, as
+    contiguous row updates (serial dot products of length 6-9 are latency bound here)."""
+    n = P.shape[0]
+    # T = Phi[0:6, 0:m] P[0:m, :] (that block of Phi is dense: no zero test)
+    for i in range(6):
+        for j in range(n):
+            T[i, j] = 0.0
+        for l in range(m):
+            a = Phi[i, l]
+            for j in range(n):
+                T[i, j] += a * P[l, j]
+    # U = Phi[0:6, 0:m]^T, so that row i of T Phi^T is sum_l T[i, l] U[l, :]
+    for l in range(m):
+        for j in range(6):
+            U[l, j] = Phi[j, l]
+    for i in range(6):
+        for j in range(6):
+            acc[j] = 0.0
+        for l in range(m):
+            a = T[i, l]
+            for j in range(6):
+                acc[j] += a * U[l, j]
+        for j in range(i, 6):
+            P[i, j] = acc[j] + Qadd[i, j]
+        for j in range(6, m):
+            P[i, j] = T[i, j] + Qadd[i, j]
+        for j in range(m, n):
+            P[i, j] = T[i, j] * Phi[j, j]
+    for i in range(6, m):
+        for j in range(i, m):
+            P[i, j] = P[i, j] + Qadd[i, j]
+        for j in range(m, n):
+            P[i, j] = P[i, j] * Phi[j, j]
+    for i in range(m, n):
+        for j in range(i, n):
+            P[i, j] = Phi[i, i] * P[i, j] * Phi[j, j] + Qadd[i, j]
+    for i in range(n):
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _phi_q(F, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc):
+    """Transition ``Phi`` and discrete noise ``Qd`` over ``dt`` (internal order, see
+    :func:`_kernel_order`) written into the preallocated ``Phi, Qd``: the second-order series of
+    :func:`recon.dynamics.nb_discretise` on ``dt/2^k`` (``2^k >= nsub``), then doubling
+    (``Q_2h = Phi_h Q_h Phi_h^T + Q_h``, ``Phi_2h = Phi_h^2``), on the non-zero blocks only.
+    ``Phi, Qd, F2`` must be zero outside those blocks (allocated once with zeros); ``W (n, n)``,
+    ``T (6, n)``, ``U (n, 6)``, ``acc (n,)`` work."""
+    n = F.shape[0]
     k = 0
     while (1 << k) < nsub:
         k += 1
     h = dt / (1 << k)
-    Phi, Qd = nb_discretise(F, qc, h)
+    c2 = 0.5 * h * h
+    c3 = h ** 3 / 6.0
+    c33 = h ** 3 / 3.0
+    # F^2: rows 0-5 only (rows 6..m-1 of F are zero), and the field-error diagonal
+    for i in range(6):
+        for j in range(m):
+            F2[i, j] = 0.0
+        for l in range(6):
+            a = F[i, l]
+            if a != 0.0:
+                for j in range(m):
+                    F2[i, j] += a * F[l, j]
+    for i in range(m, n):
+        F2[i, i] = F[i, i] * F[i, i]
+    for i in range(6):
+        for j in range(m):
+            Phi[i, j] = F[i, j] * h + F2[i, j] * c2
+        Phi[i, i] += 1.0
+    for i in range(6, m):
+        Phi[i, i] = 1.0
+    for i in range(m, n):
+        Phi[i, i] = F[i, i] * h + F2[i, i] * c2 + 1.0
+    # Qd = Q h + (F Q + Q F^T) h^2/2 + (F^2 Q + 2 F Q F^T + Q F^2T) h^3/6 (Q diagonal);
+    # 2 F Q F^T h^3/6 (rows and columns 0-5) into W[0:6, 0:6] by row updates over U = F^T
+    for l in range(m):
+        for j in range(6):
+            U[l, j] = F[j, l]
+    for i in range(6):
+        for j in range(6):
+            acc[j] = 0.0
+        for l in range(m):
+            a = F[i, l] * (qc[l] * c33)
+            if a != 0.0:
+                for j in range(6):
+                    acc[j] += a * U[l, j]
+        for j in range(6):
+            W[i, j] = acc[j]
+    for i in range(m):
+        for j in range(i, m):
+            v = (F[i, j] * qc[j] + F[j, i] * qc[i]) * c2 + (F2[i, j] * qc[j] + F2[j, i] * qc[i]) * c3
+            if i < 6 and j < 6:
+                v = W[i, j] + v
+            if i == j:
+                v += qc[i] * h
+            Qd[i, j] = v
+            Qd[j, i] = v
+    for i in range(m, n):
+        f = F[i, i]
+        Qd[i, i] = f * (qc[i] * c33) * f + ((f * qc[i] + f * qc[i]) * c2 + (F2[i, i] * qc[i] + F2[i, i] * qc[i]) * c3) \
+            + qc[i] * h
     for _ in range(k):
-        Qd = nb_sandwich(Phi, Qd, Qd)
-        Phi = nb_mm(Phi, Phi)
-    return Phi, Qd
+        for i in range(n):
+            for j in range(n):
+                W[i, j] = Qd[i, j]
+        _sandwich_blocks(Phi, Qd, W, m, T, U, acc)
+        # Phi <- Phi Phi (rows 0-5; rows 6..m-1 stay identity)
+        for i in range(6):
+            for j in range(m):
+                W[i, j] = 0.0
+            for l in range(m):
+                a = Phi[i, l]
+                if a != 0.0:
+                    for j in range(m):
+                        W[i, j] += a * Phi[l, j]
+        for i in range(6):
+            for j in range(m):
+                Phi[i, j] = W[i, j]
+        for i in range(m, n):
+            Phi[i, i] = Phi[i, i] * Phi[i, i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
+def _store_perm(dst, src, ip, ident):
+    """``dst[i, j] = src[ip[i], ip[j]]``: an internal-order matrix stored in the original order."""
+    n = dst.shape[0]
+    if ident:
+        for i in range(n):
+            for j in range(n):
+                dst[i, j] = src[i, j]
+    else:
+        for i in range(n):
+            a = ip[i]
+            for j in range(n):
+                dst[i, j] = src[a, ip[j]]
+
+
 def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
+    """Compiled forward pass (same algorithm as :func:`_reference_kernel`).  The per-sample
+    outputs are allocated here with numpy, which backs large arrays with huge pages (half the
+    page-fault cost of numba's allocator at ``N ~ 1e5``), then filled by :func:`_forward_loop`."""
     N = t_s.shape[0]
-    n = layout[0]
-    i_j = layout[1]
-    i_e = layout[2]
-    i_m = layout[3]
-    s_ax = layout[4]
+    n = int(layout[0])
+    outs = (np.empty((N, 4)), np.empty((N, 3)), np.empty((N, 7)), np.empty((N, 4)), np.empty((N, 3)),
+            np.empty((N, 7)), np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, 3)),
+            np.empty((N, 3)), np.empty((N, 3)), np.empty(N, np.bool_), np.empty(N, np.bool_),
+            np.empty(N, np.bool_), np.empty(N, np.bool_))
+    _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+                  *outs)
+    return outs
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+                  q_pred, h_pred, par_pred, q_filt, h_filt, par_filt, P_pred, P_filt, phi, innov, s_pred, gout,
+                  used, tripped, gated, forced):
+    """The loop of :func:`_forward_kernel`, in the internal error-state order of
+    :func:`_kernel_order` (covariances stored in the original order), without heap allocation
+    per sample.  The sequential scalar updates use the Joseph form rewritten as
+    ``P - K v^T - v K^T + s K K^T`` (``v = P h``, ``s = h^T P h + R``; exact for any gain),
+    ``O(n^2)`` on the upper triangle with the sparse ``h`` (attitude and field-error columns)."""
+    N = t_s.shape[0]
+    lay2, perm, m = _kernel_order(layout)
+    n = lay2[0]
+    i_j = lay2[1]
+    i_e = lay2[2]
+    i_m = lay2[3]
+    s_ax = lay2[4]
+    ip = np.empty(n, np.int64)
+    ident = True
+    for a in range(n):
+        ip[perm[a]] = a
+        if perm[a] != a:
+            ident = False
     use_gg = prm[10] > 0.5
     det_on = prm[11] > 0.5
     Rm = prm[6]
-    qc = nb_process_noise_diag(layout, prm[0], prm[1], prm[2], prm[3], prm[4])
-
-    q_pred = np.empty((N, 4))
-    h_pred = np.empty((N, 3))
-    par_pred = np.empty((N, 7))
-    q_filt = np.empty((N, 4))
-    h_filt = np.empty((N, 3))
-    par_filt = np.empty((N, 7))
-    P_pred = np.empty((N, n, n))
-    P_filt = np.empty((N, n, n))
-    phi = np.zeros((N, n, n))
-    innov = np.full((N, 3), np.nan)
-    s_pred = np.full((N, 3), np.nan)
-    gout = np.zeros((N, 3))
-    used = np.zeros(N, dtype=np.bool_)
-    tripped = np.zeros(N, dtype=np.bool_)
-    gated = np.zeros(N, dtype=np.bool_)
-    forced = np.zeros(N, dtype=np.bool_)
+    llr0 = 0.5 * np.log(1.0 / prm[15])
+    qc = nb_process_noise_diag(lay2, prm[0], prm[1], prm[2], prm[3], prm[4])
+    # work arrays, allocated once (zero patterns outside the blocks are relied upon)
+    F = np.zeros((n, n))
+    F2 = np.zeros((n, n))
+    Phi = np.zeros((n, n))
+    Qd = np.zeros((n, n))
+    W = np.zeros((n, n))
+    T = np.zeros((6, n))
+    U = np.zeros((n, 6))
+    acc6 = np.zeros(n)
+    Hm = np.zeros((3, n))
+    nh = 6 if i_e >= 0 else 3
+    hc = np.empty(6, np.int64)  # the non-zero columns of H
+    for i in range(3):
+        hc[i] = i
+        hc[3 + i] = i_e + i
+    dx = np.empty(n)
+    v = np.empty(n)
+    K = np.empty(n)
+    zhat = np.empty(3)
+    res = np.empty(3)
+    S = np.empty(3)
+    Rk = np.empty(3)
+    bg = np.empty(3)
+    dip_tot = np.empty(3)
 
     q = q0.copy()
     h = h0.copy()
     par = par0.copy()
-    P = P0.copy()
+    # exactly symmetric from the start (the row-wise P h below relies on it; exact if P0 is)
+    P = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            P[a, b] = 0.5 * (P0[perm[a], perm[b]] + P0[perm[b], perm[a]])
     g = np.zeros(3)
     last_used_t = t_s[0]
     last_full_t = t_s[0]
     inertia = inertia0.copy()
-    # snapshot of the filtered state at the last sample where every CUSUM was 0 (k = -1: prior)
+    # snapshot at the last sample where every CUSUM was 0 (k = -1: the prior); its state is the
+    # stored filtered output of that sample, which a rewind never overwrites
     snap_k = -1
-    snap_q = q.copy()
-    snap_h = h.copy()
-    snap_par = par.copy()
-    snap_P = P.copy()
     snap_t = last_used_t
     block_until = -1
     prev_trip = False
     rejecting = False
+    for a in range(n):
+        for b in range(n):
+            phi[N - 1, a, b] = 0.0
     k = 0
     while k < N:
         if k > 0:
             dt = t_s[k] - t_s[k - 1]
             if i_j >= 0:
                 inertia[s_ax] = par[_PJ]
-            dip_tot = dip[k - 1] + par[_PM:_PM + 3]
-            bg = bref[k - 1] + par[_PE:_PE + 3]
+            for i in range(3):
+                dip_tot[i] = dip[k - 1, i] + par[_PM + i]
+                bg[i] = bref[k - 1, i] + par[_PE + i]
             nsub = nb_n_substeps(h, inertia, dt, prm[8], prm[9])
             if i_j >= 0:
                 qc[i_j] = prm[2] + jq[k]
             if i_e >= 0:
                 for i in range(3):
                     qc[i_e + i] = 2.0 * ve[k] / prm[5]
-            qi = nb_inertia_torque_psd(q, h, inertia, r_km[k - 1], use_gg, prm[22], prm[23], prm[26])
-            for i in range(3):
-                qc[3 + i] = prm[1] + qi[i] + prm[28 + i]
-                # while the data are rejected the model alone carries the attitude: widen it
-                qc[i] = prm[0] + (prm[24] if rejecting else 0.0)
-            F = nb_error_jacobian(q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, layout, prm[5])
-            Phi, Qd = _phi_q(F, qc, dt, nsub)
-            q, h = nb_propagate_state(q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, dt, nsub)
+            qi0, qi1, qi2 = _inertia_torque_psd3(q, h, inertia, r_km[k - 1], use_gg, prm[22], prm[23], prm[26])
+            qc[3] = prm[1] + qi0 + prm[28]
+            qc[4] = prm[1] + qi1 + prm[29]
+            qc[5] = prm[1] + qi2 + prm[30]
+            # while the data are rejected the model alone carries the attitude: widen it
+            qa = prm[0] + (prm[24] if rejecting else 0.0)
+            qc[0] = qa
+            qc[1] = qa
+            qc[2] = qa
+            nb_error_jacobian_into(F, q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, lay2, prm[5])
+            _phi_q(F, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc6)
+            nb_propagate_state_into(q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, dt, nsub)
             if i_e >= 0:
-                par[_PE:_PE + 3] *= np.exp(-dt / prm[5])
-            P = nb_sandwich(Phi, P, Qd)
+                de = np.exp(-dt / prm[5])
+                for i in range(3):
+                    par[_PE + i] *= de
+            _sandwich_blocks(Phi, P, Qd, m, T, U, acc6)
             if i_j >= 0 and transition[k]:
                 P[i_j, i_j] += prm[7]
             if i_e >= 0 and ve[k] > ve[k - 1]:
                 # entering a zone of larger field error: its variance at once, not after tau
                 for i in range(3):
                     P[i_e + i, i_e + i] += ve[k] - ve[k - 1]
-            phi[k - 1] = Phi
-        q_pred[k] = q
-        h_pred[k] = h
-        par_pred[k] = par
-        P_pred[k] = P
+            _store_perm(phi[k - 1], Phi, ip, ident)
+        for i in range(4):
+            q_pred[k, i] = q[i]
+        for i in range(3):
+            h_pred[k, i] = h[i]
+        for i in range(7):
+            par_pred[k, i] = par[i]
+        _store_perm(P_pred[k], P, ip, ident)
         # a rewind revisits samples: clear what the first visit wrote
         used[k] = False
         tripped[k] = False
         gated[k] = False
         forced[k] = False
-        innov[k] = np.nan
-        s_pred[k] = np.nan
+        for i in range(3):
+            innov[k, i] = np.nan
+            s_pred[k, i] = np.nan
         if usable[k]:
-            A = nb_dcm(q)
-            bg = bref[k] + par[_PE:_PE + 3]
-            zhat = np.empty(3)
-            for i in range(3):
-                zhat[i] = A[0, i] * bg[0] + A[1, i] * bg[1] + A[2, i] * bg[2]
-            Hm = np.zeros((3, n))
-            # d z / d dtheta = [zhat x]
+            x, y, zq, w = q[0], q[1], q[2], q[3]
+            a00 = 1 - 2 * (y * y + zq * zq)
+            a01 = 2 * (x * y - w * zq)
+            a02 = 2 * (x * zq + w * y)
+            a10 = 2 * (x * y + w * zq)
+            a11 = 1 - 2 * (x * x + zq * zq)
+            a12 = 2 * (y * zq - w * x)
+            a20 = 2 * (x * zq - w * y)
+            a21 = 2 * (y * zq + w * x)
+            a22 = 1 - 2 * (x * x + y * y)
+            b0 = bref[k, 0] + par[_PE]
+            b1 = bref[k, 1] + par[_PE + 1]
+            b2 = bref[k, 2] + par[_PE + 2]
+            zhat[0] = a00 * b0 + a10 * b1 + a20 * b2
+            zhat[1] = a01 * b0 + a11 * b1 + a21 * b2
+            zhat[2] = a02 * b0 + a12 * b1 + a22 * b2
+            # d z / d dtheta = [zhat x]; d z / d e = R^T
             Hm[0, 1] = -zhat[2]
             Hm[0, 2] = zhat[1]
             Hm[1, 0] = zhat[2]
@@ -391,22 +682,24 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia
             Hm[2, 0] = -zhat[1]
             Hm[2, 1] = zhat[0]
             if i_e >= 0:
-                for i in range(3):
-                    for j in range(3):
-                        Hm[i, i_e + j] = A[j, i]
-            res = z[k] - zhat
-            S = np.empty(3)
-            Rk = np.full(3, Rm)
-            dewt = False
+                Hm[0, i_e], Hm[0, i_e + 1], Hm[0, i_e + 2] = a00, a10, a20
+                Hm[1, i_e], Hm[1, i_e + 1], Hm[1, i_e + 2] = a01, a11, a21
+                Hm[2, i_e], Hm[2, i_e + 1], Hm[2, i_e + 2] = a02, a12, a22
             for i in range(3):
+                res[i] = z[k, i] - zhat[i]
+                Rk[i] = Rm
                 acc = 0.0
-                for a in range(n):
-                    if Hm[i, a] != 0.0:
-                        for b in range(n):
-                            acc += Hm[i, a] * P[a, b] * Hm[i, b]
+                for aa in range(nh):
+                    a = hc[aa]
+                    ha = Hm[i, a]
+                    if ha != 0.0:
+                        for bb in range(nh):
+                            b = hc[bb]
+                            acc += ha * P[a, b] * Hm[i, b]
                 S[i] = acc + Rm
-            innov[k] = res
-            s_pred[k] = S
+                innov[k, i] = res[i]
+                s_pred[k, i] = S[i]
+            dewt = False
             use = True
             if det_on and k <= block_until:
                 # re-run after a rewind: the stretch from the change point to the alarm
@@ -421,7 +714,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia
                 gate = False
                 for i in range(3):
                     s0 = max(S[i], prm[14])
-                    llr = 0.5 * np.log(1.0 / prm[15]) + 0.5 * res[i] * res[i] * (1.0 / s0 - 1.0 / (s0 * prm[15]))
+                    llr = llr0 + 0.5 * res[i] * res[i] * (1.0 / s0 - 1.0 / (s0 * prm[15]))
                     g[i] = min(max(0.0, g[i] + llr), prm[17])
                     if g[i] > prm[16]:
                         trip = True
@@ -432,10 +725,20 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia
                     # go back to the state there and propagate across without them
                     prev_trip = True
                     block_until = k
-                    q = snap_q.copy()
-                    h = snap_h.copy()
-                    par = snap_par.copy()
-                    P = snap_P.copy()
+                    if snap_k < 0:
+                        q[:] = q0
+                        h[:] = h0
+                        par[:] = par0
+                        for a in range(n):
+                            for b in range(n):
+                                P[a, b] = 0.5 * (P0[perm[a], perm[b]] + P0[perm[b], perm[a]])
+                    else:
+                        q[:] = q_filt[snap_k]
+                        h[:] = h_filt[snap_k]
+                        par[:] = par_filt[snap_k]
+                        for a in range(n):
+                            for b in range(n):
+                                P[a, b] = P_filt[snap_k, perm[a], perm[b]]
                     last_used_t = snap_t
                     last_full_t = min(last_full_t, snap_t)
                     k = snap_k + 1
@@ -461,82 +764,86 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia
                         P[3 + i, 3 + i] += prm[21] * inertia[i] * inertia[i]
                     for i in range(3):
                         acc = 0.0
-                        for a in range(n):
-                            for b in range(n):
+                        for aa in range(nh):
+                            a = hc[aa]
+                            for bb in range(nh):
+                                b = hc[bb]
                                 acc += Hm[i, a] * P[a, b] * Hm[i, b]
                         S[i] = acc + Rm
-            gout[k] = g
+            for i in range(3):
+                gout[k, i] = g[i]
             rejecting = not (use or dewt)
             if use or dewt:
                 if use:
                     used[k] = True
                     last_used_t = t_s[k]
                     last_full_t = t_s[k]
-                dx = np.zeros(n)
-                v = np.empty(n)
-                K = np.empty(n)
-                w = np.empty(n)
+                for a in range(n):
+                    dx[a] = 0.0
                 for i in range(3):
-                    hv = Hm[i]
+                    # v = P h (h sparse; P exactly symmetric, so by rows), s = h^T v + R
                     for a in range(n):
-                        acc = 0.0
-                        for b in range(n):
-                            if hv[b] != 0.0:
-                                acc += P[a, b] * hv[b]
-                        v[a] = acc
+                        v[a] = 0.0
+                    for bb in range(nh):
+                        b = hc[bb]
+                        hb = Hm[i, b]
+                        for a in range(n):
+                            v[a] += hb * P[b, a]
                     s = Rk[i]
-                    for a in range(n):
-                        s += hv[a] * v[a]
                     e = res[i]
-                    for a in range(n):
-                        e -= hv[a] * dx[a]
+                    for bb in range(nh):
+                        b = hc[bb]
+                        s += Hm[i, b] * v[b]
+                        e -= Hm[i, b] * dx[b]
                     for a in range(n):
                         K[a] = v[a] / s
                         dx[a] += K[a] * e
-                    # Joseph form, factored: P1 = (I - K h^T) P; P2 = P1 (I - K h^T)^T + R K K^T
+                    # Joseph form (I - K h^T) P (I - K h^T)^T + R K K^T = P - K v^T - v K^T + s K K^T;
+                    # each element is the same expression as its mirror (exactly symmetric)
                     for a in range(n):
+                        ka = K[a]
+                        va = v[a]
                         for b in range(n):
-                            P[a, b] -= K[a] * v[b]
-                    for a in range(n):
-                        acc = 0.0
-                        for b in range(n):
-                            if hv[b] != 0.0:
-                                acc += P[a, b] * hv[b]
-                        w[a] = acc
-                    for a in range(n):
-                        for b in range(n):
-                            P[a, b] += -w[a] * K[b] + Rk[i] * K[a] * K[b]
-                for a in range(n):
-                    for b in range(a + 1, n):
-                        sym = 0.5 * (P[a, b] + P[b, a])
-                        P[a, b] = sym
-                        P[b, a] = sym
-                # multiplicative reset
-                q = nb_quat_mul(q, nb_rotvec_quat(dx[0:3]))
-                q = q / np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-                h = h + dx[3:6]
+                            P[a, b] = P[a, b] + (-(ka * v[b]) - va * K[b]) + s * (ka * K[b])
+                # multiplicative reset q <- q ⊗ exp(dtheta / 2)
+                p0, p1, p2 = dx[0], dx[1], dx[2]
+                ang = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+                if ang < 1e-6:
+                    kk = 0.5 - ang * ang / 48.0
+                else:
+                    kk = np.sin(0.5 * ang) / ang
+                ex, ey, ez, ew = kk * p0, kk * p1, kk * p2, np.cos(0.5 * ang)
+                x, y, zq, w = q[0], q[1], q[2], q[3]
+                nx = w * ex + ew * x + y * ez - zq * ey
+                ny = w * ey + ew * y + zq * ex - x * ez
+                nz = w * ez + ew * zq + x * ey - y * ex
+                nw = w * ew - x * ex - y * ey - zq * ez
+                qn = np.sqrt(nx ** 2 + ny ** 2 + nz ** 2 + nw ** 2)
+                q[0], q[1], q[2], q[3] = nx / qn, ny / qn, nz / qn, nw / qn
+                for i in range(3):
+                    h[i] += dx[3 + i]
                 if i_j >= 0:
                     par[_PJ] += dx[i_j]
                 if i_e >= 0:
-                    par[_PE:_PE + 3] += dx[i_e:i_e + 3]
+                    for i in range(3):
+                        par[_PE + i] += dx[i_e + i]
                 if i_m >= 0:
-                    par[_PM:_PM + 3] += dx[i_m:i_m + 3]
+                    for i in range(3):
+                        par[_PM + i] += dx[i_m + i]
         else:
-            gout[k] = g
-        q_filt[k] = q
-        h_filt[k] = h
-        par_filt[k] = par
-        P_filt[k] = P
+            for i in range(3):
+                gout[k, i] = g[i]
+        for i in range(4):
+            q_filt[k, i] = q[i]
+        for i in range(3):
+            h_filt[k, i] = h[i]
+        for i in range(7):
+            par_filt[k, i] = par[i]
+        _store_perm(P_filt[k], P, ip, ident)
         if k > block_until and g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0:
             snap_k = k
-            snap_q[:] = q
-            snap_h[:] = h
-            snap_par[:] = par
-            snap_P[:, :] = P
             snap_t = last_used_t
         k += 1
-    return (q_pred, h_pred, par_pred, q_filt, h_filt, par_filt, P_pred, P_filt, phi, innov, s_pred, gout,
-            used, tripped, gated, forced)
 
 
 # --------------------------------------------------------------------------------------------
@@ -766,11 +1073,32 @@ def initial_covariance(layout: Layout, inertia: np.ndarray, att_sigma_rad: float
     return P
 
 
+def inertia_walk_psd(t_ns, eclipse, options: EstimatorOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Eclipse transitions ``(N,)`` bool (the inertia covariance is reset there, thesis 7.3.1) and
+    the spin-axis inertia random-walk PSD ``(N,)`` kg^2 m^4 / s: after each transition the inertia
+    may keep drifting (thermal lag), a random walk whose variance over ``inertia_window_s`` equals
+    the reset variance; elsewhere a random constant."""
+    t = np.asarray(t_ns, np.int64)
+    ecl = np.asarray(eclipse, bool)
+    t_s = (t - t[0]) * 1e-9
+    transition = np.zeros(t.size, bool)
+    transition[1:] = ecl[1:] != ecl[:-1]
+    if not options.eclipse_resets:
+        transition[:] = False
+    jq = np.zeros(t.size)
+    if options.inertia_window_s > 0:
+        for k in np.flatnonzero(transition):
+            sel = (t_s >= t_s[k]) & (t_s < t_s[k] + options.inertia_window_s)
+            jq[sel] += options.inertia_reset_sigma_kgm2**2 / options.inertia_window_s
+    return transition, jq
+
+
 def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, inertia_kgm2, *,
                 q0, w0_body_rad_s, P0=None, att_sigma0_rad=math.radians(5.0), rate_sigma0_rad_s=1e-3,
                 layout: Layout | None = None, kind: str = "free", noise_nT: float = 1.0,
                 options: EstimatorOptions = EstimatorOptions(), detector: DetectorOptions = DetectorOptions(),
-                dipole_Am2=None, par0=None, reference: bool = False) -> ForwardPass:
+                dipole_Am2=None, par0=None, reference: bool = False, field_var_extra_nT2=None,
+                inertia_walk=None, mag_lat_deg=None) -> ForwardPass:
     """Forward MEKF pass over ``N`` samples.
 
     Inputs: ``t_ns (N,)`` int64 UTC ns; ``b_body_meas_nT (N,3)`` calibrated field, body;
@@ -778,6 +1106,10 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     (N,)`` bool; ``inertia_kgm2 (3,)`` principal moments (body axes are principal axes);
     ``q0 (4,)`` q_gcrs_from_body and ``w0_body_rad_s (3,)`` at ``t_ns[0]``; ``dipole_Am2 (N,3)``
     magnetorquer telemetry (body) or None.  ``reference=True`` runs the plain-Python path.
+    ``field_var_extra_nT2 (N,)`` is added to the field-error variance of each sample;
+    ``inertia_walk`` = ``(transition, jq)`` replaces :func:`inertia_walk_psd` of these samples
+    (a segment of a longer pass keeps the pass's eclipse transitions and thermal-lag windows);
+    ``mag_lat_deg (N,)`` geomagnetic latitude for the auroral zone (see :func:`auroral_weight`).
     """
     t, z, bref, r, ecl, use, inr, dip = _check_inputs(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km,
                                                       eclipse, usable, inertia_kgm2, dipole_Am2)
@@ -798,18 +1130,13 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     if P0 is None:
         P0 = initial_covariance(lay, inr, att_sigma0_rad, rate_sigma0_rad_s, options, w0_body_rad_s)
     t_s = (t - t[0]) * 1e-9
-    transition = np.zeros(t.size, bool)
-    transition[1:] = ecl[1:] != ecl[:-1]
-    if not options.eclipse_resets:
-        transition[:] = False
-    # after each transition the inertia may keep drifting (thermal lag): random walk whose
-    # variance over the window equals the reset variance; elsewhere a random constant
-    jq = np.zeros(t.size)
-    if options.inertia_window_s > 0:
-        for k in np.flatnonzero(transition):
-            sel = (t_s >= t_s[k]) & (t_s < t_s[k] + options.inertia_window_s)
-            jq[sel] += options.inertia_reset_sigma_kgm2**2 / options.inertia_window_s
-    ve = field_error_variance_nT2(bref, r, options)
+    if inertia_walk is None:
+        transition, jq = inertia_walk_psd(t, ecl, options)
+    else:
+        transition, jq = (np.asarray(a) for a in inertia_walk)
+    ve = field_error_variance_nT2(bref, r, options, mag_lat_deg)
+    if field_var_extra_nT2 is not None:
+        ve = ve + np.asarray(field_var_extra_nT2, float)
     prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind)
     kern = _reference_kernel if reference else _forward_kernel
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
@@ -896,6 +1223,106 @@ def _score(fw: ForwardPass) -> float:
     return float(np.mean(r * r / S + np.log(S)))
 
 
+def _scored_span_s(t_ns) -> float:
+    """Length of the stretch :func:`_score` uses (the second half of the window), s."""
+    return 0.5 * (int(t_ns[-1]) - int(t_ns[0])) * 1e-9
+
+
+def hypothesis_weights(scores, span_s: float, corr_s: float) -> np.ndarray:
+    """Posterior weights of initial hypotheses from their mean NLL per innovation ``scores``
+    (:func:`_score`), tempered for correlated innovations: the log-likelihood of a hypothesis is
+    ``-0.5 * score * n_eff`` with ``n_eff = 3 max(1, span_s / corr_s)`` independent innovations
+    (three axes, one per correlation time), not one per sample -- counting every sample would
+    make a 1e-3 nT-level preference look like certainty.  NaN scores (diverged runs) get 0."""
+    sc = np.asarray(scores, float)
+    n_eff = 3.0 * max(1.0, span_s / corr_s)
+    ll = np.where(np.isfinite(sc), -0.5 * sc * n_eff, -np.inf)
+    if not np.any(np.isfinite(ll)):
+        return np.full(sc.size, 1.0 / sc.size)
+    w = np.exp(ll - np.max(ll))
+    return w / w.sum()
+
+
+def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector):
+    """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
+    extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
+    first pass that lost lock is no basis for excluding data)."""
+    res = z - quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
+    bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
+    an = _detect.perpendicular_anomaly_nT(t, np.where(use[:, None], res, np.nan), bmod, detector.anomaly_window_s)
+    # expected scatter of the high-passed perpendicular residual: sensor + white reference error
+    # and the smoothed attitude uncertainty times the field (two perpendicular components)
+    bn = np.linalg.norm(bmod, axis=1)
+    sig = np.sqrt(2.0 * (noise_nT**2 + options.ref_white_nT**2)
+                  + (np.radians(sm.sigma_body_deg).mean(axis=1) * bn) ** 2 * 2.0)
+    lim = np.maximum(detector.anomaly_floor_nT, detector.anomaly_sigma * sig)
+    cus = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
+    flagged = _detect.dilate(t, (np.nan_to_num(an) > lim) | cus, detector.dilate_s) & use
+    for a, b in _detect.intervals(t, flagged):
+        if (b - a) * 1e-9 > detector.max_outage_s:
+            flagged[(t >= a) & (t <= b)] = False
+    return flagged
+
+
+def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOptions, mag_lat_deg=None) -> int:
+    """Index where the filter should start: 0, or, when the pass starts inside the auroral zone
+    (:func:`auroral_weight` >= 0.5), the first usable sample outside it -- if that leaves at least
+    ``init_window_s`` (or a quarter of the pass) of data after it."""
+    w = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg)
+    if w.size == 0 or w[0] < 0.5:
+        return 0
+    out = np.flatnonzero((w < 0.5) & np.asarray(usable, bool))
+    if out.size == 0:
+        return 0
+    k = int(out[0])
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    rest = t_s[-1] - t_s[k]
+    return k if rest >= min(opts.init_window_s, 0.25 * t_s[-1]) else 0
+
+
+def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndarray) -> ForwardPass:
+    """One :class:`ForwardPass` in time order from a backward-in-time pass ``fb`` (its first sample
+    is ``ff``'s first) and the forward pass ``ff``: the backward samples (all but the shared one)
+    reversed, momenta and their covariance terms sign-flipped (``T``); ``phi`` is zero there
+    (the backward pass's transitions run the other way)."""
+    def cat(a, b, kind=None):
+        a = a[1:][::-1]
+        if kind == "h":
+            a = -a
+        elif kind == "P":
+            a = a * T[None, :, None] * T[None, None, :]
+        elif kind == "phi":
+            a = np.zeros_like(a)
+        return np.concatenate([a, b])
+    return ForwardPass(t_ns=np.asarray(t_ns), layout=ff.layout, inertia_kgm2=ff.inertia_kgm2,
+                       q_pred=cat(fb.q_pred, ff.q_pred), h_pred=cat(fb.h_pred, ff.h_pred, "h"),
+                       par_pred=cat(fb.par_pred, ff.par_pred), q_filt=cat(fb.q_filt, ff.q_filt),
+                       h_filt=cat(fb.h_filt, ff.h_filt, "h"), par_filt=cat(fb.par_filt, ff.par_filt),
+                       P_pred=cat(fb.P_pred, ff.P_pred, "P"), P_filt=cat(fb.P_filt, ff.P_filt, "P"),
+                       phi=cat(fb.phi, ff.phi, "phi"), innov_nT=cat(fb.innov_nT, ff.innov_nT),
+                       s_pred_nT2=cat(fb.s_pred_nT2, ff.s_pred_nT2), cusum_g=cat(fb.cusum_g, ff.cusum_g),
+                       used=cat(fb.used, ff.used), tripped=cat(fb.tripped, ff.tripped),
+                       gated=cat(fb.gated, ff.gated), forced=cat(fb.forced, ff.forced))
+
+
+def _join_smoothed(sb, sf, T: np.ndarray):
+    """Time-ordered smoothed products from a backward-in-time segment and a forward one (see
+    :func:`_join_forward`)."""
+    from .smoother import Smoothed
+
+    def cat(a, b, sign=1.0):
+        return np.concatenate([sign * a[1:][::-1], b])
+    Pb = sb.P[1:][::-1] * T[None, :, None] * T[None, None, :]
+    return Smoothed(q_gcrs_from_body=cat(sb.q_gcrs_from_body, sf.q_gcrs_from_body),
+                    w_body_rad_s=cat(sb.w_body_rad_s, sf.w_body_rad_s, -1.0),
+                    h_body_Nms=cat(sb.h_body_Nms, sf.h_body_Nms, -1.0), par=cat(sb.par, sf.par),
+                    P=np.concatenate([Pb, sf.P]), sigma_body_deg=cat(sb.sigma_body_deg, sf.sigma_body_deg),
+                    spin_inertia_kgm2=cat(sb.spin_inertia_kgm2, sf.spin_inertia_kgm2),
+                    spin_inertia_sigma_kgm2=cat(sb.spin_inertia_sigma_kgm2, sf.spin_inertia_sigma_kgm2),
+                    field_error_gcrs_nT=cat(sb.field_error_gcrs_nT, sf.field_error_gcrs_nT),
+                    dipole_body_Am2=cat(sb.dipole_body_Am2, sf.dipole_body_Am2))
+
+
 def _converged_ns(t_ns, sigma_deg, limit_deg):
     ok = np.all(sigma_deg < limit_deg, axis=1)
     if not ok[-1]:
@@ -907,7 +1334,8 @@ def _converged_ns(t_ns, sigma_deg, limit_deg):
 def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, inertia_kgm2, kind: str,
              noise_nT: float, options: EstimatorOptions = EstimatorOptions(),
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
-             prior=None, converged_limit_deg: float = 2.0) -> Estimate:
+             prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
+             mag_lat_deg=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -915,6 +1343,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ``noise_nT`` the magnetometer white noise (1-sigma per axis).  ``q0 (4,)`` / ``w0_body_rad_s
     (3,)`` a known initial state at ``t_ns[0]`` (skips the initialiser); ``prior`` a
     :class:`recon.init.PriorOptions` from the mission ``[prior]`` section.
+    ``field_bias_cov_body_nT2 (3,3)``: covariance of a constant error of the calibrated body field
+    (the calibration's offset covariance, rotated to body); its poorly determined directions are
+    propagated into ``sigma_body_deg`` by central differences (a consider analysis, Bierman 1977
+    ch. VIII), as is the spread of initial hypotheses the data cannot tell apart.  ``mag_lat_deg
+    (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).
     """
     from . import init as _init
     from .smoother import rts
@@ -931,7 +1364,22 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 + (", field-model error (GM)" if lay.i_e >= 0 else "")
                 + (", residual dipole" if lay.i_m >= 0 else ""))
     dip_in = None if dipole_Am2 is None else dip
-    common = dict(layout=lay, kind=kind, noise_nT=noise_nT, options=options, dipole_Am2=dip_in)
+    mlat = None if mag_lat_deg is None else np.asarray(mag_lat_deg, float)
+    ks = 0
+    if q0 is None and not (prior is not None and prior.has_attitude) and options.quiet_start:
+        ks = quiet_start_index(t, bref, r, use, options, mlat)
+        if ks > 0:
+            msgs.append(f"pass starts in the auroral zone: the filter starts where it leaves it (t0+{(t[ks] - t[0]) * 1e-9:.0f} "
+                        "s), runs forward to the end, and then backward in time to the start from the smoothed state there")
+    vx = np.zeros(t.size)
+    if ks == 0 and q0 is None and lay.i_e >= 0:
+        vx = initial_auroral_variance_nT2(t, bref, r, options, mlat)
+        if vx[0] > 0:
+            msgs.append(f"pass starts in the auroral zone and stays in it: field-error sigma +{options.initial_auroral_sigma_nT:.0f} nT "
+                        f"for the first {(t[np.flatnonzero(vx > 0)[-1]] - t[0]) * 1e-9:.0f} s")
+    common = dict(layout=lay, kind=kind, noise_nT=noise_nT, options=options)
+    fs = slice(ks, None)
+    trans_all, jq_all = inertia_walk_psd(t, ecl, options)
 
     if q0 is not None:
         w = np.zeros(3) if w0_body_rad_s is None else np.asarray(w0_body_rad_s, float)
@@ -941,58 +1389,121 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             msgs.append(sf.message)
         hyps = [_init.Hypothesis(np.asarray(q0, float), w, math.radians(5.0), 1e-3, "given")]
     else:
-        hyps, m = _init.hypotheses(t, z, bref, r, use, inr, kind, options.init_window_s, prior)
+        hyps, m = _init.hypotheses(t[fs], z[fs], bref[fs], r[fs], use[fs], inr, kind, options.init_window_s, prior)
         msgs.extend(m)
+    weights = np.ones(1)
+    alts: list = []
     if len(hyps) > 1 and options.init_hypotheses:
-        win = (t - t[0]) * 1e-9 <= options.init_window_s
+        tf = t[fs]
+        win = (tf - tf[0]) * 1e-9 <= options.init_window_s
         if win.sum() < 10:
             win[:] = True
         scores = []
         for hy in hyps:
-            fw = run_forward(t[win], z[win], bref[win], r[win], ecl[win], use[win], inr, q0=hy.q_gcrs_from_body,
-                             w0_body_rad_s=hy.w_body_rad_s,
+            fw = run_forward(tf[win], z[fs][win], bref[fs][win], r[fs][win], ecl[fs][win], use[fs][win], inr,
+                             q0=hy.q_gcrs_from_body, w0_body_rad_s=hy.w_body_rad_s,
                              P0=_hypothesis_P0(hy, lay, inr, hy.att_sigma_rad, hy.rate_sigma_rad_s, options),
-                             detector=replace(detector, enabled=False),
-                             **{**common, "dipole_Am2": None if dip_in is None else dip_in[win]})
+                             detector=replace(detector, enabled=False), field_var_extra_nT2=vx[fs][win],
+                             dipole_Am2=None if dip_in is None else dip_in[fs][win],
+                             inertia_walk=(trans_all[fs][win], jq_all[fs][win]),
+                             mag_lat_deg=None if mlat is None else mlat[fs][win], **common)
             scores.append(_score(fw))
         best = int(np.nanargmin(scores))
+        weights = hypothesis_weights(scores, _scored_span_s(tf[win]), options.hypothesis_corr_s)
         msgs.append("hypothesis scores (mean NLL per innovation, lower is better): "
-                    + ", ".join(f"{h.label}={s:.3f}" for h, s in zip(hyps, scores))
+                    + ", ".join(f"{h.label}={s:.3f} (weight {w:.3f})" for h, s, w in zip(hyps, scores, weights))
                     + f"; chose '{hyps[best].label}'")
+        alts = [(hyps[i], float(weights[i])) for i in range(len(hyps))
+                if i != best and weights[i] >= options.hypothesis_min_weight]
         hy = hyps[best]
     else:
         hy = hyps[0]
-    att0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hy.att_sigma_rad
-    rate0 = options.rate_sigma0_rad_s if options.rate_sigma0_rad_s > 0 else hy.rate_sigma_rad_s
 
-    P0 = _hypothesis_P0(hy, lay, inr, att0, rate0, options)
+    def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True):
+        """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
+        increasing time, or decreasing: then time runs backward and the rates change sign)."""
+        tt = t[idx] if idx[-1] >= idx[0] else 2 * t[idx[0]] - t[idx]
+        arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
+        dseg = None if dip_in is None else dip_in[idx]
 
-    def one_pass(use_mask):
-        fw = run_forward(t, z, bref, r, ecl, use_mask, inr, q0=hy.q_gcrs_from_body, w0_body_rad_s=hy.w_body_rad_s,
-                         P0=P0, detector=detector, **common)
-        return fw, rts(fw)
+        def once(u):
+            tr = trans_all[idx]
+            if idx[-1] < idx[0]:  # backward in time: the reset belongs to the sample before the change
+                tr = np.concatenate([[False], trans_all[idx[:-1]]])
+            fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
+                             field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
+                             mag_lat_deg=None if mlat is None else mlat[idx], **common)
+            return fw, rts(fw)
 
-    fw, sm = one_pass(use)
-    flagged = np.zeros(t.size, bool)
-    if detector.enabled and detector.second_pass:
-        res = z - quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
-        bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
-        an = _detect.perpendicular_anomaly_nT(t, np.where(use[:, None], res, np.nan), bmod, detector.anomaly_window_s)
-        # expected scatter of the high-passed perpendicular residual: sensor + white reference error
-        # and the smoothed attitude uncertainty times the field (two perpendicular components)
-        bn = np.linalg.norm(bmod, axis=1)
-        sig = np.sqrt(2.0 * (noise_nT**2 + options.ref_white_nT**2)
-                      + (np.radians(sm.sigma_body_deg).mean(axis=1) * bn) ** 2 * 2.0)
-        lim = np.maximum(detector.anomaly_floor_nT, detector.anomaly_sigma * sig)
-        cus = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
-        flagged = _detect.dilate(t, (np.nan_to_num(an) > lim) | cus, detector.dilate_s) & use
-        # a first pass that lost lock is no basis for excluding data: keep only short runs
-        for a, b in _detect.intervals(t, flagged):
-            if (b - a) * 1e-9 > detector.max_outage_s:
-                flagged[(t >= a) & (t <= b)] = False
-        msgs.append(f"second pass: {int(flagged.sum())} samples flagged (perpendicular anomaly > {np.median(lim):.1f} nT "
-                    f"or CUSUM run); re-running without them")
-        fw, sm = one_pass(use & ~flagged)
+        u0 = use_mask[idx]
+        fw, sm = once(u0)
+        fl = np.zeros(idx.size, bool)
+        if second and det.enabled and det.second_pass:
+            fl = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det)
+            fw, sm = once(u0 & ~fl)
+        return fw, sm, fl
+
+    def solve(hyp, use_mask=use, zz=z, det=detector, second=True):
+        """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
+        when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start."""
+        a0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hyp.att_sigma_rad
+        r0 = options.rate_sigma0_rad_s if options.rate_sigma0_rad_s > 0 else hyp.rate_sigma_rad_s
+        fw, sm, fl = segment(np.arange(ks, t.size), use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
+                             _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second)
+        if ks == 0:
+            return fw, sm, fl
+        T = np.ones(lay.n)
+        T[3:6] = -1.0  # momentum error changes sign with time
+        P_b = sm.P[0] * T[:, None] * T[None, :]
+        fb, sb, flb = segment(np.arange(ks, -1, -1), use_mask, zz, det, sm.q_gcrs_from_body[0],
+                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second)
+        return _join_forward(fb, fw, T, t), _join_smoothed(sb, sm, T), np.concatenate([flb[1:][::-1], fl])
+
+    def detect_and_rerun(hyp):
+        fw, sm, flagged = solve(hyp)
+        if hyp is hy and detector.enabled and detector.second_pass:
+            msgs.append(f"second pass: {int(flagged.sum())} samples flagged (perpendicular anomaly or CUSUM "
+                        "run); re-running without them")
+        return fw, sm, flagged
+
+    fw, sm, flagged = detect_and_rerun(hy)
+    # covariance terms the filter does not carry: the spread of initial hypotheses the data cannot
+    # tell apart, and the calibration offsets the field magnitude did not determine
+    extra = np.zeros((t.size, 3, 3))
+    if alts:
+        wsum = weights[best] + sum(w for _, w in alts)
+        for hyp, w in alts:
+            _, sm_a, _ = detect_and_rerun(hyp)
+            d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))
+            extra += (w / wsum) * d[:, :, None] * d[:, None, :]
+            msgs.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w / wsum:.2f}) "
+                        f"ends {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.1f} deg RMS from the chosen "
+                        "one; that spread is added to the reported covariance")
+    if field_bias_cov_body_nT2 is not None:
+        cb = np.asarray(field_bias_cov_body_nT2, float)
+        lam, vec = np.linalg.eigh(0.5 * (cb + cb.T))
+        nodet = replace(detector, enabled=False)
+        # a direction matters when its field-equivalent angle is not small against the attitude
+        # sigma (a spin-axis offset on a narrow sweep moves the axis ~20x that angle; 5 nT on a
+        # 40,000 nT pointer does nothing the covariance would show)
+        bmed = float(np.nanmedian(np.linalg.norm(bref[use], axis=1))) if use.any() else 1.0
+        sig_med = float(np.median(np.radians(sm.sigma_body_deg)))
+        for i in range(3):
+            sd = math.sqrt(max(lam[i], 0.0))
+            if sd < options.consider_bias_min_nT or sd / bmed < 0.25 * sig_med:
+                continue
+            dz = sd * vec[:, i]
+            _, sp, _ = solve(hy, fw.used, z + dz, nodet, second=False)
+            _, sn, _ = solve(hy, fw.used, z - dz, nodet, second=False)
+            d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(sn.q_gcrs_from_body), sp.q_gcrs_from_body))
+            extra += d[:, :, None] * d[:, None, :]
+            msgs.append(f"calibration offset direction {np.array2string(vec[:, i], precision=2)} (body, 1-sigma "
+                        f"{sd:.1f} nT) moves the attitude by {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.3f} "
+                        "deg RMS: added to the reported covariance")
+    sigma_body_deg = sm.sigma_body_deg
+    if np.any(extra):
+        Pa = sm.P[:, 0:3, 0:3] + extra
+        sigma_body_deg = np.degrees(np.sqrt(np.maximum(np.stack([Pa[:, i, i] for i in range(3)], 1), 0.0)))
     disturbed = (use & ~fw.used) | flagged
     q_s = sm.q_gcrs_from_body
     res = z - quat_rotate(quat_conj(q_s), bref)
@@ -1024,7 +1535,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     for m in msgs:
         log.info(m)
     inr_f = fw.inertia_series("filt")
-    return Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=sm.w_body_rad_s, sigma_body_deg=sm.sigma_body_deg,
+    return Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=sm.w_body_rad_s, sigma_body_deg=sigma_body_deg,
                     spin_inertia_kgm2=sm.spin_inertia_kgm2, spin_inertia_sigma_kgm2=sm.spin_inertia_sigma_kgm2,
                     residual_body_nT=res, field_error_gcrs_nT=sm.field_error_gcrs_nT, dipole_body_Am2=sm.dipole_body_Am2,
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,

@@ -45,7 +45,7 @@ from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
 from .mekf import Estimate, EstimatorOptions, estimate
 from .orbit import Ephemeris, orbit_gcrs
-from .rotations import quat_conj, quat_rotate
+from .rotations import quat_conj, quat_rotate, quat_to_dcm
 from .sun import shadow, sun_gcrs_km
 from .time import EOP, load_eop
 
@@ -258,6 +258,36 @@ def body_field(inp: PassInputs, cal: Calibration) -> np.ndarray:
     return quat_rotate(inp.mission.magnetometer.sensor_to_body, b_sensor)
 
 
+def offset_cov_body_nT2(inp: PassInputs, cal: Calibration) -> np.ndarray:
+    """(3,3) nT^2 covariance of the constant body-frame field error a calibration offset error
+    makes: ``b_body = R G (raw - o)``, so ``C_b = R G C_o G^T R^T`` with ``C_o`` the offset block
+    of the calibration covariance (its diagonal when the fit did not report one)."""
+    names = tuple(cal.param_names)
+    keys = ("offset_x", "offset_y", "offset_z")
+    if cal.covariance is not None and all(k in names for k in keys):
+        ix = [names.index(k) for k in keys]
+        c_o = np.asarray(cal.covariance, float)[np.ix_(ix, ix)]
+    else:
+        c_o = np.diag(np.asarray(cal.offset_sigma, float) ** 2)
+    m = quat_to_dcm(inp.mission.magnetometer.sensor_to_body) @ np.asarray(cal.gain, float)
+    return m @ c_o @ m.T
+
+
+def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
+    """(N,) geomagnetic (centred-dipole) latitude of the satellite, deg: ``asin(r_hat . m_hat)``
+    with ``m_hat`` the IGRF dipole axis (g10, g11, h11) at the pass's median epoch, both ITRS."""
+    from .field import coefficients_at
+    from .time import decimal_year
+
+    t_ns = inp.telemetry.t_ns
+    g, h = coefficients_at(float(np.median(decimal_year(t_ns))), nmax=1)
+    m_hat = -np.array([g[1, 1], h[1, 1], g[1, 0]])
+    m_hat /= np.linalg.norm(m_hat)
+    r = inp.ephemeris.r_itrs_km
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.degrees(np.arcsin(np.clip((r @ m_hat) / np.linalg.norm(r, axis=1), -1.0, 1.0)))
+
+
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
                    w0_body_rad_s=None) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3)."""
@@ -276,7 +306,8 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     noise = math.hypot(m.magnetometer.noise_nT, 0.0)
     est = estimate(tm.t_ns, np.where(use[:, None], z, np.nan), inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km,
                    inp.eclipse, use, m.inertia, m.kind, noise, options=est_opt, detector=det_opt,
-                   dipole_Am2=tm.dipole_Am2, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior)
+                   dipole_Am2=tm.dipole_Am2, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
+                   field_bias_cov_body_nT2=offset_cov_body_nT2(inp, cal), mag_lat_deg=geomagnetic_latitude_deg(inp))
     return est
 
 
