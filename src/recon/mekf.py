@@ -84,7 +84,8 @@ class EstimatorOptions:
 
     # process noise (continuous PSDs, thesis 5.4.2)
     att_noise_rad_rtHz: float = 1e-6          # small stabilising noise on attitude
-    torque_noise_Nm_rtHz: float = -1.0        # unmodelled input torques; < 0: auto (spinner 1e-4, else 1e-5)
+    torque_noise_Nm_rtHz: float = -1.0        # unmodelled input torques; < 0: auto (spinner, gravity_gradient
+                                              # 1e-4, else 1e-5)
     inertia_noise_kgm2_rtHz: float = 0.0      # random-constant inertia (thesis eq. 7.7)
     inertia_rel_sigma: float = 0.02           # 1-sigma relative error of the nominal principal moments,
                                               # mapped to torque noise (thesis 5.4.2)
@@ -161,7 +162,9 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
     outages, a gravity-gradient pointer's yaw does not)."""
     kw = {}
     if options.torque_noise_Nm_rtHz < 0:
-        kw["torque_noise_Nm_rtHz"] = 1e-4 if kind == "spinner" else 1e-5
+        # gravity_gradient 1e-4: orsted 6 seeds, within 3 sigma 73 -> 84 %, yaw 2.46 -> 2.36 deg
+        # (3e-5: 76 %, 3e-4: 69 % and twice the error)
+        kw["torque_noise_Nm_rtHz"] = 1e-4 if kind in ("spinner", "gravity_gradient") else 1e-5
     if options.outage_att_noise_rad_rtHz < 0:
         kw["outage_att_noise_rad_rtHz"] = 0.0 if kind == "spinner" else 5e-3
     if options.auroral_field_sigma_nT < 0:
@@ -1323,19 +1326,28 @@ def _join_smoothed(sb, sf, T: np.ndarray):
                     dipole_body_Am2=cat(sb.dipole_body_Am2, sf.dipole_body_Am2))
 
 
-def _converged_ns(t_ns, sigma_deg, limit_deg):
-    ok = np.all(sigma_deg < limit_deg, axis=1)
-    if not ok[-1]:
+CONVERGED_FRACTION = 0.9
+
+
+def _converged_ns(t_ns, sigma_deg, limit_deg, frac: float = CONVERGED_FRACTION):
+    """First time from which the attitude 1-sigma ``sigma_deg (N,3)`` is below ``limit_deg``
+    (scalar or (3,)) on every axis at that sample and on at least ``frac`` of the samples after it
+    (outages inside disturbances may exceed it briefly); None if there is no such time."""
+    ok = np.all(sigma_deg < np.asarray(limit_deg, float), axis=1)
+    n = ok.size
+    if n == 0:
         return None
-    bad = np.flatnonzero(~ok)
-    return int(t_ns[0]) if bad.size == 0 else int(t_ns[min(bad[-1] + 1, len(t_ns) - 1)])
+    # fraction of ok samples in ok[k:], for every k
+    suffix = np.cumsum(ok[::-1])[::-1] / (n - np.arange(n))
+    good = np.flatnonzero(ok & (suffix >= frac))
+    return None if good.size == 0 else int(t_ns[good[0]])
 
 
 def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, inertia_kgm2, kind: str,
              noise_nT: float, options: EstimatorOptions = EstimatorOptions(),
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
-             mag_lat_deg=None) -> Estimate:
+             mag_lat_deg=None, exclude=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1347,7 +1359,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     (the calibration's offset covariance, rotated to body); its poorly determined directions are
     propagated into ``sigma_body_deg`` by central differences (a consider analysis, Bierman 1977
     ch. VIII), as is the spread of initial hypotheses the data cannot tell apart.  ``mag_lat_deg
-    (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).
+    (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).  ``exclude (N,)`` samples
+    already found disturbed (by an earlier estimate of the same pass): not used, reported as
+    disturbed, and the second detection pass is skipped.
     """
     from . import init as _init
     from .smoother import rts
@@ -1459,7 +1473,12 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                               -sm.w_body_rad_s[0], P_b, sm.par[0], second=second)
         return _join_forward(fb, fw, T, t), _join_smoothed(sb, sm, T), np.concatenate([flb[1:][::-1], fl])
 
+    excl = np.zeros(t.size, bool) if exclude is None else (np.asarray(exclude, bool) & use)
+
     def detect_and_rerun(hyp):
+        if exclude is not None:  # flags from an earlier estimate of the same pass: no second pass
+            fw, sm, _ = solve(hyp, use & ~excl, second=False)
+            return fw, sm, excl.copy()
         fw, sm, flagged = solve(hyp)
         if hyp is hy and detector.enabled and detector.second_pass:
             msgs.append(f"second pass: {int(flagged.sum())} samples flagged (perpendicular anomaly or CUSUM "
@@ -1525,12 +1544,17 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             events.append(Event("eclipse_transition", int(t[k]), int(t[k]),
                                 f"eclipse {'entry' if ecl[k] else 'exit'}: inertia covariance reset"))
     sig_f = np.degrees(np.sqrt(np.maximum(np.stack([fw.P_filt[:, i, i] for i in range(3)], 1), 0)))
-    conv = _converged_ns(t, sig_f, converged_limit_deg)
+    lim = np.full(3, converged_limit_deg)
+    if kind == "gravity_gradient":
+        lim[int(np.argmin(inr))] *= 2.0  # yaw about the boom: twice the roll/pitch limit (Orsted: 2/2/4 deg)
+    conv = _converged_ns(t, sig_f, lim)
+    lim_s = "/".join(f"{x:g}" for x in lim)
     if conv is None:
-        msgs.append(f"WARNING: forward filter did not converge (attitude sigma stays above {converged_limit_deg} deg)")
+        msgs.append(f"WARNING: forward filter did not converge (attitude 1-sigma never stays below {lim_s} deg "
+                    f"on {100 * CONVERGED_FRACTION:.0f} % of the later samples)")
     else:
-        msgs.append(f"forward filter converged {(conv - t[0]) * 1e-9:.0f} s after start "
-                    f"(attitude 1-sigma < {converged_limit_deg} deg from then on)")
+        msgs.append(f"forward filter converged {(conv - t[0]) * 1e-9:.0f} s after start (attitude 1-sigma < {lim_s} "
+                    f"deg about body x/y/z, and so on >= {100 * CONVERGED_FRACTION:.0f} % of the samples after it)")
     msgs.append(f"used {int(fw.used.sum())}/{int(use.sum())} usable samples; {int(disturbed.sum())} flagged disturbed")
     for m in msgs:
         log.info(m)

@@ -289,8 +289,9 @@ def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
 
 
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
-                   w0_body_rad_s=None) -> Estimate:
-    """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3)."""
+                   w0_body_rad_s=None, exclude=None) -> Estimate:
+    """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
+    ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass)."""
     m = inp.mission
     est_opt = _options(EstimatorOptions, m, "estimator")
     det_opt = _options(DetectorOptions, m, "detector")
@@ -307,7 +308,8 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     est = estimate(tm.t_ns, np.where(use[:, None], z, np.nan), inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km,
                    inp.eclipse, use, m.inertia, m.kind, noise, options=est_opt, detector=det_opt,
                    dipole_Am2=tm.dipole_Am2, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
-                   field_bias_cov_body_nT2=offset_cov_body_nT2(inp, cal), mag_lat_deg=geomagnetic_latitude_deg(inp))
+                   field_bias_cov_body_nT2=offset_cov_body_nT2(inp, cal), mag_lat_deg=geomagnetic_latitude_deg(inp),
+                   exclude=exclude)
     return est
 
 
@@ -483,8 +485,10 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                          "than by the scalar one; keeping the scalar calibration")
             else:
                 # re-estimate with the refined calibration, starting from the converged state
+                # (the disturbance flags of the first estimate are kept: a calibration change of a
+                # fraction of a sigma does not move field-aligned currents)
                 est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[0],
-                                      w0_body_rad_s=est.w_body_rad_s[0])
+                                      w0_body_rad_s=est.w_body_rad_s[0], exclude=est.disturbed)
                 both = est.used & est2.used
                 r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
                 if est2.converged_ns is not None and r2 <= r1:
