@@ -89,7 +89,9 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     sig = np.stack([np.asarray(a[f"sigma_{c}_deg"], float) for c in "xyz"], 1)
     err_deg = attitude_error_body_deg(q_est, q_true)
     e = np.radians(err_deg)
-    P = np.asarray(captured[-1].smoothed.P)[:, :3, :3]
+    est = captured[-1]
+    # the reported attitude covariance (smoothed block + hypothesis-mixture and consider terms)
+    P = np.asarray(est.attitude_cov_rad2 if est.attitude_cov_rad2 is not None else est.smoothed.P[:, :3, :3])
     # a covariance block that is not finite and positive definite gives no NEES (counted)
     pd = np.all(np.isfinite(P.reshape(len(P), -1)), axis=1)
     pd[pd] = np.linalg.eigvalsh(P[pd]).min(axis=1) > 0

@@ -54,7 +54,10 @@ class DetectorOptions:
                                    # "on" | "off" | "auto" (spinners only: measured on the simulator, a
                                    # pointer's yaw absorbs the FAC, a spinner loses its phase without it)
     deweight_after_s: float = 0.0  # ... once no full-weight update for this long
-    deweight_factor: float = 1.0   # ... with variance R + factor * max(s1^2, innovation^2)
+    deweight_factor: float = 4.0   # ... with variance R + factor * max(s1^2, innovation^2)
+    deweight_hold_axis: bool = True  # ... and, for a spinner, only on phase and spin rate: minutes of
+                                     # FAC pulled the spin axis 0.1-0.2 deg otherwise, and the smoother
+                                     # spread that over the whole pass (freja 600 s seed 15)
     rewind: bool = True            # on an alarm, restart from the state at the change point
     rewind_max_s: float = 120.0    # ... if it is at most this far back
     nis_window_s: float = 120.0    # window of the innovation-consistency (divergence) monitor

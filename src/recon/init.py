@@ -119,18 +119,31 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
     return np.stack([rr * np.cos(phi), rr * np.sin(phi), z], axis=1)
 
 
-def _refine_axis(s, A, c, iters=20):
-    """Gauss-Newton on the unit sphere for min |A s - c|^2."""
+def _refine_axis(s, A, c, iters=200):
+    """Gauss-Newton on the unit sphere for min |A s - c|^2, with step halving: a step is taken
+    only if it lowers the cost, so the result is never worse than the start (plain Gauss-Newton
+    oscillates when the field sweeps close to the axis)."""
+    cost = float(np.mean((A @ s - c) ** 2))
     for _ in range(iters):
         e1 = _unit(np.cross(s, [1.0, 0, 0] if abs(s[0]) < 0.9 else [0, 1.0, 0]))
         e2 = np.cross(s, e1)
         res = A @ s - c
         Jm = np.stack([A @ e1, A @ e2], axis=1)
         step, *_ = np.linalg.lstsq(Jm, -res, rcond=None)
-        s = _unit(s + step[0] * e1 + step[1] * e2)
-        if np.linalg.norm(step) < 1e-12:
+        lam = 1.0
+        for _ in range(12):
+            s_new = _unit(s + lam * (step[0] * e1 + step[1] * e2))
+            c_new = float(np.mean((A @ s_new - c) ** 2))
+            if c_new < cost:
+                break
+            lam *= 0.5
+        else:
+            break  # no descent along the Gauss-Newton direction: at a minimum
+        moved = lam * float(np.hypot(step[0], step[1]))
+        s, cost = s_new, c_new
+        if moved < 1e-12:
             break
-    return s, float(np.sqrt(np.mean((A @ s - c) ** 2)))
+    return s, float(np.sqrt(cost))
 
 
 # largest rms of the direction-cosine fit (a fixed inertial spin axis) for a coherent spin:
@@ -288,7 +301,11 @@ def _axis_minima(A, c, grid=None):
     grid = _fibonacci_sphere(AXIS_GRID) if grid is None else grid
     cost = np.maximum(_axis_cost_grid(A, c, grid), 0.0)
     order = np.argsort(cost)
-    lim = cost[order[0]] * AXIS_MINIMA_RMS_RATIO**2 + 1e-12
+    # on near-exact data the grid cost next to a minimum is set by the grid spacing h, not by the
+    # fit: allow lambda_max(A^T A / N) h^2 on top, then judge the minima by their refined rms
+    h = math.sqrt(4.0 * math.pi / grid.shape[0])
+    lam_max = float(np.linalg.eigvalsh(A.T @ A / len(c))[-1])
+    lim = cost[order[0]] * AXIS_MINIMA_RMS_RATIO**2 + lam_max * h * h + 1e-12
     cs = math.cos(math.radians(AXIS_MINIMA_SEP_DEG))
     seeds: list[np.ndarray] = []
     for i in order[:5000]:
@@ -303,6 +320,8 @@ def _axis_minima(A, c, grid=None):
         if all(float(s @ x) < math.cos(math.radians(1.0)) for x, _ in out):
             out.append((s, rms))
     out.sort(key=lambda x: x[1])
+    best = out[0][1]
+    out = [m for m in out if m[1] <= AXIS_MINIMA_RMS_RATIO * best + 1e-9]
     return out[:AXIS_MINIMA_MAX]
 
 

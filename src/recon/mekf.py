@@ -69,7 +69,7 @@ from .dynamics import (
     nb_rotvec_quat,
     _inertia_torque_psd3,
 )
-from .errors import InputError
+from .errors import ConvergenceError, InputError
 from .rotations import quat_conj, quat_multiply, quat_positive, quat_rotate, quat_to_rotvec
 
 log = logging.getLogger(__name__)
@@ -327,6 +327,7 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         0.0 if kind == "spinner" else 1.0,                # 26 weight of the gyroscopic inertia-error torque
         det.deweight_factor,                              # 27 H1-update variance multiplier
         *_aero_psd(opts, inertia),                        # 28-30 slow torque PSD per body axis
+        1.0 if kind == "spinner" and det.deweight_hold_axis else 0.0,  # 31 H1 updates hold the spin axis
     ], dtype=np.float64)
     return p
 
@@ -556,6 +557,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
             ident = False
     use_gg = prm[10] > 0.5
     det_on = prm[11] > 0.5
+    hold_axis = prm[31] > 0.5
     Rm = prm[6]
     llr0 = 0.5 * np.log(1.0 / prm[15])
     qc = nb_process_noise_diag(lay2, prm[0], prm[1], prm[2], prm[3], prm[4])
@@ -704,7 +706,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                 s_pred[k, i] = S[i]
             dewt = False
             use = True
-            if det_on and k <= block_until:
+            if det_on and (k <= block_until or usable[k] == 2):
                 # re-run after a rewind: the stretch from the change point to the alarm
                 tripped[k] = True
                 use = False
@@ -800,6 +802,18 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                         e -= Hm[i, b] * dx[b]
                     for a in range(n):
                         K[a] = v[a] / s
+                    if dewt and hold_axis:
+                        # H1-variance update of a spinner: phase, spin rate and inertia only; the
+                        # spin-axis direction (tilt, transverse momentum) and the field-error
+                        # states are held (a Schmidt update, exact in the Joseph form below)
+                        for a in range(3):
+                            if a != s_ax:
+                                K[a] = 0.0
+                                K[3 + a] = 0.0
+                            if i_e >= 0:
+                                K[i_e + a] = 0.0  # a field-error state that took up the FAC would
+                                # pull the axis once full updates resume
+                    for a in range(n):
                         dx[a] += K[a] * e
                     # Joseph form (I - K h^T) P (I - K h^T)^T + R K K^T = P - K v^T - v K^T + s K K^T;
                     # each element is the same expression as its mirror (exactly symmetric)
@@ -930,7 +944,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inert
             def h1_variance():
                 return Rm + prm[27] * np.maximum(np.maximum(S, prm[14]) * prm[15], res**2)
             long_trip = prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]
-            if prm[11] > 0.5 and k <= block_until:
+            if prm[11] > 0.5 and (k <= block_until or usable[k] == 2):
                 trip, use = True, False
                 if long_trip:
                     dewt, Rk = True, h1_variance()
@@ -966,6 +980,12 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inert
                     hv = H[i]
                     s = hv @ P @ hv + Rk[i]
                     K = P @ hv / s
+                    if dewt and prm[31] > 0.5:  # spinner H1 update: hold the axis and the field error
+                        for a in range(3):
+                            if a != layout[4]:
+                                K[a] = K[3 + a] = 0.0
+                            if i_e >= 0:
+                                K[i_e + a] = 0.0
                     dx = dx + K * (res[i] - hv @ dx)
                     IKH = np.eye(n) - np.outer(K, hv)
                     P = IKH @ P @ IKH.T + Rk[i] * np.outer(K, K)
@@ -1101,7 +1121,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
                 layout: Layout | None = None, kind: str = "free", noise_nT: float = 1.0,
                 options: EstimatorOptions = EstimatorOptions(), detector: DetectorOptions = DetectorOptions(),
                 dipole_Am2=None, par0=None, reference: bool = False, field_var_extra_nT2=None,
-                inertia_walk=None, mag_lat_deg=None) -> ForwardPass:
+                inertia_walk=None, mag_lat_deg=None, flagged=None) -> ForwardPass:
     """Forward MEKF pass over ``N`` samples.
 
     Inputs: ``t_ns (N,)`` int64 UTC ns; ``b_body_meas_nT (N,3)`` calibrated field, body;
@@ -1112,7 +1132,9 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     ``field_var_extra_nT2 (N,)`` is added to the field-error variance of each sample;
     ``inertia_walk`` = ``(transition, jq)`` replaces :func:`inertia_walk_psd` of these samples
     (a segment of a longer pass keeps the pass's eclipse transitions and thermal-lag windows);
-    ``mag_lat_deg (N,)`` geomagnetic latitude for the auroral zone (see :func:`auroral_weight`).
+    ``mag_lat_deg (N,)`` geomagnetic latitude for the auroral zone (see :func:`auroral_weight`);
+    ``flagged (N,)`` usable samples already found disturbed: treated like a CUSUM alarm (not
+    used; with ``deweight`` an H1-variance update, for a spinner on phase and rate only).
     """
     t, z, bref, r, ecl, use, inr, dip = _check_inputs(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km,
                                                       eclipse, usable, inertia_kgm2, dipole_Am2)
@@ -1142,8 +1164,15 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
         ve = ve + np.asarray(field_var_extra_nT2, float)
     prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind)
     kern = _reference_kernel if reference else _forward_kernel
+    use_code = use.astype(np.int8)  # 0 unusable, 1 usable, 2 usable but flagged disturbed
+    if flagged is not None:
+        fl = np.asarray(flagged, bool) & use
+        if _deweight_on(detector, kind):
+            use_code[fl] = 2
+        else:  # no H1 updates: the flagged samples are simply not used (bridged on the dynamics)
+            use_code[fl] = 0
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
-                np.ascontiguousarray(dip), use, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
+                np.ascontiguousarray(dip), use_code, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
                 np.ascontiguousarray(P0, dtype=float), prm)
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
@@ -1206,6 +1235,8 @@ class Estimate:
     converged_ns: int | None
     forward: ForwardPass = field(repr=False)
     smoothed: object = field(repr=False)
+    attitude_cov_rad2: np.ndarray | None = field(default=None, repr=False)  # (N,3,3) body, rad^2: the
+    # smoothed attitude block plus the mixture and consider terms (what sigma_body_deg reports)
 
 
 def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
@@ -1422,6 +1453,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                              inertia_walk=(trans_all[fs][win], jq_all[fs][win]),
                              mag_lat_deg=None if mlat is None else mlat[fs][win], **common)
             scores.append(_score(fw))
+        if not np.any(np.isfinite(scores)):
+            raise ConvergenceError("cannot initialise the attitude: every initial hypothesis ("
+                                   + ", ".join(h.label for h in hyps) + ") diverged in the filter over the first "
+                                   f"{options.init_window_s:.0f} s; check [spacecraft] kind and inertia_kgm2 and the "
+                                   "calibration, or give [prior] q_gcrs_from_body_xyzw")
         best = int(np.nanargmin(scores))
         weights = hypothesis_weights(scores, _scored_span_s(tf[win]), options.hypothesis_corr_s)
         msgs.append("hypothesis scores (mean NLL per innovation, lower is better): "
@@ -1433,51 +1469,51 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     else:
         hy = hyps[0]
 
-    def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True):
+    def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None):
         """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
         increasing time, or decreasing: then time runs backward and the rates change sign)."""
         tt = t[idx] if idx[-1] >= idx[0] else 2 * t[idx[0]] - t[idx]
         arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
         dseg = None if dip_in is None else dip_in[idx]
 
-        def once(u):
+        def once(u, fl=None):
             tr = trans_all[idx]
             if idx[-1] < idx[0]:  # backward in time: the reset belongs to the sample before the change
                 tr = np.concatenate([[False], trans_all[idx[:-1]]])
             fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
                              field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
-                             mag_lat_deg=None if mlat is None else mlat[idx], **common)
+                             mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl, **common)
             return fw, rts(fw)
 
         u0 = use_mask[idx]
-        fw, sm = once(u0)
+        fw, sm = once(u0, None if flags is None else flags[idx])
         fl = np.zeros(idx.size, bool)
         if second and det.enabled and det.second_pass:
             fl = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det)
-            fw, sm = once(u0 & ~fl)
+            fw, sm = once(u0, fl)
         return fw, sm, fl
 
-    def solve(hyp, use_mask=use, zz=z, det=detector, second=True):
+    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None):
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
         when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start."""
         a0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hyp.att_sigma_rad
         r0 = options.rate_sigma0_rad_s if options.rate_sigma0_rad_s > 0 else hyp.rate_sigma_rad_s
         fw, sm, fl = segment(np.arange(ks, t.size), use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
-                             _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second)
+                             _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags)
         if ks == 0:
             return fw, sm, fl
         T = np.ones(lay.n)
         T[3:6] = -1.0  # momentum error changes sign with time
         P_b = sm.P[0] * T[:, None] * T[None, :]
         fb, sb, flb = segment(np.arange(ks, -1, -1), use_mask, zz, det, sm.q_gcrs_from_body[0],
-                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second)
+                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags)
         return _join_forward(fb, fw, T, t), _join_smoothed(sb, sm, T), np.concatenate([flb[1:][::-1], fl])
 
     excl = np.zeros(t.size, bool) if exclude is None else (np.asarray(exclude, bool) & use)
 
     def detect_and_rerun(hyp):
         if exclude is not None:  # flags from an earlier estimate of the same pass: no second pass
-            fw, sm, _ = solve(hyp, use & ~excl, second=False)
+            fw, sm, _ = solve(hyp, use, second=False, flags=excl)
             return fw, sm, excl.copy()
         fw, sm, flagged = solve(hyp)
         if hyp is hy and detector.enabled and detector.second_pass:
@@ -1520,8 +1556,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                         f"{sd:.1f} nT) moves the attitude by {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.3f} "
                         "deg RMS: added to the reported covariance")
     sigma_body_deg = sm.sigma_body_deg
+    Pa = sm.P[:, 0:3, 0:3] + extra
     if np.any(extra):
-        Pa = sm.P[:, 0:3, 0:3] + extra
         sigma_body_deg = np.degrees(np.sqrt(np.maximum(np.stack([Pa[:, i, i] for i in range(3)], 1), 0.0)))
     disturbed = (use & ~fw.used) | flagged
     q_s = sm.q_gcrs_from_body
@@ -1564,4 +1600,5 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     residual_body_nT=res, field_error_gcrs_nT=sm.field_error_gcrs_nT, dipole_body_Am2=sm.dipole_body_Am2,
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
-                    events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm)
+                    events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
+                    attitude_cov_rad2=Pa)
