@@ -36,7 +36,7 @@ from recon.validation import attitude_error_body_deg, detection_rates, score
 pytestmark = pytest.mark.slow
 
 MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
-MEASURED_ON = "2026-12-14 (commit 53ec409)"  # when the numbers quoted in the xfail reasons were taken
+MEASURED_ON = "2026-12-14 (commit 717a41f)"  # when the numbers quoted in the xfail reasons were taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -183,50 +183,50 @@ def test_freja_product_is_on_the_truth_grid(freja):
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
 
 
-@_gap("0.086 deg", "<= 0.08 deg")
+@_gap("0.083 deg (x, y, z 0.029, 0.029, 0.073 deg)", "<= 0.08 deg")
 def test_freja_total_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth))
     assert s["total_rms_deg"] <= 0.08, s
 
 
-# measured 0.037 deg (commit 53ec409)
+# measured 0.040 deg (commit 717a41f)
 def test_freja_spin_axis_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth), spin_axis=2)
     assert s["spin_axis_rms_deg"] <= 0.05, s
 
 
-# measured 0.050 kg m^2 RMS, max 0.088 kg m^2 (commit 53ec409)
+# measured 0.050 kg m^2 RMS, max 0.089 kg m^2 (commit 717a41f)
 def test_freja_inertia_change_tracked(freja):
     rms, mx = _inertia_change_error(freja)
     assert rms <= 0.3, (rms, mx)
 
 
-# measured 100 % (mean NEES 1.6 with the product's diagonal sigmas; commit 53ec409)
+# measured 100 % (mean NEES 2.4 with the product's diagonal sigmas; commit 717a41f)
 def test_freja_error_within_3_sigma(freja):
     s = score(_q(freja.att), _q(freja.truth), _sigma(freja.att))
     assert s["within_3sigma"] >= 0.95, s
 
 
-@_gap("86.9 % of > 50 nT samples flagged", ">= 90 %")
+# measured 93.3 % of 6497 samples (commit 717a41f; 86.9 % at 53ec409)
 def test_freja_detection_rate(freja):
     r = detection_rates(freja.att["disturbed"], freja.truth["fac_nT"])
     assert r["n_disturbed"] > 0
     assert r["detected"] >= 0.90, r
 
 
-@_gap("2.6 % of quiet samples flagged", "<= 2 %")
+@_gap("2.3 % of quiet samples flagged", "<= 2 %")
 def test_freja_false_alarms(freja):
     r = detection_rates(freja.att["disturbed"], freja.truth["fac_nT"])
     assert r["false_alarm"] <= 0.02, r
 
 
-@_gap("0.01, 0.05, 2.55 nT (x, y, z; z = spin axis)", "<= 2 nT on every axis")
+@_gap("0.03, 0.08, 2.54 nT (x, y, z; z = spin axis)", "<= 2 nT on every axis")
 def test_freja_calibration_offsets(freja):
     e = _offset_error_nT(freja)
     assert np.all(e <= 2.0), e
 
 
-@_gap("0.063 %, 0.063 %, 0.007 % (x, y, z)", "<= 0.05 % on every axis")
+@_gap("0.062 %, 0.063 %, 0.007 % (x, y, z)", "<= 0.05 % on every axis")
 def test_freja_calibration_gains(freja):
     # truth vs calibration.json: within 0.05 % of the axis scale on every sensor axis
     e = _gain_error_rel(freja)
@@ -235,7 +235,7 @@ def test_freja_calibration_gains(freja):
 
 def test_freja_calibration_offset_sigma_honest(freja):
     """The offset error at the reference temperature lies within the reported 3 sigma
-    (measured 0.28, 0.84, 1.32 sigma on x, y, z; commit 53ec409)."""
+    (measured 0.53, 1.22, 1.47 sigma on x, y, z; commit 717a41f)."""
     err = np.abs(np.asarray(freja.cal["offset_units"]) - np.asarray(freja.truth_json["offset_units"]))
     sig = np.asarray(freja.cal["offset_sigma_units"], float)
     assert np.all(err <= 3 * sig), (err, sig)
@@ -253,7 +253,7 @@ def _orsted_axis_rms(s: Scored) -> np.ndarray:
     return np.asarray(score(_q(s.att), _q(s.truth))["axis_rms_deg"])
 
 
-# measured roll 0.48 deg, pitch 0.62 deg (commit 53ec409)
+# measured roll 0.46 deg, pitch 0.55 deg (commit 717a41f)
 def test_orsted_roll_pitch_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert np.all(rms[:2] <= 1.0), rms
@@ -265,7 +265,7 @@ def test_orsted_roll_pitch_within_orsted_requirement(orsted):
     assert np.all(rms[:2] <= 2.0), rms
 
 
-@_gap("yaw 2.93 deg", "<= 2 deg")
+@_gap("yaw 2.45 deg (20-seed Monte Carlo median 2.19 deg)", "<= 2 deg")
 def test_orsted_yaw_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert rms[2] <= 2.0, rms
@@ -279,7 +279,7 @@ def _forward_rms_after_deg(s: Scored, t_after_s: float) -> np.ndarray:
     return np.sqrt(np.mean(err[sel] ** 2, axis=0))
 
 
-# measured forward RMS from T/4 on: roll 0.55, pitch 0.68, yaw 3.34 deg (commit 53ec409)
+# measured forward RMS from T/4 on: roll 0.55, pitch 0.62, yaw 3.18 deg (commit 717a41f)
 def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
     """Converged within a quarter orbit: from T/4 to the end the forward filter's error RMS is
     inside the Orsted requirement (2 deg roll/pitch, 4 deg yaw) - with no prior attitude."""
@@ -287,40 +287,41 @@ def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
     assert np.all(rms <= np.array([2.0, 2.0, 4.0])), rms
 
 
-@_gap("summary converged_after_s 23672 s of the 23800 s pass: the filter sigma exceeds 2 deg "
-      "in the disturbed stretches", "within 1/4 orbit (~1500 s)")
+@_gap("summary converged_after_s 20955 s of the 23800 s pass (sigma below 2/2/4 deg on >= 90 % of the "
+      "later samples; 20-seed Monte Carlo median 888 s)", "within 1/4 orbit (~1500 s)")
 def test_orsted_reported_convergence_within_quarter_orbit(orsted):
     """The pipeline's own convergence report (summary.json) agrees with the truth above."""
     tc = orsted.summary["converged_after_s"]
     assert tc is not None and tc <= _period_s(orsted.truth_json) / 4, tc
 
 
-@_gap("60.5 % of samples (mean NEES 30 with the product's diagonal sigmas)", ">= 95 %")
+@_gap("81.7 % of samples (mean NEES 13.7 with the product's diagonal sigmas; 20-seed Monte Carlo "
+      "84 %)", ">= 95 %")
 def test_orsted_error_within_3_sigma(orsted):
     s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
     assert s["within_3sigma"] >= 0.95, s
 
 
 def test_orsted_detection_rate(orsted):
-    # measured 96.4 % (commit 53ec409)
+    # measured 99.7 % (commit 717a41f)
     r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
     assert r["n_disturbed"] > 0
     assert r["detected"] >= 0.90, r
 
 
-# measured 0.50 % of quiet samples flagged (commit 53ec409)
+# measured 0.58 % of quiet samples flagged (commit 717a41f)
 def test_orsted_false_alarms(orsted):
     r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
     assert r["false_alarm"] <= 0.02, r
 
 
-# measured 0.013 %, 0.026 %, 0.030 % (x, y, z; commit 53ec409)
+# measured 0.014 %, 0.026 %, 0.029 % (x, y, z; commit 717a41f)
 def test_orsted_calibration_gains(orsted):
     e = _gain_error_rel(orsted)
     assert np.all(e <= 5e-4), e
 
 
-@_gap("5.45, 1.16, 0.88 nT (x, y, z)", "<= 2 nT on every axis")
+@_gap("2.29, 1.58, 0.90 nT (x, y, z)", "<= 2 nT on every axis")
 def test_orsted_calibration_offsets(orsted):
     e = _offset_error_nT(orsted)
     assert np.all(e <= 2.0), e
