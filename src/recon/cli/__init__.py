@@ -5,6 +5,7 @@ Each sub-command lives in its own module and is registered here; no science happ
 
 from __future__ import annotations
 
+import importlib
 import sys
 
 import click
@@ -14,7 +15,20 @@ from ..errors import ReconError
 
 
 class _Group(click.Group):
-    """Turns :class:`ReconError` into a one-line message on stderr and exit status 2."""
+    """Turns :class:`ReconError` into a one-line message on stderr and exit status 2, and loads
+    each sub-command's module on first use (:data:`recon.cli._commands.COMMAND_MODULES`)."""
+
+    def list_commands(self, ctx):
+        from ._commands import COMMAND_MODULES
+
+        return sorted(set(super().list_commands(ctx)) | set(COMMAND_MODULES))
+
+    def get_command(self, ctx, name):
+        from ._commands import COMMAND_MODULES
+
+        if name not in self.commands and name in COMMAND_MODULES:
+            importlib.import_module(f"{__name__}.{COMMAND_MODULES[name]}")
+        return super().get_command(ctx, name)
 
     def invoke(self, ctx):  # noqa: D401
         try:
@@ -35,6 +49,3 @@ def main() -> None:
     scalar-last (scipy), body orientation in GCRS. See docs/conventions.md.
     """
 
-
-# Sub-commands register themselves on `main` when imported.
-from . import _commands  # noqa: E402,F401
