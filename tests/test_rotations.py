@@ -78,3 +78,19 @@ def test_slerp_matches_scipy(sample):
 def test_zero_quaternion_is_rejected():
     with pytest.raises(ValueError, match="zero or non-finite"):
         rot.quat_normalize(np.zeros(4))
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-4, 0.3, 3.0])
+def test_nb_quat_times_exp_matches_numpy_path(scale):
+    """The allocation-free multiplicative update equals quat_multiply(q, rotvec_to_quat(p))
+    (normalised) to 1e-14, across the small-angle series switch at 1e-6 rad."""
+    from recon.rotations import quat_multiply, quat_normalize, rotvec_to_quat
+    from recon.rotations_nb import nb_quat_times_exp
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        q = quat_normalize(rng.standard_normal(4))
+        p = scale * quat_normalize(rng.standard_normal(4))[:3]
+        want = quat_normalize(quat_multiply(q, rotvec_to_quat(p)))
+        got = np.array(nb_quat_times_exp(*q, *p))
+        np.testing.assert_allclose(got, want, atol=1e-14)

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .rotations_nb import nb_cross, nb_dcm, nb_quat_mul, nb_quat_rotvec, nb_rotvec_quat, nb_to_body  # noqa: F401
+from .rotations_nb import (nb_cross, nb_dcm, nb_quat_mul, nb_quat_rotvec, nb_quat_times_exp,  # noqa: F401
+                           nb_rotvec_quat, nb_to_body)
 
 MU_EARTH_M3_S2 = 3.986004418e14  # WGS84 / EGM96 GM, m^3 s^-2
 
@@ -250,19 +251,7 @@ def nb_propagate_state_into(qq, hh, inertia, r_gcrs_km, b_gcrs_nT, dipole_Am2, u
         p0 = 0.5 * hs * (wa0 + wb0) + c * (wa1 * wb2 - wa2 * wb1)
         p1 = 0.5 * hs * (wa1 + wb1) + c * (wa2 * wb0 - wa0 * wb2)
         p2 = 0.5 * hs * (wa2 + wb2) + c * (wa0 * wb1 - wa1 * wb0)
-        ang = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-        if ang < 1e-6:
-            kk = 0.5 - ang * ang / 48.0
-        else:
-            kk = math.sin(0.5 * ang) / ang
-        dx, dy, dz, dw = kk * p0, kk * p1, kk * p2, math.cos(0.5 * ang)
-        x0, y0, z0, w0 = qq[0], qq[1], qq[2], qq[3]
-        nx = w0 * dx + dw * x0 + y0 * dz - z0 * dy
-        ny = w0 * dy + dw * y0 + z0 * dx - x0 * dz
-        nz = w0 * dz + dw * z0 + x0 * dy - y0 * dx
-        nw = w0 * dw - x0 * dx - y0 * dy - z0 * dz
-        nq = math.sqrt(nx * nx + ny * ny + nz * nz + nw * nw)
-        qq[0], qq[1], qq[2], qq[3] = nx / nq, ny / nq, nz / nq, nw / nq
+        qq[0], qq[1], qq[2], qq[3] = nb_quat_times_exp(qq[0], qq[1], qq[2], qq[3], p0, p1, p2)
         h0, h1, h2 = n0, n1, n2
     hh[0], hh[1], hh[2] = h0, h1, h2
 

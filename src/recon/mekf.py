@@ -66,6 +66,7 @@ from .dynamics import (
     nb_propagate_state,
     nb_propagate_state_into,
     nb_quat_mul,
+    nb_quat_times_exp,
     nb_rotvec_quat,
     _inertia_torque_psd3,
 )
@@ -823,20 +824,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                         for b in range(n):
                             P[a, b] = P[a, b] + (-(ka * v[b]) - va * K[b]) + s * (ka * K[b])
                 # multiplicative reset q <- q ⊗ exp(dtheta / 2)
-                p0, p1, p2 = dx[0], dx[1], dx[2]
-                ang = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-                if ang < 1e-6:
-                    kk = 0.5 - ang * ang / 48.0
-                else:
-                    kk = np.sin(0.5 * ang) / ang
-                ex, ey, ez, ew = kk * p0, kk * p1, kk * p2, np.cos(0.5 * ang)
-                x, y, zq, w = q[0], q[1], q[2], q[3]
-                nx = w * ex + ew * x + y * ez - zq * ey
-                ny = w * ey + ew * y + zq * ex - x * ez
-                nz = w * ez + ew * zq + x * ey - y * ex
-                nw = w * ew - x * ex - y * ey - zq * ez
-                qn = np.sqrt(nx ** 2 + ny ** 2 + nz ** 2 + nw ** 2)
-                q[0], q[1], q[2], q[3] = nx / qn, ny / qn, nz / qn, nw / qn
+                q[0], q[1], q[2], q[3] = nb_quat_times_exp(q[0], q[1], q[2], q[3], dx[0], dx[1], dx[2])
                 for i in range(3):
                     h[i] += dx[3 + i]
                 if i_j >= 0:

@@ -9,6 +9,8 @@ functions.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -99,3 +101,22 @@ def nb_quat_normalize(q):
     """``q / |q|``."""
     n = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     return q / n
+
+
+@numba.njit(cache=True, inline="always")
+def nb_quat_times_exp(x, y, z, w, p0, p1, p2):
+    """``normalise(q (x) exp(p / 2))`` on scalars: the multiplicative update of a scalar-last
+    quaternion ``q = (x, y, z, w)`` by the small rotation vector ``p`` (rad), without heap
+    allocation (the filter and integrator hot loops).  Returns ``(x, y, z, w)``."""
+    ang = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+    if ang < 1e-6:
+        kk = 0.5 - ang * ang / 48.0
+    else:
+        kk = math.sin(0.5 * ang) / ang
+    ex, ey, ez, ew = kk * p0, kk * p1, kk * p2, math.cos(0.5 * ang)
+    nx = w * ex + ew * x + y * ez - z * ey
+    ny = w * ey + ew * y + z * ex - x * ez
+    nz = w * ez + ew * z + x * ey - y * ex
+    nw = w * ew - x * ex - y * ey - z * ez
+    n = math.sqrt(nx * nx + ny * ny + nz * nz + nw * nw)
+    return nx / n, ny / n, nz / n, nw / n
