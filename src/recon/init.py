@@ -13,13 +13,15 @@ hypotheses, Magill 1965 / Bar-Shalom et al. 2001 sec. 11.6).
   the first one is disturbed; coherence is judged on the fitted model).  The largest-inertia
   axis is used unless the field does not rotate about it.  The component along the spin
   axis, ``c = b_body . e_s / |b|``, equals ``s_gcrs . B_ref / |B_ref|`` for the inertial spin
-  axis ``s``, which is found by least squares on the unit sphere over the window (global grid,
-  then Gauss-Newton, then robust refits without samples beyond 8 MAD).  The
-  attitude follows by TRIAD with the spin axis as the primary vector (Shuster & Oh 1981) and
-  the field as the secondary.  A second hypothesis is offered: the other direction-cosine
-  minimum (the mirror of ``s`` about the plane the field directions sweep) when it fits about
-  as well, else ``-s`` (a field nearly perpendicular to the spin axis leaves the sign
-  ambiguous, thesis 7.4 orbit 7281).  No rotation at all raises ``ConvergenceError``.
+  axis ``s``, which is found by least squares on the unit sphere over the window (a 100,000-point
+  global grid on the quadratic form of the cost, Gauss-Newton with step halving from every
+  separate low basin, then robust refits without samples beyond 8 MAD).  The attitude follows
+  by TRIAD with the spin axis as the primary vector (Shuster & Oh 1981) and the field as the
+  secondary.  More hypotheses are offered: the other direction-cosine minimum in the opposite
+  hemisphere (the mirror of ``s`` about the plane the field directions sweep) when it fits about
+  as well, else ``-s`` (a field nearly perpendicular to the spin axis leaves the sign ambiguous,
+  thesis 7.4 orbit 7281), and every other local minimum fitting within 3x the best rms (the
+  field of a short pass sweeps a narrow arc, so the cost has a long valley with several minima).  No rotation at all raises ``ConvergenceError``.
 * Gravity-gradient pointers: the minimum-inertia (boom) axis along +-zenith, field as the
   secondary vector (TRIAD), orbit-rate body rates.
 * Anything else: the attitude that maps the measured field direction onto the reference field,
