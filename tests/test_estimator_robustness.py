@@ -18,7 +18,7 @@ field directions, where the minima of ``|A s - c|^2`` are known by construction.
 
 import math
 import re
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -576,3 +576,32 @@ def test_mixture_covariance_is_the_weighted_spread_of_alternatives():
     assert added == pytest.approx(expect, rel=0.03)
     e = _att_err_deg(mix.q_gcrs_from_body, q_true)
     assert np.all(np.mean(np.abs(e) < 3 * mix.sigma_body_deg, axis=0) >= 0.95)
+
+
+def test_undetected_current_consider_grows_sigma_in_the_zone_only(spin_pass):
+    """``auroral_consider_nT``: a 300 nT perturbation perpendicular to B inside the auroral zone
+    propagated into the covariance: the attitude is unchanged and the sigma never shrinks, and it
+    grows inside the zone."""
+    t_ns, z, b, r, q, w = spin_pass
+    lat = np.where(np.arange(N_PASS) < N_PASS // 2, 40.0, 70.0)  # the second half in the zone
+    base = mekf.estimate(t_ns, z, b, r, None, None, INERTIA, "spinner", NOISE_NT, options=OPTS, mag_lat_deg=lat)
+    cons = mekf.estimate(t_ns, z, b, r, None, None, INERTIA, "spinner", NOISE_NT,
+                         options=replace(OPTS, auroral_consider_nT=300.0), mag_lat_deg=lat)
+    np.testing.assert_array_equal(cons.q_gcrs_from_body, base.q_gcrs_from_body)
+    assert np.all(cons.sigma_body_deg >= base.sigma_body_deg - 1e-12)
+    zone = np.arange(N_PASS) >= N_PASS // 2
+    assert np.max(cons.sigma_body_deg[zone] - base.sigma_body_deg[zone]) > 1e-3  # deg
+    assert any("undetected field-aligned currents" in m for m in cons.log)
+
+
+def test_deferred_covariance_terms_equal_immediate_ones(spin_pass):
+    """``covariance_terms=False`` then ``with_covariance_terms()`` gives what the default gives."""
+    t_ns, z, b, r, q, w = spin_pass
+    kw = dict(options=OPTS, field_bias_cov_body_nT2=BIAS_COV)
+    now = mekf.estimate(t_ns, z, b, r, None, None, INERTIA, "spinner", NOISE_NT, **kw)
+    later = mekf.estimate(t_ns, z, b, r, None, None, INERTIA, "spinner", NOISE_NT, covariance_terms=False, **kw)
+    assert np.all(later.sigma_body_deg <= now.sigma_body_deg + 1e-12)
+    done = later.with_covariance_terms()
+    np.testing.assert_allclose(done.sigma_body_deg, now.sigma_body_deg, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(done.attitude_cov_rad2, now.attitude_cov_rad2, rtol=0, atol=1e-18)
+    assert done.with_covariance_terms() is done

@@ -295,8 +295,8 @@ def test_orsted_reported_convergence_within_quarter_orbit(orsted):
     assert tc is not None and tc <= _period_s(orsted.truth_json) / 4, tc
 
 
-@_gap("81.7 % of samples (mean NEES 13.7 with the product's diagonal sigmas; 20-seed Monte Carlo "
-      "84 %)", ">= 95 %")
+# measured 100 % (mean NEES 3.8 with the product's diagonal sigmas) after the undetected-current
+# consider term (81.7 % / NEES 13.7 at 717a41f, 60.5 % at 53ec409)
 def test_orsted_error_within_3_sigma(orsted):
     s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
     assert s["within_3sigma"] >= 0.95, s

@@ -135,6 +135,9 @@ class EstimatorOptions:
                                               # per this many seconds, not one per sample
     hypothesis_min_weight: float = 0.01       # alternatives above this posterior weight are run to the end and
                                               # their spread added to the reported covariance (mixture)
+    auroral_consider_nT: float = -1.0         # undetected field-aligned current amplitude in the auroral zone
+                                              # propagated into the reported covariance; < 0: auto
+                                              # (gravity_gradient 300, else 0)
     consider_bias_min_nT: float = 3.0         # calibration offset directions with a 1-sigma above this (field
                                               # equivalent) are propagated into the attitude covariance
                                               # (consider analysis by central differences)
@@ -172,6 +175,8 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         kw["auroral_field_sigma_nT"] = 100.0 if kind == "gravity_gradient" else 0.0
     if options.aero_torque_sigma_Nm < 0:
         kw["aero_torque_sigma_Nm"] = 0.0
+    if options.auroral_consider_nT < 0:
+        kw["auroral_consider_nT"] = 300.0 if kind == "gravity_gradient" else 0.0
     return replace(options, **kw) if kw else options
 
 
@@ -1225,6 +1230,14 @@ class Estimate:
     smoothed: object = field(repr=False)
     attitude_cov_rad2: np.ndarray | None = field(default=None, repr=False)  # (N,3,3) body, rad^2: the
     # smoothed attitude block plus the mixture and consider terms (what sigma_body_deg reports)
+    finish: object = field(default=None, repr=False, compare=False)  # pending covariance terms (see below)
+
+    def with_covariance_terms(self) -> "Estimate":
+        """This estimate with the covariance terms the filter does not carry (hypothesis mixture,
+        undetected-current and calibration consider runs) in ``sigma_body_deg`` and
+        ``attitude_cov_rad2``; ``estimate(..., covariance_terms=False)`` defers them so a caller
+        that may re-estimate (the pipeline's calibration refinement) pays for them once."""
+        return self if self.finish is None else self.finish()
 
 
 def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
@@ -1366,7 +1379,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              noise_nT: float, options: EstimatorOptions = EstimatorOptions(),
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
-             mag_lat_deg=None, exclude=None) -> Estimate:
+             mag_lat_deg=None, exclude=None, covariance_terms: bool = True) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1413,6 +1426,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     common = dict(layout=lay, kind=kind, noise_nT=noise_nT, options=options)
     fs = slice(ks, None)
     trans_all, jq_all = inertia_walk_psd(t, ecl, options)
+    trans_cum = np.cumsum(trans_all)
 
     if q0 is not None:
         w = np.zeros(3) if w0_body_rad_s is None else np.asarray(w0_body_rad_s, float)
@@ -1465,9 +1479,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         dseg = None if dip_in is None else dip_in[idx]
 
         def once(u, fl=None):
-            tr = trans_all[idx]
-            if idx[-1] < idx[0]:  # backward in time: the reset belongs to the sample before the change
-                tr = np.concatenate([[False], trans_all[idx[:-1]]])
+            # an eclipse transition anywhere between two kept samples (idx may skip samples)
+            if idx[-1] >= idx[0]:
+                tr = np.concatenate([[bool(trans_all[idx[0]])], trans_cum[idx[1:]] - trans_cum[idx[:-1]] > 0])
+            else:  # backward in time: the reset belongs to the sample before the change
+                tr = np.concatenate([[False], trans_cum[idx[:-1]] - trans_cum[idx[1:]] > 0])
             fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
                              field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
                              mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl, **common)
@@ -1481,72 +1497,113 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             fw, sm = once(u0, fl)
         return fw, sm, fl
 
-    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None):
+    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1):
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
-        when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start."""
+        when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start.
+        ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too."""
         a0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hyp.att_sigma_rad
         r0 = options.rate_sigma0_rad_s if options.rate_sigma0_rad_s > 0 else hyp.rate_sigma_rad_s
-        fw, sm, fl = segment(np.arange(ks, t.size), use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
+        i_f = np.arange(ks, t.size, step)
+        fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
                              _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags)
         if ks == 0:
-            return fw, sm, fl
+            return fw, sm, fl, i_f
         T = np.ones(lay.n)
         T[3:6] = -1.0  # momentum error changes sign with time
         P_b = sm.P[0] * T[:, None] * T[None, :]
-        fb, sb, flb = segment(np.arange(ks, -1, -1), use_mask, zz, det, sm.q_gcrs_from_body[0],
+        i_b = np.arange(ks, -1, -step)
+        fb, sb, flb = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
                               -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags)
-        return _join_forward(fb, fw, T, t), _join_smoothed(sb, sm, T), np.concatenate([flb[1:][::-1], fl])
+        kept = np.concatenate([i_b[1:][::-1], i_f])
+        return (_join_forward(fb, fw, T, t[kept]), _join_smoothed(sb, sm, T), np.concatenate([flb[1:][::-1], fl]),
+                kept)
+
+    # consider runs (covariance sensitivities) of a slowly turning body keep one sample per 10 s
+    # (auroral crossings last minutes; orsted 6 seeds, within 3 sigma: every sample 96.2 %, one
+    # per 4 s 95.5 %, one per 10 s 95.8 %) and interpolate; a spinner keeps every sample (its
+    # phase needs them: decimating to 8 per turn changed the sensitivity by 20 %)
+    w_spin = float(np.max(np.abs(hy.w_body_rad_s)))
+    dt_med = float(np.median(np.diff(t))) * 1e-9 if t.size > 1 else 1.0
+    c_step = 1 if w_spin > 0.01 else max(1, int(10.0 / max(dt_med, 1e-9)))
+
+    def sensitivity(dz, nodet):
+        """Attitude change (N,3) rad, body, per unit of the constant-or-slow measurement perturbation
+        ``dz (N,3)`` nT: central difference of two consider runs, interpolated to every sample."""
+        _, sp, _, kept = solve(hy, fw.used, z + dz, nodet, second=False, step=c_step)
+        _, sn, _, _ = solve(hy, fw.used, z - dz, nodet, second=False, step=c_step)
+        d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(sn.q_gcrs_from_body), sp.q_gcrs_from_body))
+        if kept.size == t.size:
+            return d
+        return np.stack([np.interp(t.astype(float), t[kept].astype(float), d[:, i]) for i in range(3)], axis=1)
 
     excl = np.zeros(t.size, bool) if exclude is None else (np.asarray(exclude, bool) & use)
 
     def detect_and_rerun(hyp):
         if exclude is not None:  # flags from an earlier estimate of the same pass: no second pass
-            fw, sm, _ = solve(hyp, use, second=False, flags=excl)
+            fw, sm, _, _ = solve(hyp, use, second=False, flags=excl)
             return fw, sm, excl.copy()
-        fw, sm, flagged = solve(hyp)
+        fw, sm, flagged, _ = solve(hyp)
         if hyp is hy and detector.enabled and detector.second_pass:
             msgs.append(f"second pass: {int(flagged.sum())} samples flagged (perpendicular anomaly or CUSUM "
                         "run); re-running without them")
         return fw, sm, flagged
 
     fw, sm, flagged = detect_and_rerun(hy)
-    # covariance terms the filter does not carry: the spread of initial hypotheses the data cannot
-    # tell apart, and the calibration offsets the field magnitude did not determine
-    extra = np.zeros((t.size, 3, 3))
-    if alts:
-        wsum = weights[best] + sum(w for _, w in alts)
-        for hyp, w in alts:
-            _, sm_a, _ = detect_and_rerun(hyp)
-            d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))
-            extra += (w / wsum) * d[:, :, None] * d[:, None, :]
-            msgs.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w / wsum:.2f}) "
-                        f"ends {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.1f} deg RMS from the chosen "
-                        "one; that spread is added to the reported covariance")
-    if field_bias_cov_body_nT2 is not None:
-        cb = np.asarray(field_bias_cov_body_nT2, float)
-        lam, vec = np.linalg.eigh(0.5 * (cb + cb.T))
-        nodet = replace(detector, enabled=False)
-        # a direction matters when its field-equivalent angle is not small against the attitude
-        # sigma (a spin-axis offset on a narrow sweep moves the axis ~20x that angle; 5 nT on a
-        # 40,000 nT pointer does nothing the covariance would show)
-        bmed = float(np.nanmedian(np.linalg.norm(bref[use], axis=1))) if use.any() else 1.0
-        sig_med = float(np.median(np.radians(sm.sigma_body_deg)))
-        for i in range(3):
-            sd = math.sqrt(max(lam[i], 0.0))
-            if sd < options.consider_bias_min_nT or sd / bmed < 0.25 * sig_med:
-                continue
-            dz = sd * vec[:, i]
-            _, sp, _ = solve(hy, fw.used, z + dz, nodet, second=False)
-            _, sn, _ = solve(hy, fw.used, z - dz, nodet, second=False)
-            d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(sn.q_gcrs_from_body), sp.q_gcrs_from_body))
-            extra += d[:, :, None] * d[:, None, :]
-            msgs.append(f"calibration offset direction {np.array2string(vec[:, i], precision=2)} (body, 1-sigma "
-                        f"{sd:.1f} nT) moves the attitude by {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.3f} "
-                        "deg RMS: added to the reported covariance")
-    sigma_body_deg = sm.sigma_body_deg
-    Pa = sm.P[:, 0:3, 0:3] + extra
-    if np.any(extra):
-        sigma_body_deg = np.degrees(np.sqrt(np.maximum(np.stack([Pa[:, i, i] for i in range(3)], 1), 0.0)))
+    def covariance_extra():
+        """(N,3,3) rad^2 added to the smoothed attitude covariance, and log lines."""
+        # covariance terms the filter does not carry: the spread of initial hypotheses the data cannot
+        # tell apart, and the calibration offsets the field magnitude did not determine
+        extra = np.zeros((t.size, 3, 3))
+        notes: list[str] = []
+        if alts:
+            wsum = weights[best] + sum(w for _, w in alts)
+            for hyp, w in alts:
+                _, sm_a, _ = detect_and_rerun(hyp)
+                d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))
+                extra += (w / wsum) * d[:, :, None] * d[:, None, :]
+                notes.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w / wsum:.2f}) "
+                            f"ends {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.1f} deg RMS from the chosen "
+                            "one; that spread is added to the reported covariance")
+        if options.auroral_consider_nT > 0:
+            # field-aligned currents the detector missed: a perturbation perpendicular to B and
+            # horizontal (magnetic east-west, along B x r) inside the auroral zone, propagated into
+            # the covariance like the calibration offsets (measured on orsted: the 3-sigma violations
+            # sit at 65-75 deg geomagnetic latitude, where 200-400 nT currents go undetected)
+            w_aur = auroral_weight(bref, r, options, mlat)
+            if np.any(w_aur[fw.used] > 0):
+                east = np.cross(bref, r)
+                east /= np.maximum(np.linalg.norm(east, axis=1, keepdims=True), 1e-9)
+                north = np.cross(east, bref / np.maximum(np.linalg.norm(bref, axis=1, keepdims=True), 1e-9))
+                nodet = replace(detector, enabled=False)
+                moved = []
+                for lab, u in (("east-west", east), ("north-south", north)):  # both directions perpendicular to B
+                    dz = (options.auroral_consider_nT * w_aur)[:, None] * quat_rotate(quat_conj(sm.q_gcrs_from_body), u)
+                    d = sensitivity(dz, nodet)
+                    extra += d[:, :, None] * d[:, None, :]
+                    moved.append(f"{lab} {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.2f}")
+                notes.append(f"undetected field-aligned currents ({options.auroral_consider_nT:.0f} nT perpendicular to B "
+                            f"in the auroral zone) move the attitude by {', '.join(moved)} deg RMS: added to the "
+                            "reported covariance")
+        if field_bias_cov_body_nT2 is not None:
+            cb = np.asarray(field_bias_cov_body_nT2, float)
+            lam, vec = np.linalg.eigh(0.5 * (cb + cb.T))
+            nodet = replace(detector, enabled=False)
+            # a direction matters when its field-equivalent angle is not small against the attitude
+            # sigma (a spin-axis offset on a narrow sweep moves the axis ~20x that angle; 5 nT on a
+            # 40,000 nT pointer does nothing the covariance would show)
+            bmed = float(np.nanmedian(np.linalg.norm(bref[use], axis=1))) if use.any() else 1.0
+            sig_med = float(np.median(np.radians(sm.sigma_body_deg)))
+            for i in range(3):
+                sd = math.sqrt(max(lam[i], 0.0))
+                if sd < options.consider_bias_min_nT or sd / bmed < 0.25 * sig_med:
+                    continue
+                d = sensitivity(np.broadcast_to(sd * vec[:, i], z.shape), nodet)
+                extra += d[:, :, None] * d[:, None, :]
+                notes.append(f"calibration offset direction {np.array2string(vec[:, i], precision=2)} (body, 1-sigma "
+                            f"{sd:.1f} nT) moves the attitude by {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.3f} "
+                            "deg RMS: added to the reported covariance")
+        return extra, notes
+
     disturbed = (use & ~fw.used) | flagged
     q_s = sm.q_gcrs_from_body
     res = z - quat_rotate(quat_conj(q_s), bref)
@@ -1583,10 +1640,23 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     for m in msgs:
         log.info(m)
     inr_f = fw.inertia_series("filt")
-    return Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=sm.w_body_rad_s, sigma_body_deg=sigma_body_deg,
+    est = Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=sm.w_body_rad_s, sigma_body_deg=sm.sigma_body_deg,
                     spin_inertia_kgm2=sm.spin_inertia_kgm2, spin_inertia_sigma_kgm2=sm.spin_inertia_sigma_kgm2,
                     residual_body_nT=res, field_error_gcrs_nT=sm.field_error_gcrs_nT, dipole_body_Am2=sm.dipole_body_Am2,
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
-                    attitude_cov_rad2=Pa)
+                    attitude_cov_rad2=sm.P[:, 0:3, 0:3].copy())
+
+    def finish():
+        extra, notes = covariance_extra()
+        for m in notes:
+            log.info(m)
+        if not np.any(extra):
+            return replace(est, log=est.log + tuple(notes), finish=None)
+        Pa = est.attitude_cov_rad2 + extra
+        sig = np.degrees(np.sqrt(np.maximum(np.stack([Pa[:, i, i] for i in range(3)], 1), 0.0)))
+        return replace(est, sigma_body_deg=sig, attitude_cov_rad2=Pa, log=est.log + tuple(notes), finish=None)
+
+    est = replace(est, finish=finish)
+    return est.with_covariance_terms() if covariance_terms else est

@@ -289,9 +289,11 @@ def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
 
 
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
-                   w0_body_rad_s=None, exclude=None) -> Estimate:
+                   w0_body_rad_s=None, exclude=None, covariance_terms: bool = True) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
-    ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass)."""
+    ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
+    ``covariance_terms=False`` defers the consider/mixture covariance terms
+    (:meth:`recon.mekf.Estimate.with_covariance_terms`)."""
     m = inp.mission
     est_opt = _options(EstimatorOptions, m, "estimator")
     det_opt = _options(DetectorOptions, m, "detector")
@@ -309,7 +311,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    inp.eclipse, use, m.inertia, m.kind, noise, options=est_opt, detector=det_opt,
                    dipole_Am2=tm.dipole_Am2, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
                    field_bias_cov_body_nT2=offset_cov_body_nT2(inp, cal), mag_lat_deg=geomagnetic_latitude_deg(inp),
-                   exclude=exclude)
+                   exclude=exclude, covariance_terms=covariance_terms)
     return est
 
 
@@ -471,7 +473,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         est = gyro_estimate_stage(inp, scalar)
         stages = tuple(s for s in stages if s != "refine_calibration")
     else:
-        est = estimate_stage(inp, scalar, detect="detect" in stages)
+        # covariance terms once, on the estimate that is kept (a refinement may re-estimate)
+        est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False)
     if "refine_calibration" in stages:
         tick(3, "calibration refinement")
         if est.converged_ns is None:
@@ -488,7 +491,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                 # (the disturbance flags of the first estimate are kept: a calibration change of a
                 # fraction of a sigma does not move field-aligned currents)
                 est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[0],
-                                      w0_body_rad_s=est.w_body_rad_s[0], exclude=est.disturbed)
+                                      w0_body_rad_s=est.w_body_rad_s[0], exclude=est.disturbed,
+                                      covariance_terms=False)
                 both = est.used & est2.used
                 r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
                 if est2.converged_ns is not None and r2 <= r1:
@@ -499,6 +503,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                     log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
                                 "calibration) on %d common samples; keeping the scalar calibration", r2, r1,
                                 int(both.sum()))
+    if hasattr(est, "with_covariance_terms"):
+        est = est.with_covariance_terms()
     tick(4, "products")
     result = write_products(inp, scalar, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start,
                             aem=aem, report=report)
