@@ -554,7 +554,7 @@ def test_consider_covariance_ignores_offsets_below_the_floor(spin_pass, consider
 
 def test_mixture_covariance_is_the_weighted_spread_of_alternatives():
     """Narrow sweep (see test_hypotheses_include_other_axis_minima): two axis minima 20 deg apart
-    fit the data about equally (weights ~0.5 each).  The reported covariance adds the weighted
+    fit the data about equally (weights ~0.5 each, over the init window and over the whole pass).  The reported covariance adds the weighted
     second moment of the alternative's attitude about the chosen one -- checked against the
     weights and RMS spreads the log reports -- the attitude itself is the chosen hypothesis', and
     the true error stays within 3 sigma."""
@@ -564,9 +564,12 @@ def test_mixture_covariance_is_the_weighted_spread_of_alternatives():
     mix = mekf.estimate(t_ns, z, B, r, None, None, INERTIA, "spinner", noise, options=OPTS)
     bare = mekf.estimate(t_ns, z, B, r, None, None, INERTIA, "spinner", noise,
                          options=mekf.EstimatorOptions(gravity_gradient=False, hypothesis_min_weight=1.1))
-    amb = [re.search(r"\(weight ([\d.]+)\) ends ([\d.]+) deg RMS", m) for m in mix.log if "ambiguous" in m]
+    amb = [re.search(r"\(weight ([\d.]+) over the whole pass\) ends ([\d.]+) deg RMS", m)
+           for m in mix.log if "ambiguous" in m]
     assert amb and all(amb)
     assert not any("ambiguous" in m for m in bare.log)
+    # the hypothesis that fits the whole pass best is kept (here the same as the window's choice)
+    assert not any("kept instead" in m for m in mix.log)
     np.testing.assert_array_equal(mix.q_gcrs_from_body, bare.q_gcrs_from_body)
     assert np.all(mix.sigma_body_deg >= bare.sigma_body_deg - 1e-12)
     # mean over the pass of trace(extra) [deg^2] = sum_k W_k D_k^2 (log rounding: W to 0.01 of

@@ -1231,6 +1231,7 @@ class Estimate:
     attitude_cov_rad2: np.ndarray | None = field(default=None, repr=False)  # (N,3,3) body, rad^2: the
     # smoothed attitude block plus the mixture and consider terms (what sigma_body_deg reports)
     finish: object = field(default=None, repr=False, compare=False)  # pending covariance terms (see below)
+    start_index: int = 0  # the sample the filter started from (> 0: a quiet start inside the pass)
 
     def with_covariance_terms(self) -> "Estimate":
         """This estimate with the covariance terms the filter does not carry (hypothesis mixture,
@@ -1256,6 +1257,16 @@ def _score(fw: ForwardPass) -> float:
     S = fw.s_pred_nT2[sel]
     r = fw.innov_nT[sel]
     return float(np.mean(r * r / S + np.log(S)))
+
+
+def _robust_score(fw: ForwardPass, usable: np.ndarray, cap: float = 25.0) -> float:
+    """Mean robust NLL per scalar innovation over every usable sample of a pass (used or not):
+    ``min(r^2/S, cap) + ln S``; inf when fewer than 10 finite samples (a diverged run)."""
+    S, r = fw.s_pred_nT2, fw.innov_nT
+    ok = np.asarray(usable, bool) & np.all(np.isfinite(S), axis=1) & np.all(np.isfinite(r), axis=1) & np.all(S > 0, axis=1)
+    if ok.sum() < 10:
+        return math.inf
+    return float(np.mean(np.minimum(r[ok] ** 2 / S[ok], cap) + np.log(S[ok])))
 
 
 def _scored_span_s(t_ns) -> float:
@@ -1379,7 +1390,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              noise_nT: float, options: EstimatorOptions = EstimatorOptions(),
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
-             mag_lat_deg=None, exclude=None, covariance_terms: bool = True) -> Estimate:
+             mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1393,7 +1404,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ch. VIII), as is the spread of initial hypotheses the data cannot tell apart.  ``mag_lat_deg
     (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).  ``exclude (N,)`` samples
     already found disturbed (by an earlier estimate of the same pass): not used, reported as
-    disturbed, and the second detection pass is skipped.
+    disturbed, and the second detection pass is skipped.  ``q0_index``: the sample ``q0`` /
+    ``w0_body_rad_s`` refer to (default 0); a state inside the pass is filtered forward from there
+    and backward in time to the start (see ``Estimate.start_index``).
     """
     from . import init as _init
     from .smoother import rts
@@ -1412,7 +1425,13 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     dip_in = None if dipole_Am2 is None else dip
     mlat = None if mag_lat_deg is None else np.asarray(mag_lat_deg, float)
     ks = 0
-    if q0 is None and not (prior is not None and prior.has_attitude) and options.quiet_start:
+    if q0 is not None and q0_index:
+        ks = int(q0_index)  # a given state inside the pass (an earlier estimate's start)
+        if not 0 <= ks < t.size:
+            raise InputError(f"q0_index must be a sample index in [0, {t.size}), got {q0_index}")
+        if ks > 0:
+            msgs.append(f"given state at t0+{(t[ks] - t[0]) * 1e-9:.0f} s: forward to the end, then backward in time")
+    elif q0 is None and not (prior is not None and prior.has_attitude) and options.quiet_start:
         ks = quiet_start_index(t, bref, r, use, options, mlat)
         if ks > 0:
             msgs.append(f"pass starts in the auroral zone: the filter starts where it leaves it (t0+{(t[ks] - t[0]) * 1e-9:.0f} "
@@ -1549,21 +1568,43 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         return fw, sm, flagged
 
     fw, sm, flagged = detect_and_rerun(hy)
+    # the alternatives the initialisation window could not rule out are run over the whole pass
+    # and weighed on all of it (a robust NLL over every usable sample: a run that rejects data is
+    # not rewarded); the best one is kept, the others' spread goes into the covariance
+    mix: list = []
+    if alts:
+        runs = [(hy, (fw, sm, flagged))] + [(hyp, detect_and_rerun(hyp)) for hyp, _ in alts]
+        span = (int(t[-1]) - int(t[0])) * 1e-9
+        # over a whole pass the slow reference-field error (correlation field_error_tau_s) is what
+        # limits how many innovations are independent
+        w_full = hypothesis_weights([_robust_score(r_[0], use) for _, r_ in runs], span,
+                                    max(options.hypothesis_corr_s, options.field_error_tau_s))
+        b = int(np.argmax(w_full))
+        if b > 0:
+            msgs.append(f"hypothesis '{runs[b][0].label}' fits the whole pass better than '{hy.label}' "
+                        f"(weights {w_full[b]:.3f} vs {w_full[0]:.3f}): kept instead")
+            hy, (fw, sm, flagged) = runs[b]
+        for i, (hyp, (_, sm_a, _)) in enumerate(runs):
+            if i == b:
+                continue
+            ok = bool(np.all(np.isfinite(sm_a.q_gcrs_from_body)))
+            if w_full[i] < options.hypothesis_min_weight or not ok:
+                msgs.append(f"initial hypothesis '{hyp.label}': weight {w_full[i]:.3f} over the whole pass"
+                            + ("" if ok else " (diverged)") + "; not in the covariance")
+            else:
+                mix.append((hyp, float(w_full[i]), sm_a))
     def covariance_extra():
         """(N,3,3) rad^2 added to the smoothed attitude covariance, and log lines."""
         # covariance terms the filter does not carry: the spread of initial hypotheses the data cannot
         # tell apart, and the calibration offsets the field magnitude did not determine
         extra = np.zeros((t.size, 3, 3))
         notes: list[str] = []
-        if alts:
-            wsum = weights[best] + sum(w for _, w in alts)
-            for hyp, w in alts:
-                _, sm_a, _ = detect_and_rerun(hyp)
-                d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))
-                extra += (w / wsum) * d[:, :, None] * d[:, None, :]
-                notes.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w / wsum:.2f}) "
-                            f"ends {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.1f} deg RMS from the chosen "
-                            "one; that spread is added to the reported covariance")
+        for hyp, w, sm_a in mix:
+            d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))
+            extra += w * d[:, :, None] * d[:, None, :]
+            notes.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w:.2f} over the "
+                         f"whole pass) ends {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.1f} deg RMS "
+                         "from the chosen one; that spread is added to the reported covariance")
         if options.auroral_consider_nT > 0:
             # field-aligned currents the detector missed: a perturbation perpendicular to B and
             # horizontal (magnetic east-west, along B x r) inside the auroral zone, propagated into
@@ -1646,7 +1687,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
-                    attitude_cov_rad2=sm.P[:, 0:3, 0:3].copy())
+                    attitude_cov_rad2=sm.P[:, 0:3, 0:3].copy(), start_index=int(ks))
 
     def finish():
         extra, notes = covariance_extra()

@@ -289,7 +289,7 @@ def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
 
 
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
-                   w0_body_rad_s=None, exclude=None, covariance_terms: bool = True) -> Estimate:
+                   w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
     ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
     ``covariance_terms=False`` defers the consider/mixture covariance terms
@@ -311,7 +311,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    inp.eclipse, use, m.inertia, m.kind, noise, options=est_opt, detector=det_opt,
                    dipole_Am2=tm.dipole_Am2, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
                    field_bias_cov_body_nT2=offset_cov_body_nT2(inp, cal), mag_lat_deg=geomagnetic_latitude_deg(inp),
-                   exclude=exclude, covariance_terms=covariance_terms)
+                   exclude=exclude, covariance_terms=covariance_terms, q0_index=q0_index)
     return est
 
 
@@ -490,9 +490,10 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                 # re-estimate with the refined calibration, starting from the converged state
                 # (the disturbance flags of the first estimate are kept: a calibration change of a
                 # fraction of a sigma does not move field-aligned currents)
-                est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[0],
-                                      w0_body_rad_s=est.w_body_rad_s[0], exclude=est.disturbed,
-                                      covariance_terms=False)
+                k0 = est.start_index  # where the first estimate started (a quiet start inside the pass)
+                est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
+                                      w0_body_rad_s=est.w_body_rad_s[k0], exclude=est.disturbed,
+                                      covariance_terms=False, q0_index=k0)
                 both = est.used & est2.used
                 r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
                 if est2.converged_ns is not None and r2 <= r1:
