@@ -170,7 +170,7 @@ def test_inertia_change_at_eclipse_is_tracked():
     # flagged; measured here 0.099 deg and 7.9 % false alarms (the 300 nT box for 120 s pulls the
     # phase a little and the alarm outlasts it by ~60 s while the phase re-converges; variance x1:
     # 0.175 deg / 3.1 %), while on the simulator's freja passes it is what keeps the phase: 20 seeds
-    # of 600 s, median 0.27 deg, 99.5 % within 3 sigma, 2.7 % false alarms (x1: 93.9 %, 1.4 %;
+    # of 600 s at 717a41f, median 0.27 deg, 99.5 % within 3 sigma, 2.7 % false alarms (x1: 93.9 %, 1.4 %;
     # bridging alone: 2.9 deg phase errors on seeds 4 and 12)
     ("auto", 0.09, 0.12),
 ])
