@@ -89,7 +89,10 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     sig = np.stack([np.asarray(a[f"sigma_{c}_deg"], float) for c in "xyz"], 1)
     err_deg = attitude_error_body_deg(q_est, q_true)
     e = np.radians(err_deg)
-    est = captured[-1].with_covariance_terms()  # what run_pass reported (deterministic recomputation)
+    # the estimate run_pass kept (the refinement's re-estimate may have been rejected), with the
+    # covariance terms it reported (a deterministic recomputation)
+    kept = [c for c in captured if np.allclose(np.abs(np.sum(c.q_gcrs_from_body * q_est, axis=1)), 1.0, atol=1e-9)]
+    est = (kept[-1] if kept else captured[-1]).with_covariance_terms()
     # the reported attitude covariance (smoothed block + hypothesis-mixture and consider terms)
     P = np.asarray(est.attitude_cov_rad2 if est.attitude_cov_rad2 is not None else est.smoothed.P[:, :3, :3])
     # a covariance block that is not finite and positive definite gives no NEES (counted)

@@ -15,6 +15,7 @@ Passes are short simulations (``recon.sim``) made once per module.
 from __future__ import annotations
 
 import hashlib
+import dataclasses
 import json
 import logging
 import math
@@ -516,3 +517,21 @@ def test_residual_outputs(mode, good, tmp_path):
         for a in "xyz":
             diff = d[f"b_meas_body_{a}_nT"] - d[f"b_model_body_{a}_nT"] - d[f"res_{a}_nT"]
             assert np.nanmax(np.abs(diff)) < 1e-6  # nT
+
+
+def test_refinement_skipped_when_the_estimate_used_too_few_samples(good, caplog):
+    """The attitude-dependent calibration needs undisturbed samples the estimate used; with too
+    few it is skipped with a warning (returns None) instead of failing the run (it did, with
+    "only 3 usable samples for the vector calibration", on a 300 s freja pass)."""
+    import logging
+
+    import recon.pipeline as pipeline
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    scalar = pipeline.calibrate_stage(inp)
+    est = pipeline.estimate_stage(inp, scalar)
+    starved = dataclasses.replace(est, used=np.zeros_like(est.used))
+    with caplog.at_level(logging.WARNING, logger="recon"):
+        assert pipeline.refine_stage(inp, starved, scalar) is None
+    assert "calibration refinement skipped" in caplog.text
+    assert pipeline.refine_stage(inp, est, scalar) is not None

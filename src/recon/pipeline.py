@@ -390,13 +390,18 @@ def gyro_estimate_stage(inp: PassInputs, cal: Calibration) -> GyroEstimate:
                         converged_ns=int(tm.t_ns[0]))
 
 
-def refine_stage(inp: PassInputs, est: Estimate, scalar: Calibration) -> Calibration:
+def refine_stage(inp: PassInputs, est: Estimate, scalar: Calibration) -> Calibration | None:
     """Attitude-dependent calibration: the modelled field rotated into the body frame by the
     smoothed attitude, fitted to the raw readings over the undisturbed samples. Completes the
-    terms the magnitude cannot see (e.g. the offset along a spinner's spin axis)."""
+    terms the magnitude cannot see (e.g. the offset along a spinner's spin axis). None (logged)
+    when the estimate used too few samples to serve as a reference."""
     opt = _options(CalibrationOptions, inp.mission, "calibration")
     b_ref_body = quat_rotate(quat_conj(est.q_gcrs_from_body), inp.b_ref_gcrs_nT)
     use = inp.usable & est.used & ~est.disturbed & np.all(np.isfinite(b_ref_body), axis=1)
+    if use.sum() < opt.min_samples:
+        log.warning("calibration refinement skipped: the estimate used only %d undisturbed samples (need >= %d)",
+                    int(use.sum()), opt.min_samples)
+        return None
     w = np.where(use, 1.0, 0.0)
     prior = dataclasses.replace(
         inp.mission.magnetometer,
@@ -482,7 +487,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                         "attitude cannot serve as a reference")
         else:
             vec = refine_stage(inp, est, scalar)
-            merged = merge_refinement(scalar, vec)
+            merged = scalar if vec is None else merge_refinement(scalar, vec)
             if merged is scalar:
                 log.info("calibration refinement: no offset is better determined by the attitude-dependent fit "
                          "than by the scalar one; keeping the scalar calibration")
@@ -504,7 +509,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                     log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
                                 "calibration) on %d common samples; keeping the scalar calibration", r2, r1,
                                 int(both.sum()))
-    if hasattr(est, "with_covariance_terms"):
+    if isinstance(est, Estimate):  # the gyro path's GyroEstimate has no deferred terms
         est = est.with_covariance_terms()
     tick(4, "products")
     result = write_products(inp, scalar, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start,
@@ -704,8 +709,11 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
     est = estimate_stage(inp, cal0, detect=detect)
     cal = cal0
     if refine:
-        cal = refine_stage(inp, est, cal0)
-        est = estimate_stage(inp, cal, detect=detect, q0=est.q_gcrs_from_body[0], w0_body_rad_s=est.w_body_rad_s[0])
+        vec = refine_stage(inp, est, cal0)
+        if vec is not None:
+            cal, k0 = vec, est.start_index
+            est = estimate_stage(inp, cal, detect=detect, q0=est.q_gcrs_from_body[k0],
+                                 w0_body_rad_s=est.w_body_rad_s[k0], q0_index=k0)
     return write_products(inp, cal0, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start, aem=aem,
                           report=report)
 

@@ -42,21 +42,25 @@ def nb_rotvec_quat(phi):
     return out
 
 
-@numba.njit(cache=True)
-def nb_quat_rotvec(q):
-    """Logarithmic map (rad), shortest rotation (w >= 0 taken)."""
-    x, y, z, w = q[0], q[1], q[2], q[3]
+@numba.njit(cache=True, inline="always")
+def nb_quat_rotvec3(x, y, z, w):
+    """Logarithmic map (rad) of a scalar-last quaternion given as scalars, shortest rotation
+    (w >= 0 taken), without heap allocation.  Returns ``(rx, ry, rz)``."""
     if w < 0:
         x, y, z, w = -x, -y, -z, -w
-    s = np.sqrt(x * x + y * y + z * z)
-    out = np.empty(3)
+    s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-9:
         k = 2.0 / max(w, 1e-300)
     else:
-        k = 2.0 * np.arctan2(s, w) / s
-    out[0] = k * x
-    out[1] = k * y
-    out[2] = k * z
+        k = 2.0 * math.atan2(s, w) / s
+    return k * x, k * y, k * z
+
+
+@numba.njit(cache=True)
+def nb_quat_rotvec(q):
+    """Logarithmic map (rad), shortest rotation (w >= 0 taken)."""
+    out = np.empty(3)
+    out[0], out[1], out[2] = nb_quat_rotvec3(q[0], q[1], q[2], q[3])
     return out
 
 

@@ -24,6 +24,7 @@ import numba
 import numpy as np
 
 from .dynamics import Layout, nb_quat_mul, nb_quat_rotvec, nb_rotvec_quat
+from .rotations_nb import nb_quat_rotvec3
 from .errors import ConvergenceError
 from .rotations import quat_positive
 
@@ -154,16 +155,7 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
             ry = pw * sy + sw * py + pz * sx - px * sz
             rz = pw * sz + sw * pz + px * sy - py * sx
             rw = pw * sw - px * sx - py * sy - pz * sz
-            if rw < 0:
-                rx, ry, rz, rw = -rx, -ry, -rz, -rw
-            sn = np.sqrt(rx * rx + ry * ry + rz * rz)
-            if sn < 1e-9:
-                kk = 2.0 / max(rw, 1e-300)
-            else:
-                kk = 2.0 * np.arctan2(sn, rw) / sn
-            d[0] = kk * rx
-            d[1] = kk * ry
-            d[2] = kk * rz
+            d[0], d[1], d[2] = nb_quat_rotvec3(rx, ry, rz, rw)
             for i in range(3):
                 d[3 + i] = xs[k + 1, 4 + i] - xp[k + 1, 4 + i]
             if i_j >= 0:
