@@ -124,7 +124,11 @@ def test_residuals_are_measured_minus_model(quiet_pass, quiet_estimate):
     d, est = quiet_pass, quiet_estimate
     model = quat_rotate(quat_conj(est.q_gcrs_from_body), d["b"])
     np.testing.assert_allclose(est.residual_body_nT, d["z"] - model, atol=1e-9)
-    assert np.sqrt(np.mean(est.residual_body_nT**2)) < 3.0  # nT; noise is 1.5 nT per axis
+    # nT; noise is 1.5 nT per axis.  The field-error states take up a few nT of this clean pass
+    # (the pass has a 0.55 deg nutation the initialiser does not model): RMS 2.5 nT from a 5 deg
+    # initial sigma, 3.4 nT from the initialiser's own (0.9 deg here), which the Monte Carlo set
+    # prefers (freja 600 s, 20 seeds: median 0.27 -> 0.22 deg, within 3 sigma 78 -> 85 %)
+    assert np.sqrt(np.mean(est.residual_body_nT**2)) < 4.0
 
 
 def test_compiled_matches_reference_path():
@@ -331,3 +335,25 @@ def test_compiled_covariances_exactly_symmetric():
     np.testing.assert_array_equal(fw.P_pred, np.swapaxes(fw.P_pred, 1, 2))
     np.testing.assert_array_equal(fw.P_filt, np.swapaxes(fw.P_filt, 1, 2))
     assert not fw.phi[-1].any()  # the last transition is unused and zero
+
+
+def test_linearisation_variance_matches_closed_form_and_sampling():
+    """Second-order measurement variance (Gaussian second-order filter): against the closed form
+    for an isotropic attitude covariance, and against the sample variance of the second-order
+    term ``1/2 (dtheta x (dtheta x z))`` for a correlated one (seeded, 200k draws)."""
+    zhat = np.array([21000.0, -13000.0, 30000.0])  # nT
+    out = np.empty(3)
+    sig = np.radians(5.0)
+    mekf.linearisation_variance_nT2(zhat, np.eye(10) * sig**2, out)
+    closed = sig**4 * (zhat @ zhat + 3 * zhat**2) / 4
+    np.testing.assert_allclose(out, closed, rtol=1e-12)
+    rng = np.random.default_rng(7)
+    a = rng.standard_normal((3, 3)) * np.radians(2.0)
+    pa = a @ a.T
+    P = np.eye(10)
+    P[:3, :3] = pa
+    mekf.linearisation_variance_nT2(zhat, P, out)
+    np.testing.assert_allclose(out, mekf._linearisation_variance_reference(zhat, pa), rtol=1e-12)
+    d = rng.multivariate_normal(np.zeros(3), pa, size=200_000)
+    second = 0.5 * np.cross(d, np.cross(d, zhat))
+    np.testing.assert_allclose(out, second.var(axis=0), rtol=0.03)  # sampling error ~1 %

@@ -434,6 +434,13 @@ def _fit_spin_any_axis(t_ns, b_body_nT, b_ref_gcrs_nT, usable, inertia_kgm2, win
 # a second spin-axis minimum whose direction-cosine rms is within this factor of the best one
 # is kept as a hypothesis (freja passes: wrong mirror minima fit 2.1-3.7x worse, see tests)
 ALT_RMS_RATIO = 1.5
+# Initial attitude 1-sigma of a spin-fit hypothesis: 5x the direction-cosine rms of the axis fit,
+# at least this.  Measured on 20 freja 600 s passes (2026-12-14): the fit's axis is within
+# 0.05-0.4 deg of the truth and its TRIAD phase within 0.02-1.8 deg; a 5 deg start let the
+# filter walk 3-6 deg about the field line (the direction one epoch cannot see) before the
+# field's turn pinned it, and the smoother kept a 0.2-0.9 deg bias at 3-6 sigma.
+SPIN_ATT_SIGMA_FLOOR_DEG = 0.5
+SPIN_ATT_SIGMA_RMS_FACTOR = 5.0
 
 
 def _first_usable(usable):
@@ -485,7 +492,7 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
             w[axis] = sf.rate_rad_s
             e = np.zeros(3)
             e[axis] = 1.0
-            att_sig = max(math.radians(5.0), min(math.radians(30.0), 3.0 * sf.rms))
+            att_sig = max(math.radians(SPIN_ATT_SIGMA_FLOOR_DEG), min(math.radians(30.0), SPIN_ATT_SIGMA_RMS_FACTOR * sf.rms))
             # The field directions of a short pass lie near a great circle, so the direction
             # cosines admit a second (mirror) minimum.  The filter's innovation likelihood over
             # the init window hardly tells the two apart (both keep the field residual small

@@ -105,6 +105,9 @@ class EstimatorOptions:
                                               # (spinner 0: momentum carries it; else 5e-3)
     # measurement
     ref_white_nT: float = 3.0                 # white part of the reference-field error (added to noise_nT)
+    linearisation_variance: float = 1.0       # scale of the second-order term added to R while the attitude is
+                                              # uncertain (Gaussian second-order filter, see
+                                              # :func:`linearisation_variance_nT2`); 0: plain EKF
     # states
     inertia_state: str = "auto"               # "auto" (spinners) | "on" | "off"
     field_error_states: bool = True           # first-order Gauss-Markov field-model error (GCRS)
@@ -334,8 +337,41 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         det.deweight_factor,                              # 27 H1-update variance multiplier
         *_aero_psd(opts, inertia),                        # 28-30 slow torque PSD per body axis
         1.0 if kind == "spinner" and det.deweight_hold_axis else 0.0,  # 31 H1 updates hold the spin axis
+        opts.linearisation_variance,                      # 32 scale of the second-order measurement variance
     ], dtype=np.float64)
     return p
+
+
+@numba.njit(cache=True, error_model="numpy")
+def linearisation_variance_nT2(zhat, P, out):
+    """Variance (nT^2) of the second-order term of the field measurement under attitude
+    uncertainty, per body axis, written into ``out (3,)``.
+
+    ``zhat (3,)`` nT: predicted body-frame field; ``P``: error covariance whose leading 3x3 block
+    is the attitude error (rad^2).  With ``z = exp(-[dtheta x]) zhat``, the second-order term of
+    axis ``i`` is ``1/2 dtheta^T M_i dtheta``, ``M_i = (e_i zhat^T + zhat e_i^T)/2 - zhat_i I``,
+    whose variance for ``dtheta ~ N(0, P_a)`` is ``1/2 tr(M_i P_a M_i P_a)`` (the Gaussian
+    second-order filter, Gelb 1974 sec. 6.1; for ``P_a = sigma^2 I`` it is
+    ``sigma^4 (|zhat|^2 + 3 zhat_i^2) / 4``).  Negligible once the attitude is known to a
+    fraction of a degree (0.5 nT at 0.3 deg in a 40000 nT field), it keeps a filter that starts
+    degrees off from collapsing its covariance on linearised updates that are wrong by more
+    than the noise (150 nT at 5 deg)."""
+    MP = np.empty((3, 3))
+    for i in range(3):
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for c in range(3):
+                    m = 0.5 * ((zhat[c] if a == i else 0.0) + (zhat[a] if c == i else 0.0))
+                    if a == c:
+                        m -= zhat[i]
+                    acc += m * P[c, b]
+                MP[a, b] = acc
+        tr = 0.0
+        for a in range(3):
+            for b in range(3):
+                tr += MP[a, b] * MP[b, a]
+        out[i] = 0.5 * tr
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -589,6 +625,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
     res = np.empty(3)
     S = np.empty(3)
     Rk = np.empty(3)
+    Rnl = np.zeros(3)
     bg = np.empty(3)
     dip_tot = np.empty(3)
 
@@ -696,9 +733,11 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                 Hm[0, i_e], Hm[0, i_e + 1], Hm[0, i_e + 2] = a00, a10, a20
                 Hm[1, i_e], Hm[1, i_e + 1], Hm[1, i_e + 2] = a01, a11, a21
                 Hm[2, i_e], Hm[2, i_e + 1], Hm[2, i_e + 2] = a02, a12, a22
+            if prm[32] > 0.0:
+                linearisation_variance_nT2(zhat, P, Rnl)
             for i in range(3):
                 res[i] = z[k, i] - zhat[i]
-                Rk[i] = Rm
+                Rk[i] = Rm + prm[32] * Rnl[i]
                 acc = 0.0
                 for aa in range(nh):
                     a = hc[aa]
@@ -707,7 +746,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                         for bb in range(nh):
                             b = hc[bb]
                             acc += ha * P[a, b] * Hm[i, b]
-                S[i] = acc + Rm
+                S[i] = acc + Rk[i]
                 innov[k, i] = res[i]
                 s_pred[k, i] = S[i]
             dewt = False
@@ -719,7 +758,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                 if prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]:
                     dewt = True
                     for i in range(3):
-                        Rk[i] = Rm + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
+                        Rk[i] = Rm + prm[32] * Rnl[i] + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
             elif det_on and t_s[k] - t_s[0] >= prm[12]:
                 trip = False
                 gate = False
@@ -764,7 +803,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                     dewt = True
                     last_used_t = t_s[k]
                     for i in range(3):
-                        Rk[i] = Rm + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
+                        Rk[i] = Rm + prm[32] * Rnl[i] + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
                 if not use and not dewt and t_s[k] - last_used_t > prm[18]:
                     # persistent rejection: the filter, not the field, is wrong; resume
                     use = True
@@ -780,7 +819,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                             for bb in range(nh):
                                 b = hc[bb]
                                 acc += Hm[i, a] * P[a, b] * Hm[i, b]
-                        S[i] = acc + Rm
+                        S[i] = acc + Rk[i]
             for i in range(3):
                 gout[k, i] = g[i]
             rejecting = not (use or dewt)
@@ -859,6 +898,16 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
 # --------------------------------------------------------------------------------------------
 # plain-Python reference of the same algorithm (readable matrix form)
 # --------------------------------------------------------------------------------------------
+def _linearisation_variance_reference(zhat, Pa):
+    """``1/2 tr(M_i P_a M_i P_a)`` per axis in matrix form (:func:`linearisation_variance_nT2`)."""
+    out = np.empty(3)
+    for i in range(3):
+        e = np.eye(3)[i]
+        M = 0.5 * (np.outer(e, zhat) + np.outer(zhat, e)) - zhat[i] * np.eye(3)
+        out[i] = 0.5 * np.trace(M @ Pa @ M @ Pa)
+    return out
+
+
 def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
     """Readable numpy version of :func:`_forward_kernel`; physics from the dynamics kernels'
     interpreted ``py_func``."""
@@ -929,13 +978,15 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inert
             if i_e >= 0:
                 H[:, i_e:i_e + 3] = A.T
             res = z[k] - zhat
-            S = np.einsum("ia,ab,ib->i", H, P, H) + Rm
-            Rk = np.full(3, Rm)
+            Rk = Rm + prm[32] * _linearisation_variance_reference(zhat, P[0:3, 0:3])
+            S = np.einsum("ia,ab,ib->i", H, P, H) + Rk
             dewt = False
             use = True
 
+            r_lin = Rk.copy()
+
             def h1_variance():
-                return Rm + prm[27] * np.maximum(np.maximum(S, prm[14]) * prm[15], res**2)
+                return r_lin + prm[27] * np.maximum(np.maximum(S, prm[14]) * prm[15], res**2)
             long_trip = prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]
             if prm[11] > 0.5 and (k <= block_until or usable[k] == 2):
                 trip, use = True, False
