@@ -6,12 +6,22 @@ Each sub-command lives in its own module and is registered here; no science happ
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import click
 
 from .. import __version__
 from ..errors import ReconError
+
+# Before a sub-command imports numpy (read once, at numpy's import; nothing above loads it): no
+# transparent-huge-page advice on numpy's large arrays.  With the usual Linux THP setting
+# (enabled=madvise, defrag=madvise) the first touch of each advised 2 MB region may compact memory
+# synchronously; `recon run` on a day allocates a few GB of short-lived (N, n, n) covariance
+# arrays, and on the 2-core bench machine that cost 1.5-2.5 s of system time
+# (benchmarks/bench_run_day.py, process 8.5 s -> 6.4 s).  Results are bit-identical.  A value the
+# user set is kept; the library (import recon...) does not touch it.
+os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
 
 
 class _Group(click.Group):
