@@ -1,7 +1,7 @@
 """Telemetry quality control on arrays (thesis 5.2.1, "sensor pre-processing": outlier removal
 and fault detection before anything reaches the estimator).
 
-Pure numpy/scipy: the readers in :mod:`recon.io.telemetry` turn files into arrays and call
+Pure numpy: the readers in :mod:`recon.io.telemetry` turn files into arrays and call
 :func:`ingest_arrays`, which sorts by time, marks every defect in a per-sample bitmask
 (:class:`Flag`) and writes one human-readable decision per kind of defect into ``log`` (and to
 ``logging.getLogger("recon.ingest")``).  Nothing is dropped silently: the only samples removed
@@ -33,7 +33,6 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import median_filter
 
 from .errors import ConfigError, TelemetryError
 
@@ -224,6 +223,17 @@ def _cubic_residual(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     return e
 
 
+def _running_median(x: np.ndarray, size: int) -> np.ndarray:
+    """(N,) running median of ``x (N,)`` over ``size`` samples centred on each one (for an even
+    ``size`` the window is ``[k - size//2, k + size - 1 - size//2]`` and the upper median is
+    taken), the ends extended with the edge values: element for element what
+    ``scipy.ndimage.median_filter(x, size=size, mode="nearest")`` returns, without importing
+    scipy.ndimage (0.1 s of ``recon run``'s start-up). ``x`` finite; a ``(N, size)`` temporary."""
+    lo = size // 2
+    xp = np.pad(np.asarray(x, float), (lo, size - 1 - lo), mode="edge")
+    return np.partition(np.lib.stride_tricks.sliding_window_view(xp, size), lo, axis=1)[:, lo]
+
+
 def _spikes_core(t_ns: np.ndarray, x: np.ndarray, ok: np.ndarray, threshold: float, floor: float,
                  max_span: float = 6.0, window: int = 31, passes: int = 3) -> np.ndarray:
     """Robust spike test on one axis: (N,) bool, True where ``x`` is an outlier.
@@ -260,7 +270,7 @@ def _spikes_core(t_ns: np.ndarray, x: np.ndarray, ok: np.ndarray, threshold: flo
             glob = float(np.nanmedian(ae)) if np.isfinite(ae).any() else 0.0
         # local robust scale: running median of |e| (a disturbed, fast-varying field raises it;
         # a lone instrument spike does not)
-        sig = 1.4826 * median_filter(np.where(np.isfinite(ae), ae, glob), size=window, mode="nearest") / 1.394
+        sig = 1.4826 * _running_median(np.where(np.isfinite(ae), ae, glob), window) / 1.394
         sig = np.maximum(sig, 0.7 * 1.4826 * glob / 1.394)  # a short window can under-estimate the noise
         a = np.nan_to_num(ae, nan=0.0)
         left = np.r_[0.0, a[:-1]]
