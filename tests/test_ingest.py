@@ -297,3 +297,16 @@ def test_property_sorting_keeps_every_sample(ticks, rnd):
     for i, v in enumerate(ticks):
         first.setdefault(v, i)
     assert sorted(tel.row[clean].tolist()) == sorted(first.values())
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 30, 31, 32, 1000])
+@pytest.mark.parametrize("size", [1, 2, 3, 4, 30, 31])
+def test_running_median_matches_scipy_median_filter(n, size):
+    from scipy.ndimage import median_filter
+
+    from recon.ingest import _running_median
+
+    rng = np.random.default_rng(n * 100 + size)
+    x = np.abs(rng.standard_normal(n)) * rng.choice([1.0, 1e3], n)
+    x[rng.random(n) < 0.1] = 0.5  # ties
+    assert np.array_equal(_running_median(x, size), median_filter(x, size=size, mode="nearest"))
