@@ -120,6 +120,18 @@ def test_run_exits_zero_and_writes_products(cli_run):
     assert not any(p.name.startswith(".tmp-") for p in out.iterdir()), "temporary files left behind"
 
 
+def test_run_process_imports_no_pandas_nor_scipy_ndimage(good, tmp_path):
+    """Start-up (benchmarks/bench_run_day.py): ``recon run`` needs neither pandas (0.25 s; pyarrow
+    imports it on its first numpy conversion, which recon.io.arrow_np avoids) nor scipy.ndimage."""
+    code = ("import sys\nfrom recon.cli import main\ntry:\n    main(sys.argv[1:])\n"
+            "except SystemExit as e:\n    assert not e.code, e.code\n"
+            "print(sorted(m for m in ('pandas', 'scipy.ndimage') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code, *_args(good, tmp_path / "out"), "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "[]"
+
+
 def test_attitude_columns_and_dtypes(cli_run):
     _, out = cli_run
     schema = pq.read_schema(out / "attitude.parquet")

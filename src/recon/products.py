@@ -35,6 +35,7 @@ import pyarrow.parquet as pq
 
 from . import __version__
 from .errors import InputError
+from .io.arrow_np import from_numpy, string_array, to_numpy
 from .io.atomic import read_provenance, write_parquet_atomic
 from .rotations import quat_positive
 
@@ -137,19 +138,20 @@ def attitude_table(
     ecl = np.asarray(eclipse, dtype=bool).reshape(-1)
     if dist.size != n or ecl.size != n:
         raise InputError(f"products: disturbed/eclipse must have {n} entries, got {dist.size}/{ecl.size}")
-    cols = [pa.array(t, type=pa.int64()).cast(TIME_TYPE)]
-    cols += [pa.array(q[:, i]) for i in range(4)]
-    cols += [pa.array(w[:, i]) for i in range(3)]
-    cols += [pa.array(s[:, i]) for i in range(3)]
-    cols += [pa.array(dist), pa.array(ecl)]
-    cols += [pa.array(r[:, i]) for i in range(3)]
-    cols += [pa.array(np.ascontiguousarray(inertia))]
+    # through the buffers (recon.io.arrow_np): pa.array(ndarray) would import pandas
+    cols = [from_numpy(t, TIME_TYPE)]
+    cols += [from_numpy(q[:, i]) for i in range(4)]
+    cols += [from_numpy(w[:, i]) for i in range(3)]
+    cols += [from_numpy(s[:, i]) for i in range(3)]
+    cols += [from_numpy(dist), from_numpy(ecl)]
+    cols += [from_numpy(r[:, i]) for i in range(3)]
+    cols += [from_numpy(inertia)]
     table = pa.Table.from_arrays(cols, schema=ATTITUDE_SCHEMA)
     for name, values in (extra or {}).items():
         v = np.asarray(values)
         if v.shape[0] != n:
             raise InputError(f"products: extra column '{name}' has {v.shape[0]} rows, expected {n}")
-        table = table.append_column(name, pa.array(v))
+        table = table.append_column(name, from_numpy(v) if v.ndim == 1 and v.dtype.kind in "biuf" else pa.array(v))
     return table
 
 
@@ -163,10 +165,10 @@ def events_table(events: Iterable[Event]) -> pa.Table:
             raise InputError(f"products: event {e.kind} stops before it starts ({e.start_ns} > {e.stop_ns})")
     return pa.Table.from_arrays(
         [
-            pa.array([int(e.start_ns) for e in ev], type=pa.int64()).cast(TIME_TYPE),
-            pa.array([int(e.stop_ns) for e in ev], type=pa.int64()).cast(TIME_TYPE),
-            pa.array([e.kind for e in ev], type=pa.string()),
-            pa.array([e.detail for e in ev], type=pa.string()),
+            from_numpy(np.array([int(e.start_ns) for e in ev], np.int64), TIME_TYPE),
+            from_numpy(np.array([int(e.stop_ns) for e in ev], np.int64), TIME_TYPE),
+            string_array([e.kind for e in ev]),
+            string_array([e.detail for e in ev]),
         ],
         schema=EVENTS_SCHEMA,
     )
@@ -269,7 +271,7 @@ def validate_attitude(table: pa.Table, source: str = "attitude") -> None:
         got = table.schema.field(f.name).type
         if not got.equals(f.type):
             raise InputError(f"{source}: column '{f.name}' has type {got}, expected {f.type}")
-    qw = table.column("qw").to_numpy(zero_copy_only=False)
+    qw = to_numpy(table.column("qw"))
     bad = np.flatnonzero(qw < 0)
     if bad.size:
         raise InputError(f"{source}: qw < 0 at row {bad[0]}; products carry the qw >= 0 sign")

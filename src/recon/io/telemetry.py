@@ -33,6 +33,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from ..errors import TelemetryError, where
+from .arrow_np import to_numpy
 from ..ingest import IngestOptions, RawTelemetry, ingest_arrays
 
 __all__ = ["RawTelemetry", "read_telemetry", "iter_batches", "REQUIRED", "OPTIONAL_GROUPS"]
@@ -133,13 +134,13 @@ def _time_to_ns(arr: pa.Array | pa.ChunkedArray, source: str) -> np.ndarray:
             "or nanoseconds, store it as a timestamp, e.g. pandas.to_datetime(df.time, unit='s', utc=True)"
         )
     a = a.cast(pa.int64()) if isinstance(a, pa.Array) else pc.cast(a, pa.int64())
-    return pc.fill_null(a, _NAT).to_numpy(zero_copy_only=False).astype(np.int64, copy=False)
+    return to_numpy(a, null=_NAT)
 
 
 def _float(arr, name: str, source: str) -> np.ndarray:
     if not (pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type) or pa.types.is_null(arr.type)):
         raise TelemetryError(f"{source}: column '{name}' has type {arr.type}; expected numbers")
-    return pc.cast(arr, pa.float64()).to_numpy(zero_copy_only=False)
+    return to_numpy(pc.cast(arr, pa.float64()))
 
 
 def _batch_to_numpy(batch: pa.RecordBatch, spec: dict[str, tuple[str, ...]], source: str) -> dict[str, np.ndarray]:
