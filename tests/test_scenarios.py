@@ -36,7 +36,7 @@ from recon.validation import attitude_error_body_deg, detection_rates, score
 pytestmark = pytest.mark.slow
 
 MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
-MEASURED_ON = "2026-12-14 (commit 717a41f)"  # when the numbers quoted in the xfail reasons were taken
+MEASURED_ON = "2026-12-14 (commit 684ff2d)"  # when the numbers quoted in the xfail reasons were taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -183,7 +183,7 @@ def test_freja_product_is_on_the_truth_grid(freja):
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
 
 
-@_gap("0.083 deg (x, y, z 0.029, 0.029, 0.073 deg)", "<= 0.08 deg")
+@_gap("0.087 deg (x, y, z 0.032, 0.032, 0.074 deg)", "<= 0.08 deg")
 def test_freja_total_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth))
     assert s["total_rms_deg"] <= 0.08, s
@@ -253,7 +253,7 @@ def _orsted_axis_rms(s: Scored) -> np.ndarray:
     return np.asarray(score(_q(s.att), _q(s.truth))["axis_rms_deg"])
 
 
-# measured roll 0.46 deg, pitch 0.55 deg (commit 717a41f)
+# measured roll 0.44 deg, pitch 0.52 deg (commit 684ff2d)
 def test_orsted_roll_pitch_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert np.all(rms[:2] <= 1.0), rms
@@ -265,7 +265,7 @@ def test_orsted_roll_pitch_within_orsted_requirement(orsted):
     assert np.all(rms[:2] <= 2.0), rms
 
 
-@_gap("yaw 2.45 deg (20-seed Monte Carlo median 2.19 deg)", "<= 2 deg")
+@_gap("yaw 2.46 deg (20-seed Monte Carlo median 2.19 deg)", "<= 2 deg")
 def test_orsted_yaw_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert rms[2] <= 2.0, rms
@@ -287,7 +287,7 @@ def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
     assert np.all(rms <= np.array([2.0, 2.0, 4.0])), rms
 
 
-@_gap("summary converged_after_s 20955 s of the 23800 s pass (sigma below 2/2/4 deg on >= 90 % of the "
+@_gap("summary converged_after_s 20958 s of the 23800 s pass (sigma below 2/2/4 deg on >= 90 % of the "
       "later samples; 20-seed Monte Carlo median 888 s)", "within 1/4 orbit (~1500 s)")
 def test_orsted_reported_convergence_within_quarter_orbit(orsted):
     """The pipeline's own convergence report (summary.json) agrees with the truth above."""

@@ -105,9 +105,10 @@ class EstimatorOptions:
                                               # (spinner 0: momentum carries it; else 5e-3)
     # measurement
     ref_white_nT: float = 3.0                 # white part of the reference-field error (added to noise_nT)
-    linearisation_variance: float = 1.0       # scale of the second-order term added to R while the attitude is
+    linearisation_variance: float = -1.0      # scale of the second-order term added to R while the attitude is
                                               # uncertain (Gaussian second-order filter, see
-                                              # :func:`linearisation_variance_nT2`); 0: plain EKF
+                                              # :func:`linearisation_variance_nT2`); 0: plain EKF; < 0: auto
+                                              # (spinner 1, else 0: see resolve_options)
     # states
     inertia_state: str = "auto"               # "auto" (spinners) | "on" | "off"
     field_error_states: bool = True           # first-order Gauss-Markov field-model error (GCRS)
@@ -180,6 +181,12 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         kw["aero_torque_sigma_Nm"] = 0.0
     if options.auroral_consider_nT < 0:
         kw["auroral_consider_nT"] = 300.0 if kind == "gravity_gradient" else 0.0
+    if options.linearisation_variance < 0:
+        # spinners (starting within ~1 deg): freja 600 s, 20 seeds, median 0.25 -> 0.22 deg, within
+        # 3 sigma 80 -> 85 %.  Not for the 20 deg starts of a pointer, where a second-order term is
+        # no longer a valid approximation: orsted 20 seeds median 2.27 -> 1.75 deg but seed 9
+        # 2.1 -> 21 deg off in yaw (2026-12-14)
+        kw["linearisation_variance"] = 1.0 if kind == "spinner" else 0.0
     return replace(options, **kw) if kw else options
 
 
