@@ -105,10 +105,14 @@ class EstimatorOptions:
                                               # (spinner 0: momentum carries it; else 5e-3)
     # measurement
     ref_white_nT: float = 3.0                 # white part of the reference-field error (added to noise_nT)
-    linearisation_variance: float = -1.0      # scale of the second-order term added to R while the attitude is
+    linearisation_variance: float = 1.0       # scale of the second-order term added to R while the attitude is
                                               # uncertain (Gaussian second-order filter, see
-                                              # :func:`linearisation_variance_nT2`); 0: plain EKF; < 0: auto
-                                              # (spinner 1, else 0: see resolve_options)
+                                              # :func:`linearisation_variance_nT2`); 0: plain EKF
+    linearisation_cap_deg: float = 2.0        # the term is capped at its isotropic value for this sigma: the
+                                              # expansion is no guide for a start tens of degrees off, and an
+                                              # uncapped term there (orsted's 20 deg hypotheses) slows the first
+                                              # updates so much that the bank picks a wrong yaw (orsted seed 9:
+                                              # 21 deg off uncapped or capped at 5 deg, 1.6 deg capped at 2)
     # states
     inertia_state: str = "auto"               # "auto" (spinners) | "on" | "off"
     field_error_states: bool = True           # first-order Gauss-Markov field-model error (GCRS)
@@ -181,12 +185,6 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         kw["aero_torque_sigma_Nm"] = 0.0
     if options.auroral_consider_nT < 0:
         kw["auroral_consider_nT"] = 300.0 if kind == "gravity_gradient" else 0.0
-    if options.linearisation_variance < 0:
-        # spinners (starting within ~1 deg): freja 600 s, 20 seeds, median 0.25 -> 0.22 deg, within
-        # 3 sigma 80 -> 85 %.  Not for the 20 deg starts of a pointer, where a second-order term is
-        # no longer a valid approximation: orsted 20 seeds median 2.27 -> 1.75 deg but seed 9
-        # 2.1 -> 21 deg off in yaw (2026-12-14)
-        kw["linearisation_variance"] = 1.0 if kind == "spinner" else 0.0
     return replace(options, **kw) if kw else options
 
 
@@ -345,6 +343,7 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         *_aero_psd(opts, inertia),                        # 28-30 slow torque PSD per body axis
         1.0 if kind == "spinner" and det.deweight_hold_axis else 0.0,  # 31 H1 updates hold the spin axis
         opts.linearisation_variance,                      # 32 scale of the second-order measurement variance
+        math.radians(opts.linearisation_cap_deg) ** 4,    # 33 its cap: the isotropic value at this sigma
     ], dtype=np.float64)
     return p
 
@@ -742,6 +741,9 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                 Hm[2, i_e], Hm[2, i_e + 1], Hm[2, i_e + 2] = a02, a12, a22
             if prm[32] > 0.0:
                 linearisation_variance_nT2(zhat, P, Rnl)
+                zz = zhat[0] * zhat[0] + zhat[1] * zhat[1] + zhat[2] * zhat[2]
+                for i in range(3):
+                    Rnl[i] = min(Rnl[i], prm[33] * (zz + 3.0 * zhat[i] * zhat[i]) / 4.0)
             for i in range(3):
                 res[i] = z[k, i] - zhat[i]
                 Rk[i] = Rm + prm[32] * Rnl[i]
@@ -985,7 +987,8 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inert
             if i_e >= 0:
                 H[:, i_e:i_e + 3] = A.T
             res = z[k] - zhat
-            Rk = Rm + prm[32] * _linearisation_variance_reference(zhat, P[0:3, 0:3])
+            Rk = Rm + prm[32] * np.minimum(_linearisation_variance_reference(zhat, P[0:3, 0:3]),
+                                           prm[33] * (zhat @ zhat + 3.0 * zhat**2) / 4.0)
             S = np.einsum("ia,ab,ib->i", H, P, H) + Rk
             dewt = False
             use = True
