@@ -98,3 +98,42 @@ def test_indefinite_prediction_keeps_filtered_values_like_reference(forward):
     np.testing.assert_array_equal(a.P[k - 1], fw.P_filt[k - 1])
     np.testing.assert_allclose(a.q_gcrs_from_body, b.q_gcrs_from_body, atol=1e-9)
     np.testing.assert_allclose(a.P / np.abs(b.P).max(), b.P / np.abs(b.P).max(), atol=1e-9)
+
+
+def test_forward_and_smoother_into_whole_pass_buffers_are_bit_identical(forward):
+    """``run_forward(out=)`` / ``rts(out=)`` into the tail of whole-pass buffers give the same
+    bits as their own allocations, and the joins then write only the backward part in front."""
+    from dataclasses import fields
+
+    d, fw = forward
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0] + [0, 0, 2e-3], kind="spinner", noise_nT=1.5)
+    N, n, nb = fw.t_ns.size, fw.layout.n, 5
+    whole = mekf._pass_buffers(nb + N, n)
+    tail = tuple(a[nb:] for a in whole)
+    fo = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, out=tail[:3], **kw)
+    for name in ("P_pred", "P_filt", "phi", "q_filt", "h_filt", "innov_nT"):
+        np.testing.assert_array_equal(getattr(fo, name), getattr(fw, name), err_msg=name)
+    assert fo.P_pred.ctypes.data == whole[0][nb:].ctypes.data
+    s, so = smoother.rts(fw), smoother.rts(fo, out=tail[3])
+    np.testing.assert_array_equal(so.P, s.P)
+    np.testing.assert_array_equal(so.q_gcrs_from_body, s.q_gcrs_from_body)
+    assert so.P.ctypes.data == whole[3][nb:].ctypes.data
+    with pytest.raises(ValueError):
+        smoother.rts(fo, out=fo.P_filt)  # the output may not overwrite its input
+    # joins: a short "backward" segment in front, in place vs concatenated
+    fb = mekf.run_forward(d["t_ns"][: nb + 1], d["z"][: nb + 1], d["b"][: nb + 1], d["r"][: nb + 1], None, None,
+                          INERTIA, **kw)
+    sb = smoother.rts(fb)
+    T = np.ones(n)
+    T[3:6] = -1.0
+    t_all = np.arange(nb + N, dtype=np.int64)
+    ja, jb = mekf._join_forward(fb, fo, T, t_all, whole), mekf._join_forward(fb, fw, T, t_all)
+    for f in fields(mekf.ForwardPass):
+        a = getattr(ja, f.name)
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, getattr(jb, f.name), err_msg=f.name)
+    assert ja.P_pred is whole[0] and ja.P_filt is whole[1] and ja.phi is whole[2]
+    ka, kb = mekf._join_smoothed(sb, so, T, whole), mekf._join_smoothed(sb, s, T)
+    for f in fields(smoother.Smoothed):
+        np.testing.assert_array_equal(getattr(ka, f.name), getattr(kb, f.name), err_msg=f.name)
+    assert ka.P is whole[3]

@@ -567,14 +567,24 @@ def _store_perm(dst, src, ip, ident):
                 dst[i, j] = src[a, ip[j]]
 
 
-def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
+def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+                    out=None):
     """Compiled forward pass (same algorithm as :func:`_reference_kernel`).  The per-sample
     outputs are allocated here with numpy, which backs large arrays with huge pages (half the
-    page-fault cost of numba's allocator at ``N ~ 1e5``), then filled by :func:`_forward_loop`."""
+    page-fault cost of numba's allocator at ``N ~ 1e5``), then filled by :func:`_forward_loop`.
+    ``out``: ``(P_pred, P_filt, phi)`` C-contiguous ``(N, n, n)`` arrays (e.g. views of
+    whole-pass buffers) to write the covariances and transitions into instead."""
     N = t_s.shape[0]
     n = int(layout[0])
+    if out is None:
+        out = (np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, n, n)))
+    else:
+        out = tuple(out)
+        for a in out:
+            if a.shape != (N, n, n) or a.dtype != np.float64 or not a.flags.c_contiguous or not a.flags.writeable:
+                raise ValueError(f"out arrays must be writeable C-contiguous float64 ({N}, {n}, {n})")
     outs = (np.empty((N, 4)), np.empty((N, 3)), np.empty((N, 7)), np.empty((N, 4)), np.empty((N, 3)),
-            np.empty((N, 7)), np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, 3)),
+            np.empty((N, 7)), *out, np.empty((N, 3)),
             np.empty((N, 3)), np.empty((N, 3)), np.empty(N, np.bool_), np.empty(N, np.bool_),
             np.empty(N, np.bool_), np.empty(N, np.bool_))
     _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
@@ -1172,7 +1182,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
                 layout: Layout | None = None, kind: str = "free", noise_nT: float = 1.0,
                 options: EstimatorOptions = EstimatorOptions(), detector: DetectorOptions = DetectorOptions(),
                 dipole_Am2=None, par0=None, reference: bool = False, field_var_extra_nT2=None,
-                inertia_walk=None, mag_lat_deg=None, flagged=None) -> ForwardPass:
+                inertia_walk=None, mag_lat_deg=None, flagged=None, out=None) -> ForwardPass:
     """Forward MEKF pass over ``N`` samples.
 
     Inputs: ``t_ns (N,)`` int64 UTC ns; ``b_body_meas_nT (N,3)`` calibrated field, body;
@@ -1186,6 +1196,8 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     ``mag_lat_deg (N,)`` geomagnetic latitude for the auroral zone (see :func:`auroral_weight`);
     ``flagged (N,)`` usable samples already found disturbed: treated like a CUSUM alarm (not
     used; with ``deweight`` an H1-variance update, for a spinner on phase and rate only).
+    ``out``: ``(P_pred, P_filt, phi)`` preallocated ``(N, n, n)`` arrays the pass writes into
+    (compiled path only; :func:`estimate` passes views of whole-pass buffers).
     """
     t, z, bref, r, ecl, use, inr, dip = _check_inputs(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km,
                                                       eclipse, usable, inertia_kgm2, dipole_Am2)
@@ -1224,7 +1236,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
             use_code[fl] = 0
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
                 np.ascontiguousarray(dip), use_code, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
-                np.ascontiguousarray(P0, dtype=float), prm)
+                np.ascontiguousarray(P0, dtype=float), prm, **({} if out is None or reference else {"out": out}))
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
                        h_filt=hf, par_filt=pf, P_pred=Pp, P_filt=Pf, phi=phi, innov_nT=innov, s_pred_nT2=S,
@@ -1384,34 +1396,58 @@ def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOpt
     return k if rest >= min(opts.init_window_s, 0.25 * t_s[-1]) else 0
 
 
-def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndarray) -> ForwardPass:
+def _pass_buffers(N: int, n: int) -> tuple:
+    """Whole-pass ``(N, n, n)`` arrays ``(P_pred, P_filt, phi, P_smoothed)``: a segment run into
+    views of them (``run_forward(out=...)``, ``rts(out=...)``) is already in place for a join."""
+    return tuple(np.empty((N, n, n)) for _ in range(4))
+
+
+def _head_tail(head: np.ndarray, tail: np.ndarray, whole) -> np.ndarray:
+    """``head`` followed by ``tail``: written into ``whole`` when ``tail`` already is its end (a
+    segment run into a view of it), so only ``head`` is copied; else concatenated."""
+    nh = head.shape[0]
+    if (whole is not None and whole.shape[0] == nh + tail.shape[0] and whole.shape[1:] == tail.shape[1:]
+            and whole[nh:].ctypes.data == tail.ctypes.data and tail.flags.c_contiguous):
+        whole[:nh] = head
+        return whole
+    return np.concatenate([head, tail])
+
+
+def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndarray, whole=None) -> ForwardPass:
     """One :class:`ForwardPass` in time order from a backward-in-time pass ``fb`` (its first sample
     is ``ff``'s first) and the forward pass ``ff``: the backward samples (all but the shared one)
     reversed, momenta and their covariance terms sign-flipped (``T``); ``phi`` is zero there
-    (the backward pass's transitions run the other way)."""
+    (the backward pass's transitions run the other way).  ``whole``: :func:`_pass_buffers` whose
+    ends ``ff``'s ``P_pred, P_filt, phi`` are (views): the join writes the backward part in front
+    instead of copying the whole pass."""
+    wh = {"P_pred": None, "P_filt": None, "phi": None} if whole is None else \
+        {"P_pred": whole[0], "P_filt": whole[1], "phi": whole[2]}
+
     def cat(a, b, kind=None):
         a = a[1:][::-1]
         if kind == "h":
             a = -a
-        elif kind == "P":
+        elif kind in ("P_pred", "P_filt"):
             a = a * T[None, :, None] * T[None, None, :]
         elif kind == "phi":
             a = np.zeros_like(a)
+        if kind in wh:
+            return _head_tail(a, b, wh[kind])
         return np.concatenate([a, b])
     return ForwardPass(t_ns=np.asarray(t_ns), layout=ff.layout, inertia_kgm2=ff.inertia_kgm2,
                        q_pred=cat(fb.q_pred, ff.q_pred), h_pred=cat(fb.h_pred, ff.h_pred, "h"),
                        par_pred=cat(fb.par_pred, ff.par_pred), q_filt=cat(fb.q_filt, ff.q_filt),
                        h_filt=cat(fb.h_filt, ff.h_filt, "h"), par_filt=cat(fb.par_filt, ff.par_filt),
-                       P_pred=cat(fb.P_pred, ff.P_pred, "P"), P_filt=cat(fb.P_filt, ff.P_filt, "P"),
+                       P_pred=cat(fb.P_pred, ff.P_pred, "P_pred"), P_filt=cat(fb.P_filt, ff.P_filt, "P_filt"),
                        phi=cat(fb.phi, ff.phi, "phi"), innov_nT=cat(fb.innov_nT, ff.innov_nT),
                        s_pred_nT2=cat(fb.s_pred_nT2, ff.s_pred_nT2), cusum_g=cat(fb.cusum_g, ff.cusum_g),
                        used=cat(fb.used, ff.used), tripped=cat(fb.tripped, ff.tripped),
                        gated=cat(fb.gated, ff.gated), forced=cat(fb.forced, ff.forced))
 
 
-def _join_smoothed(sb, sf, T: np.ndarray):
+def _join_smoothed(sb, sf, T: np.ndarray, whole=None):
     """Time-ordered smoothed products from a backward-in-time segment and a forward one (see
-    :func:`_join_forward`)."""
+    :func:`_join_forward`; ``whole`` the :func:`_pass_buffers` whose last array ends in ``sf.P``)."""
     from .smoother import Smoothed
 
     def cat(a, b, sign=1.0):
@@ -1420,7 +1456,7 @@ def _join_smoothed(sb, sf, T: np.ndarray):
     return Smoothed(q_gcrs_from_body=cat(sb.q_gcrs_from_body, sf.q_gcrs_from_body),
                     w_body_rad_s=cat(sb.w_body_rad_s, sf.w_body_rad_s, -1.0),
                     h_body_Nms=cat(sb.h_body_Nms, sf.h_body_Nms, -1.0), par=cat(sb.par, sf.par),
-                    P=np.concatenate([Pb, sf.P]), sigma_body_deg=cat(sb.sigma_body_deg, sf.sigma_body_deg),
+                    P=_head_tail(Pb, sf.P, None if whole is None else whole[3]), sigma_body_deg=cat(sb.sigma_body_deg, sf.sigma_body_deg),
                     spin_inertia_kgm2=cat(sb.spin_inertia_kgm2, sf.spin_inertia_kgm2),
                     spin_inertia_sigma_kgm2=cat(sb.spin_inertia_sigma_kgm2, sf.spin_inertia_sigma_kgm2),
                     field_error_gcrs_nT=cat(sb.field_error_gcrs_nT, sf.field_error_gcrs_nT),
@@ -1548,9 +1584,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     else:
         hy = hyps[0]
 
-    def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None):
+    def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None, out=None):
         """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
-        increasing time, or decreasing: then time runs backward and the rates change sign)."""
+        increasing time, or decreasing: then time runs backward and the rates change sign).
+        ``out``: ``(P_pred, P_filt, phi, P_smoothed)`` (idx.size, n, n) arrays the runs write
+        into (the second pass overwrites the first's)."""
         tt = t[idx] if idx[-1] >= idx[0] else 2 * t[idx[0]] - t[idx]
         arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
         dseg = None if dip_in is None else dip_in[idx]
@@ -1563,8 +1601,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 tr = np.concatenate([[False], trans_cum[idx[:-1]] - trans_cum[idx[1:]] > 0])
             fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
                              field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
-                             mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl, **common)
-            return fw, rts(fw)
+                             mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl,
+                             out=None if out is None else out[:3], **common)
+            return fw, rts(fw, out=None if out is None else out[3])
 
         u0 = use_mask[idx]
         fw, sm = once(u0, None if flags is None else flags[idx])
@@ -1574,26 +1613,35 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             fw, sm = once(u0, fl)
         return fw, sm, fl
 
-    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1):
+    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1, joined=True):
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
         when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start.
-        ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too."""
+        ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too.
+        ``joined=False`` (consider runs): ``(None, smoothed q (N,4), None, kept)`` only.
+        The forward segment runs into the end of whole-pass buffers, so a join writes only the
+        backward part in front of it (no copy of the pass's covariances)."""
         a0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hyp.att_sigma_rad
         r0 = options.rate_sigma0_rad_s if options.rate_sigma0_rad_s > 0 else hyp.rate_sigma_rad_s
         i_f = np.arange(ks, t.size, step)
+        i_b = np.arange(ks, -1, -step) if ks > 0 else i_f[:1]
+        nb = i_b.size - 1
+        whole = _pass_buffers(nb + i_f.size, lay.n) if joined else None
         fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
-                             _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags)
+                             _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags,
+                             out=None if whole is None else tuple(a[nb:] for a in whole))
         if ks == 0:
-            return fw, sm, fl, i_f
+            return (fw, sm, fl, i_f) if joined else (None, sm.q_gcrs_from_body, None, i_f)
         T = np.ones(lay.n)
         T[3:6] = -1.0  # momentum error changes sign with time
         P_b = sm.P[0] * T[:, None] * T[None, :]
-        i_b = np.arange(ks, -1, -step)
         fb, sb, flb = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
-                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags)
+                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags,
+                              out=_pass_buffers(i_b.size, lay.n) if joined else None)
         kept = np.concatenate([i_b[1:][::-1], i_f])
-        return (_join_forward(fb, fw, T, t[kept]), _join_smoothed(sb, sm, T), np.concatenate([flb[1:][::-1], fl]),
-                kept)
+        if not joined:
+            return None, np.concatenate([sb.q_gcrs_from_body[1:][::-1], sm.q_gcrs_from_body]), None, kept
+        return (_join_forward(fb, fw, T, t[kept], whole), _join_smoothed(sb, sm, T, whole),
+                np.concatenate([flb[1:][::-1], fl]), kept)
 
     # consider runs (covariance sensitivities) of a slowly turning body keep one sample per 10 s
     # (auroral crossings last minutes; orsted 6 seeds, within 3 sigma: every sample 96.2 %, one
@@ -1606,9 +1654,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     def sensitivity(dz, nodet):
         """Attitude change (N,3) rad, body, per unit of the constant-or-slow measurement perturbation
         ``dz (N,3)`` nT: central difference of two consider runs, interpolated to every sample."""
-        _, sp, _, kept = solve(hy, fw.used, z + dz, nodet, second=False, step=c_step)
-        _, sn, _, _ = solve(hy, fw.used, z - dz, nodet, second=False, step=c_step)
-        d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(sn.q_gcrs_from_body), sp.q_gcrs_from_body))
+        _, qp, _, kept = solve(hy, fw.used, z + dz, nodet, second=False, step=c_step, joined=False)
+        _, qn, _, _ = solve(hy, fw.used, z - dz, nodet, second=False, step=c_step, joined=False)
+        d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(qn), qp))
         if kept.size == t.size:
             return d
         return np.stack([np.interp(t.astype(float), t[kept].astype(float), d[:, i]) for i in range(3)], axis=1)

@@ -242,13 +242,22 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
     return nbad
 
 
-def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout):
+def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout, out=None):
     """Allocate the outputs with numpy (huge-page backed: fewer page faults than numba's
-    allocator for ``N x n x n``) and run the compiled kernel.  Returns ``(xs, Ps, nbad)``."""
+    allocator for ``N x n x n``) and run the compiled kernel.  Returns ``(xs, Ps, nbad)``.
+    ``out``: a C-contiguous float64 array shaped like ``Pf`` (e.g. a view of a whole-pass
+    buffer) that receives ``Ps``."""
     xf = np.ascontiguousarray(xf, float)
     Pf = np.ascontiguousarray(Pf, float)
     xs = xf.copy()
-    Ps = np.empty_like(Pf)
+    if out is None:
+        Ps = np.empty_like(Pf)
+    else:
+        Ps = out
+        if (Ps.shape != Pf.shape or Ps.dtype != np.float64 or not Ps.flags.c_contiguous
+                or not Ps.flags.writeable or np.may_share_memory(Ps, Pf)):
+            raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {Pf.shape} "
+                             "not overlapping the filtered covariances")
     Ps[-1] = Pf[-1]
     nbad = _rts_kernel(xf, Pf, np.ascontiguousarray(xp, float), np.ascontiguousarray(Pp, float),
                        np.ascontiguousarray(phi, float), manifold, np.asarray(layout, np.int64), xs, Ps)
@@ -331,14 +340,17 @@ def _pack(q, h, par):
     return np.ascontiguousarray(np.concatenate([q, h, par], axis=1))
 
 
-def rts(forward, reference: bool = False) -> Smoothed:
+def rts(forward, reference: bool = False, out=None) -> Smoothed:
     """Smooth a :class:`recon.mekf.ForwardPass` (thesis 7.3.1).  ``reference=True`` runs the
-    readable numpy recursion :func:`_rts_reference` for the compiled-vs-reference test."""
+    readable numpy recursion :func:`_rts_reference` for the compiled-vs-reference test.
+    ``out``: preallocated ``(N, n, n)`` array the smoothed covariance is written into (compiled
+    path only; :func:`recon.mekf.estimate` passes a view of a whole-pass buffer)."""
     lay: Layout = forward.layout
     xf = _pack(forward.q_filt, forward.h_filt, forward.par_filt)
     xp = _pack(forward.q_pred, forward.h_pred, forward.par_pred)
     kern = _rts_reference if reference else _run_rts
-    xs, Ps, nbad = kern(xf, forward.P_filt, xp, forward.P_pred, forward.phi, True, lay.as_array())
+    xs, Ps, nbad = kern(xf, forward.P_filt, xp, forward.P_pred, forward.phi, True, lay.as_array(),
+                        **({} if out is None or reference else {"out": out}))
     if nbad:
         # a bad sample becomes a flag, not a crash: those steps keep their filtered values
         log.warning("RTS smoother: %d predicted covariances not positive definite; filtered values kept there "
