@@ -145,7 +145,7 @@ class EstimatorOptions:
                                               # their spread added to the reported covariance (mixture)
     auroral_consider_nT: float = -1.0         # undetected field-aligned current amplitude in the auroral zone
                                               # propagated into the reported covariance; < 0: auto
-                                              # (gravity_gradient 300, else 0)
+                                              # (gravity_gradient 300, spinner 100, else 0)
     consider_bias_min_nT: float = 3.0         # calibration offset directions with a 1-sigma above this (field
                                               # equivalent) are propagated into the attitude covariance
                                               # (consider analysis by central differences)
@@ -184,7 +184,10 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
     if options.aero_torque_sigma_Nm < 0:
         kw["aero_torque_sigma_Nm"] = 0.0
     if options.auroral_consider_nT < 0:
-        kw["auroral_consider_nT"] = 300.0 if kind == "gravity_gradient" else 0.0
+        # spinners 100 nT: freja 600 s, 20 seeds, within 3 sigma 84 -> 97 % (86 % of the > 50 nT
+        # current samples are flagged; the missed ones pull the axis, seeds 2, 13, 14, 20); 300 nT
+        # gives 100 %, more than the missed currents need
+        kw["auroral_consider_nT"] = {"gravity_gradient": 300.0, "spinner": 100.0}.get(kind, 0.0)
     return replace(options, **kw) if kw else options
 
 
