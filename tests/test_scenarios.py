@@ -287,8 +287,10 @@ def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
     assert np.all(rms <= np.array([2.0, 2.0, 4.0])), rms
 
 
-@_gap("summary converged_after_s 20955 s of the 23800 s pass (sigma below 2/2/4 deg on >= 90 % of the "
-      "later samples; 20-seed Monte Carlo median 888 s)", "within 1/4 orbit (~1500 s)")
+# measured 497 s (the filter starts at t0+496 s, leaving the auroral zone); 20-seed Monte Carlo: 20/20
+# report, 17/20 within a quarter orbit (seeds 12 and 18: 1631 and 1528 s).  20955 s before the
+# report was judged on the forward run only and on 75 % of the later samples (yaw is unobservable
+# where the field lies along the boom, 20-30 % of each orbit)
 def test_orsted_reported_convergence_within_quarter_orbit(orsted):
     """The pipeline's own convergence report (summary.json) agrees with the truth above."""
     tc = orsted.summary["converged_after_s"]

@@ -1469,7 +1469,13 @@ def _join_smoothed(sb, sf, T: np.ndarray, whole=None):
                     dipole_body_Am2=cat(sb.dipole_body_Am2, sf.dipole_body_Am2))
 
 
-CONVERGED_FRACTION = 0.9
+# Converged: the forward 1-sigma is below the limits at a sample and on at least this fraction of the
+# samples after it.  A pointer's yaw sigma rises above its limit wherever the field lies along the
+# boom (yaw unobservable there, honestly reported): 20-30 % of each orbit on the orsted passes, so
+# 0.9 reported orsted seed 1 as converged only at 20955 s of 23800 while its forward error was inside
+# 2/2/4 deg from a quarter orbit on.  A filter that has not converged or diverges stays above the
+# limits on most of the rest of the pass.
+CONVERGED_FRACTION = 0.75
 
 
 def _converged_ns(t_ns, sigma_deg, limit_deg, frac: float = CONVERGED_FRACTION):
@@ -1781,14 +1787,18 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     lim = np.full(3, converged_limit_deg)
     if kind == "gravity_gradient":
         lim[int(np.argmin(inr))] *= 2.0  # yaw about the boom: twice the roll/pitch limit (Orsted: 2/2/4 deg)
-    conv = _converged_ns(t, sig_f, lim)
+    # judged on the forward run from where the filter started (before a quiet start the product
+    # comes from the backward run, which starts from the smoothed state: converged by construction)
+    conv = _converged_ns(t[ks:], sig_f[ks:], lim)
     lim_s = "/".join(f"{x:g}" for x in lim)
     if conv is None:
         msgs.append(f"WARNING: forward filter did not converge (attitude 1-sigma never stays below {lim_s} deg "
                     f"on {100 * CONVERGED_FRACTION:.0f} % of the later samples)")
     else:
-        msgs.append(f"forward filter converged {(conv - t[0]) * 1e-9:.0f} s after start (attitude 1-sigma < {lim_s} "
-                    f"deg about body x/y/z, and so on >= {100 * CONVERGED_FRACTION:.0f} % of the samples after it)")
+        msgs.append(f"forward filter converged {(conv - t[0]) * 1e-9:.0f} s after the pass start"
+                    + (f" ({(conv - t[ks]) * 1e-9:.0f} s after the filter's start at t0+{(t[ks] - t[0]) * 1e-9:.0f} s)" if ks else "")
+                    + f" (attitude 1-sigma < {lim_s} deg about body x/y/z, and so on >= {100 * CONVERGED_FRACTION:.0f} % "
+                    "of the samples after it)")
     msgs.append(f"used {int(fw.used.sum())}/{int(use.sum())} usable samples; {int(disturbed.sum())} flagged disturbed")
     for m in msgs:
         log.info(m)
