@@ -547,3 +547,24 @@ def test_refinement_skipped_when_the_estimate_used_too_few_samples(good, caplog)
         assert pipeline.refine_stage(inp, starved, scalar) is None
     assert "calibration refinement skipped" in caplog.text
     assert pipeline.refine_stage(inp, est, scalar) is not None
+
+
+def test_cli_help_summaries_match_the_commands_and_import_nothing():
+    """``recon --help`` lists every sub-command from COMMAND_SUMMARY without importing its module;
+    each summary must equal the command's own short help (the docstring is the source)."""
+    import click
+
+    from recon.cli._commands import COMMAND_MODULES, COMMAND_SUMMARY
+
+    assert set(COMMAND_SUMMARY) == set(COMMAND_MODULES)
+    ctx = click.Context(main)
+    for name in COMMAND_MODULES:
+        assert COMMAND_SUMMARY[name] == main.get_command(ctx, name).get_short_help_str(limit=1000), name
+    code = ("import sys; from click.testing import CliRunner; from recon.cli import main; "
+            "r = CliRunner().invoke(main, ['--help']); assert r.exit_code == 0, r.output; "
+            "mods = sorted(m for m in sys.modules if m.startswith('recon.cli.') and m != 'recon.cli._commands'); "
+            "print(mods); print(r.output)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[0] == "[]", out.splitlines()[0]
+    for name in COMMAND_MODULES:
+        assert f"  {name} " in out

@@ -40,6 +40,28 @@ class _Group(click.Group):
             importlib.import_module(f"{__name__}.{COMMAND_MODULES[name]}")
         return super().get_command(ctx, name)
 
+    def format_commands(self, ctx, formatter):
+        """The command list of ``recon --help`` from :data:`recon.cli._commands.COMMAND_SUMMARY`,
+        without importing the sub-command modules."""
+        from ._commands import COMMAND_SUMMARY
+
+        names = self.list_commands(ctx)
+        if not names:
+            return
+        limit = formatter.width - 6 - max(len(n) for n in names)
+        rows = []
+        for name in names:
+            cmd = self.commands.get(name)
+            if cmd is not None:
+                if cmd.hidden:
+                    continue
+                text = cmd.get_short_help_str(limit)
+            else:
+                text = click.utils.make_default_short_help(COMMAND_SUMMARY.get(name, ""), limit)
+            rows.append((name, text))
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
     def invoke(self, ctx):  # noqa: D401
         try:
             return super().invoke(ctx)
