@@ -357,3 +357,10 @@ def test_linearisation_variance_matches_closed_form_and_sampling():
     d = rng.multivariate_normal(np.zeros(3), pa, size=200_000)
     second = 0.5 * np.cross(d, np.cross(d, zhat))
     np.testing.assert_allclose(out, second.var(axis=0), rtol=0.03)  # sampling error ~1 %
+
+
+def test_linearisation_options_are_validated():
+    with pytest.raises(ValueError, match="linearisation_cap_deg"):
+        mekf.EstimatorOptions(linearisation_cap_deg=-1.0)
+    with pytest.raises(ValueError, match="linearisation_variance"):
+        mekf.EstimatorOptions(linearisation_variance=-0.5)

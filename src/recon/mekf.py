@@ -163,7 +163,8 @@ class EstimatorOptions:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT", "initial_auroral_sigma_nT",
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
-                     "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s"):
+                     "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s",
+                     "linearisation_variance", "linearisation_cap_deg"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
