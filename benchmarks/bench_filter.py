@@ -24,24 +24,12 @@ import numpy as np
 from filterpy.kalman import KalmanFilter, rts_smoother
 
 from recon import mekf, smoother
-from recon.rotations import quat_conj, quat_multiply, quat_rotate, rotvec_to_quat
+from recon.sim.synthetic import dipole_spinner_pass
 
 
 def synthetic_pass(n_steps: int, rate_hz: float, spin_rad_s: float, seed: int = 0):
     """Torque-free major-axis spinner in a dipole field along a 7000 km, 63 deg orbit."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n_steps) / rate_hz
-    R, mu, inc = 7000.0, 398600.4418, np.radians(63.0)
-    ang = np.sqrt(mu / R**3) * t
-    r = R * np.stack([np.cos(ang), np.sin(ang) * np.cos(inc), np.sin(ang) * np.sin(inc)], 1)
-    u = r / R
-    m = np.array([0.0, 0.0, -1.0])
-    b = 30000.0 * (6371.2 / R) ** 3 * (3 * (u @ m)[:, None] * u - m)
-    w = np.array([0.0, 0.0, spin_rad_s])
-    q = quat_multiply(rotvec_to_quat(np.array([0.3, -0.5, 0.2])), rotvec_to_quat(w[None, :] * t[:, None]))
-    z = quat_rotate(quat_conj(q), b) + 1.5 * rng.standard_normal((n_steps, 3))
-    t_ns = (t * 1e9).astype(np.int64) + 765_000_000_000_000_000
-    return t_ns, z, b, r, q, w
+    return dipole_spinner_pass(n_steps, rate_hz, spin_rad_s, seed=seed)
 
 
 def bench_recon(n_steps: int, rate_hz: float, spin: float, repeat: int = 1):

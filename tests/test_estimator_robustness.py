@@ -27,7 +27,8 @@ from scipy.spatial.transform import Rotation
 
 from recon import init, mekf
 from recon.detect import DetectorOptions
-from recon.rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm, quat_to_rotvec, rotvec_to_quat
+from recon.rotations import quat_conj, quat_multiply, quat_to_dcm, quat_to_rotvec
+from recon.sim.synthetic import dipole_spinner_pass
 from recon.smoother import Smoothed
 
 INERTIA = np.array([118.0, 131.0, 159.7])  # Freja, kg m^2 (as tests/test_mekf.py)
@@ -72,21 +73,10 @@ def _lm_axis_min(A, c, s0):
 
 
 def synthetic_pass(n_steps, rate_hz, spin_rad_s=SPIN_RAD_S, seed=0):
-    """As ``benchmarks/bench_filter.py::synthetic_pass``: torque-free major-axis spinner, dipole
-    field, circular 63 deg orbit.  Returns ``t_ns, z_body_nT, b_gcrs_nT, r_gcrs_km, q_true, w_body``."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n_steps) / rate_hz
-    R, mu, inc = 7000.0, 398600.4418, math.radians(63.0)
-    ang = math.sqrt(mu / R**3) * t
-    r = R * np.stack([np.cos(ang), np.sin(ang) * np.cos(inc), np.sin(ang) * np.sin(inc)], 1)
-    u = r / R
-    m = np.array([0.0, 0.0, -1.0])
-    b = 30000.0 * (6371.2 / R) ** 3 * (3 * (u @ m)[:, None] * u - m)
-    w = np.array([0.0, 0.0, spin_rad_s])
-    q = quat_multiply(rotvec_to_quat(np.array([0.3, -0.5, 0.2])), rotvec_to_quat(w[None, :] * t[:, None]))
-    z = quat_rotate(quat_conj(q), b) + NOISE_NT * rng.standard_normal((n_steps, 3))
-    t_ns = np.round(t * 1e9).astype(np.int64) + T0_NS
-    return t_ns, z, b, r, q, w
+    """The benchmark's pass (:func:`recon.sim.synthetic.dipole_spinner_pass`): torque-free major-axis
+    spinner, dipole field, circular 63 deg orbit.  Returns ``t_ns, z_body_nT, b_gcrs_nT, r_gcrs_km,
+    q_true, w_body``."""
+    return dipole_spinner_pass(n_steps, rate_hz, spin_rad_s, noise_nT=NOISE_NT, seed=seed, t0_ns=T0_NS)
 
 
 def _att_err_deg(q_est, q_true):

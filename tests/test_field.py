@@ -377,3 +377,17 @@ def test_cli_help_names_units_and_frames():
     words = ("alt_km", "r_km", "WGS84", "geocentric", "north-east-down", "nT", "ISO 8601", "decimal year")
     for word in words:
         assert word in res.output
+
+
+def test_dipole_and_dip_latitude_agree_for_an_axial_dipole():
+    """For a centred axial dipole the dip latitude (tan I = 2 tan lat) equals the geocentric
+    latitude, which is the dipole latitude about the z axis (Wertz 1978 H; closed form)."""
+    from recon.field import dip_latitude_deg, dipole_latitude_deg
+
+    lat = np.radians(np.array([-80.0, -45.0, -10.0, 0.0, 10.0, 45.0, 73.0, 89.0]))
+    r = 7000.0 * np.stack([np.cos(lat), np.zeros(lat.size), np.sin(lat)], 1)
+    u = r / 7000.0
+    m = np.array([0.0, 0.0, -1.0])  # dipole moment pointing south: field lines point north
+    b = 30000.0 * (3 * (u @ m)[:, None] * u - m)
+    np.testing.assert_allclose(dip_latitude_deg(b, r), np.degrees(lat), atol=1e-9)
+    np.testing.assert_allclose(dipole_latitude_deg(r, np.array([0.0, 0.0, 1.0])), np.degrees(lat), atol=1e-9)

@@ -66,6 +66,7 @@ import scipy.linalg
 
 from .config import Magnetometer
 from .errors import ConfigError, ConvergenceError, InputError
+from .field import dip_latitude_deg
 
 PARAM_NAMES = ("offset_x", "offset_y", "offset_z", "L_xx", "L_yx", "L_yy", "L_zx", "L_zy", "L_zz")
 _TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
@@ -241,13 +242,7 @@ def magnetic_latitude_weights(b_ref_itrs_nT: np.ndarray, r_itrs_km: np.ndarray,
     (no coefficients needed).  Weight 1 below ``high_mlat_deg``, ``low_weight`` above, with a
     5-deg cosine taper.  Returns ``(weights (N,), mlat_deg (N,))``.
     """
-    b = np.asarray(b_ref_itrs_nT, float)
-    rhat = np.asarray(r_itrs_km, float)
-    rhat = rhat / np.linalg.norm(rhat, axis=1, keepdims=True)
-    b_up = np.einsum("ij,ij->i", b, rhat)
-    b_h = np.linalg.norm(b - b_up[:, None] * rhat, axis=1)
-    incl = np.arctan2(-b_up, b_h)
-    mlat = np.degrees(np.arctan(np.tan(incl) / 2.0))
+    mlat = dip_latitude_deg(b_ref_itrs_nT, r_itrs_km)
     x = np.clip((np.abs(mlat) - (high_mlat_deg - 5.0)) / 5.0, 0.0, 1.0)
     w = 1.0 - (1.0 - low_weight) * 0.5 * (1.0 - np.cos(np.pi * x))
     return w, mlat

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .rotations_nb import (nb_cross, nb_dcm, nb_quat_mul, nb_quat_rotvec, nb_quat_times_exp,  # noqa: F401
-                           nb_rotvec_quat, nb_to_body)
+from .rotations_nb import (nb_cross, nb_dcm, nb_dcm_elems, nb_quat_mul, nb_quat_rotvec,  # noqa: F401
+                           nb_quat_times_exp, nb_rotvec_quat, nb_to_body)
 
 MU_EARTH_M3_S2 = 3.986004418e14  # WGS84 / EGM96 GM, m^3 s^-2
 
@@ -114,16 +114,7 @@ def euler_hdot_Nm(h_body_Nms: np.ndarray, inertia_kgm2: np.ndarray, torque_Nm: n
 @numba.njit(cache=True, inline="always")
 def _to_body3(q, v0, v1, v2):
     """``R(q)^T v`` on scalars, the same arithmetic as ``nb_to_body`` (no heap allocation)."""
-    x, y, z, w = q[0], q[1], q[2], q[3]
-    m00 = 1 - 2 * (y * y + z * z)
-    m01 = 2 * (x * y - w * z)
-    m02 = 2 * (x * z + w * y)
-    m10 = 2 * (x * y + w * z)
-    m11 = 1 - 2 * (x * x + z * z)
-    m12 = 2 * (y * z - w * x)
-    m20 = 2 * (x * z - w * y)
-    m21 = 2 * (y * z + w * x)
-    m22 = 1 - 2 * (x * x + y * y)
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = nb_dcm_elems(q[0], q[1], q[2], q[3])
     return (m00 * v0 + m10 * v1 + m20 * v2, m01 * v0 + m11 * v1 + m21 * v2, m02 * v0 + m12 * v1 + m22 * v2)
 
 

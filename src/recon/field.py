@@ -96,6 +96,35 @@ def coefficients_at(decimal_year: float, nmax: int = IGRF_NMAX) -> tuple[np.ndar
     return gk[: nmax + 1, : nmax + 1].copy(), hk[: nmax + 1, : nmax + 1].copy()
 
 
+def dipole_axis_itrs(g10_nT: float, g11_nT: float, h11_nT: float) -> np.ndarray:
+    """Unit vector (3,) to the geomagnetic north pole (the SM/MAG z axis) in ITRS:
+    ``-(g11, h11, g10) / |.|`` from the degree-1 Gauss coefficients."""
+    v = -np.array([g11_nT, h11_nT, g10_nT], dtype=float)
+    return v / np.linalg.norm(v)
+
+
+def dipole_latitude_deg(r_km: np.ndarray, z_dipole: np.ndarray) -> np.ndarray:
+    """Centred-dipole (geomagnetic) latitude (N,), deg: ``asin(r_hat . z_m)``, ``r_km (N,3)`` and
+    the dipole axis ``z_dipole (3,)`` in the same frame (e.g. ITRS, :func:`dipole_axis_itrs`)."""
+    r = np.atleast_2d(np.asarray(r_km, float))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = r @ np.asarray(z_dipole, float) / np.linalg.norm(r, axis=1)
+    return np.degrees(np.arcsin(np.clip(s, -1.0, 1.0)))
+
+
+def dip_latitude_deg(b_nT: np.ndarray, r_km: np.ndarray) -> np.ndarray:
+    """Magnetic latitude (N,), deg, from the inclination ``I`` of the field ``b_nT (N,3)`` at
+    ``r_km (N,3)`` (same frame, any): ``tan I = 2 tan(lat)`` (dipole relation, Wertz 1978 H),
+    ``I = asin(-b . r_hat / |b|)`` positive downward; no coefficients needed.  At auroral
+    latitudes it reads 5-8 deg lower than the dipole latitude the oval is ordered by."""
+    b = np.asarray(b_nT, float)
+    r = np.asarray(r_km, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sin_i = -np.sum(b * r, axis=1) / (np.linalg.norm(b, axis=1) * np.linalg.norm(r, axis=1))
+    incl = np.arcsin(np.clip(np.nan_to_num(sin_i), -1.0, 1.0))
+    return np.degrees(np.arctan(0.5 * np.tan(incl)))
+
+
 def _interval(years: np.ndarray, epochs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Index of the epoch interval holding each year and the fraction within it."""
     k = np.clip(np.searchsorted(epochs, years, side="right") - 1, 0, epochs.size - 2)

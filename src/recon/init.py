@@ -33,13 +33,14 @@ attitude.
 
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ConfigError, ConvergenceError, InputError
-from .rotations import dcm_to_quat, quat_normalize, quat_rotate, quat_conj, rotvec_to_quat, quat_multiply
+from .errors import ConvergenceError, InputError
+from .rotations import dcm_to_quat, quat_multiply, quat_normalize, rotvec_to_quat
 
 __all__ = ["PriorOptions", "Hypothesis", "SpinFit", "fit_spin", "hypotheses", "triad_dcm"]
 
@@ -113,12 +114,17 @@ def triad_dcm(v1_body, v1_ref, v2_body, v2_ref) -> np.ndarray:
     return frame(v1_ref, v2_ref) @ np.swapaxes(frame(v1_body, v2_body), -1, -2)
 
 
+@functools.lru_cache(maxsize=2)
 def _fibonacci_sphere(n: int) -> np.ndarray:
+    """(n, 3) near-uniform unit vectors (Fibonacci lattice); cached and read-only (the axis
+    search uses the same 100,000-point grid on every call)."""
     i = np.arange(n) + 0.5
     z = 1 - 2 * i / n
     phi = math.pi * (1 + 5**0.5) * i
     rr = np.sqrt(1 - z * z)
-    return np.stack([rr * np.cos(phi), rr * np.sin(phi), z], axis=1)
+    grid = np.stack([rr * np.cos(phi), rr * np.sin(phi), z], axis=1)
+    grid.flags.writeable = False
+    return grid
 
 
 def _refine_axis(s, A, c, iters=200):
@@ -294,14 +300,15 @@ def _axis_cost_grid(A, c, grid):
     return np.einsum("ij,jk,ik->i", grid, M, grid) - 2.0 * grid @ bv + float(np.mean(c * c))
 
 
-def _axis_minima(A, c, grid=None):
+def _axis_minima(A, c, grid=None, cost=None):
     """Local minima of ``|A s - c|^2`` on the unit sphere, best first: ``[(s, rms), ...]``.
 
     Grid seeds (the lowest grid directions at least :data:`AXIS_MINIMA_SEP_DEG` apart, cost
     within :data:`AXIS_MINIMA_RMS_RATIO`^2 of the best), each refined by Gauss-Newton and
-    de-duplicated (refined solutions within 1 deg are one minimum)."""
+    de-duplicated (refined solutions within 1 deg are one minimum).  ``cost``: the grid's
+    :func:`_axis_cost_grid` when the caller has it."""
     grid = _fibonacci_sphere(AXIS_GRID) if grid is None else grid
-    cost = np.maximum(_axis_cost_grid(A, c, grid), 0.0)
+    cost = np.maximum(_axis_cost_grid(A, c, grid) if cost is None else cost, 0.0)
     order = np.argsort(cost)
     # on near-exact data the grid cost next to a minimum is set by the grid spacing h, not by the
     # fit: allow lambda_max(A^T A / N) h^2 on top, then judge the minima by their refined rms
@@ -333,9 +340,9 @@ def _axis_search(A, c):
     solution in the opposite hemisphere.  Returns ``s, rms, s_alt, rms_alt, minima`` with
     ``minima`` the list of :func:`_axis_minima`."""
     grid = _fibonacci_sphere(AXIS_GRID)
-    minima = _axis_minima(A, c, grid)
-    s_best, rms = minima[0]
     cost = _axis_cost_grid(A, c, grid)
+    minima = _axis_minima(A, c, grid, cost)
+    s_best, rms = minima[0]
     opp = grid @ s_best < 0
     s1 = grid[opp][int(np.argmin(cost[opp]))]
     s_alt, rms_alt = _refine_axis(s1, A, c)

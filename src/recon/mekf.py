@@ -71,6 +71,8 @@ from .dynamics import (
     _inertia_torque_psd3,
 )
 from .errors import ConvergenceError, InputError
+from .field import dip_latitude_deg
+from .rotations_nb import nb_dcm_elems
 from .rotations import quat_conj, quat_multiply, quat_positive, quat_rotate, quat_to_rotvec
 
 log = logging.getLogger(__name__)
@@ -200,18 +202,7 @@ def auroral_weight(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, opts: Estim
     lat``, Wertz 1978 H), which at auroral latitudes reads 5-8 deg lower than the dipole latitude
     the oval is ordered by."""
     lo, hi = opts.auroral_maglat_deg
-    if mag_lat_deg is not None:
-        lat = np.abs(np.asarray(mag_lat_deg, float))
-        return np.clip((lat - lo) / 5.0 + 0.5, 0, 1) * np.clip((hi - lat) / 5.0 + 0.5, 0, 1)
-    b = np.asarray(b_ref_gcrs_nT, float)
-    r = np.asarray(r_gcrs_km, float)
-    bn = np.linalg.norm(b, axis=1)
-    rn = np.linalg.norm(r, axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        sin_dip = np.clip(-np.sum(b * r, axis=1) / (bn * rn), -1.0, 1.0)
-    dip = np.arcsin(np.nan_to_num(sin_dip))
-    lat = np.degrees(np.abs(np.arctan(0.5 * np.tan(dip))))
-    lo, hi = opts.auroral_maglat_deg
+    lat = np.abs(np.asarray(mag_lat_deg, float) if mag_lat_deg is not None else dip_latitude_deg(b_ref_gcrs_nT, r_gcrs_km))
     return np.clip((lat - lo) / 5.0 + 0.5, 0, 1) * np.clip((hi - lat) / 5.0 + 0.5, 0, 1)
 
 
@@ -726,16 +717,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
             innov[k, i] = np.nan
             s_pred[k, i] = np.nan
         if usable[k]:
-            x, y, zq, w = q[0], q[1], q[2], q[3]
-            a00 = 1 - 2 * (y * y + zq * zq)
-            a01 = 2 * (x * y - w * zq)
-            a02 = 2 * (x * zq + w * y)
-            a10 = 2 * (x * y + w * zq)
-            a11 = 1 - 2 * (x * x + zq * zq)
-            a12 = 2 * (y * zq - w * x)
-            a20 = 2 * (x * zq - w * y)
-            a21 = 2 * (y * zq + w * x)
-            a22 = 1 - 2 * (x * x + y * y)
+            a00, a01, a02, a10, a11, a12, a20, a21, a22 = nb_dcm_elems(q[0], q[1], q[2], q[3])
             b0 = bref[k, 0] + par[_PE]
             b1 = bref[k, 1] + par[_PE + 1]
             b2 = bref[k, 2] + par[_PE + 2]
@@ -1366,12 +1348,17 @@ def hypothesis_weights(scores, span_s: float, corr_s: float) -> np.ndarray:
     return w / w.sum()
 
 
+def _rms_deg(d: np.ndarray) -> float:
+    """RMS angle (deg) of the rotation vectors ``d (N,3)`` rad."""
+    return math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1)))))
+
+
 def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector):
     """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
     extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
     first pass that lost lock is no basis for excluding data)."""
-    res = z - quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
     bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
+    res = z - bmod
     an = _detect.perpendicular_anomaly_nT(t, np.where(use[:, None], res, np.nan), bmod, detector.anomaly_window_s)
     # expected scatter of the high-passed perpendicular residual: sensor + white reference error
     # and the smoothed attitude uncertainty times the field (two perpendicular components)
@@ -1722,7 +1709,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))
             extra += w * d[:, :, None] * d[:, None, :]
             notes.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w:.2f} over the "
-                         f"whole pass) ends {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.1f} deg RMS "
+                         f"whole pass) ends {_rms_deg(d):.1f} deg RMS "
                          "from the chosen one; that spread is added to the reported covariance")
         if options.auroral_consider_nT > 0:
             # field-aligned currents the detector missed: a perturbation perpendicular to B and
@@ -1740,7 +1727,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     dz = (options.auroral_consider_nT * w_aur)[:, None] * quat_rotate(quat_conj(sm.q_gcrs_from_body), u)
                     d = sensitivity(dz, nodet)
                     extra += d[:, :, None] * d[:, None, :]
-                    moved.append(f"{lab} {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.2f}")
+                    moved.append(f"{lab} {_rms_deg(d):.2f}")
                 notes.append(f"undetected field-aligned currents ({options.auroral_consider_nT:.0f} nT perpendicular to B "
                             f"in the auroral zone) move the attitude by {', '.join(moved)} deg RMS: added to the "
                             "reported covariance")
@@ -1760,7 +1747,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 d = sensitivity(np.broadcast_to(sd * vec[:, i], z.shape), nodet)
                 extra += d[:, :, None] * d[:, None, :]
                 notes.append(f"calibration offset direction {np.array2string(vec[:, i], precision=2)} (body, 1-sigma "
-                            f"{sd:.1f} nT) moves the attitude by {math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1))))):.3f} "
+                            f"{sd:.1f} nT) moves the attitude by {_rms_deg(d):.3f} "
                             "deg RMS: added to the reported covariance")
         return extra, notes
 

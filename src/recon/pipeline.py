@@ -276,16 +276,11 @@ def offset_cov_body_nT2(inp: PassInputs, cal: Calibration) -> np.ndarray:
 def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
     """(N,) geomagnetic (centred-dipole) latitude of the satellite, deg: ``asin(r_hat . m_hat)``
     with ``m_hat`` the IGRF dipole axis (g10, g11, h11) at the pass's median epoch, both ITRS."""
-    from .field import coefficients_at
+    from .field import coefficients_at, dipole_axis_itrs, dipole_latitude_deg
     from .time import decimal_year
 
-    t_ns = inp.telemetry.t_ns
-    g, h = coefficients_at(float(np.median(decimal_year(t_ns))), nmax=1)
-    m_hat = -np.array([g[1, 1], h[1, 1], g[1, 0]])
-    m_hat /= np.linalg.norm(m_hat)
-    r = inp.ephemeris.r_itrs_km
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.degrees(np.arcsin(np.clip((r @ m_hat) / np.linalg.norm(r, axis=1), -1.0, 1.0)))
+    g, h = coefficients_at(float(np.median(decimal_year(inp.telemetry.t_ns))), nmax=1)
+    return dipole_latitude_deg(inp.ephemeris.r_itrs_km, dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1]))
 
 
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
@@ -706,14 +701,16 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
     inp = prepare(telemetry_path, tle_path, mission_path, eop_path=eop_path, recipe=recipe)
     cal0 = load_calibration(calibration_path)
     inp = dataclasses.replace(inp, paths={**inp.paths, "calibration": str(calibration_path)})
-    est = estimate_stage(inp, cal0, detect=detect)
+    # covariance terms once, on the estimate that is written (a refinement re-estimates)
+    est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine)
     cal = cal0
     if refine:
         vec = refine_stage(inp, est, cal0)
         if vec is not None:
             cal, k0 = vec, est.start_index
             est = estimate_stage(inp, cal, detect=detect, q0=est.q_gcrs_from_body[k0],
-                                 w0_body_rad_s=est.w_body_rad_s[k0], q0_index=k0)
+                                 w0_body_rad_s=est.w_body_rad_s[k0], q0_index=k0, covariance_terms=False)
+        est = est.with_covariance_terms()
     return write_products(inp, cal0, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start, aem=aem,
                           report=report)
 

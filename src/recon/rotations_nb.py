@@ -64,20 +64,21 @@ def nb_quat_rotvec(q):
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def nb_dcm_elems(x, y, z, w):
+    """The nine elements of ``R(q)`` row by row, ``(m00, m01, m02, m10, ..., m22)``, of the
+    scalar-last quaternion ``(x, y, z, w)`` given as scalars (no heap allocation)."""
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
 @numba.njit(cache=True)
 def nb_dcm(q):
     """Rotation matrix ``R(q)`` (body -> GCRS for ``q_gcrs_from_body``)."""
-    x, y, z, w = q[0], q[1], q[2], q[3]
     m = np.empty((3, 3))
-    m[0, 0] = 1 - 2 * (y * y + z * z)
-    m[0, 1] = 2 * (x * y - w * z)
-    m[0, 2] = 2 * (x * z + w * y)
-    m[1, 0] = 2 * (x * y + w * z)
-    m[1, 1] = 1 - 2 * (x * x + z * z)
-    m[1, 2] = 2 * (y * z - w * x)
-    m[2, 0] = 2 * (x * z - w * y)
-    m[2, 1] = 2 * (y * z + w * x)
-    m[2, 2] = 1 - 2 * (x * x + y * y)
+    (m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2],
+     m[2, 0], m[2, 1], m[2, 2]) = nb_dcm_elems(q[0], q[1], q[2], q[3])
     return m
 
 

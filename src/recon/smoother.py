@@ -24,7 +24,7 @@ import numba
 import numpy as np
 
 from .dynamics import Layout, nb_quat_mul, nb_quat_rotvec, nb_rotvec_quat
-from .rotations_nb import nb_quat_rotvec3
+from .rotations_nb import nb_quat_rotvec3, nb_quat_times_exp
 from .errors import ConvergenceError
 from .rotations import quat_positive
 
@@ -177,20 +177,8 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
             for c in range(n):
                 dx[c] += X[r, c] * a
         if manifold:
-            p0, p1, p2 = dx[0], dx[1], dx[2]
-            ang = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-            if ang < 1e-6:
-                ke = 0.5 - ang * ang / 48.0
-            else:
-                ke = np.sin(0.5 * ang) / ang
-            ex, ey, ez, ew = ke * p0, ke * p1, ke * p2, np.cos(0.5 * ang)
-            x, y, z, w = xf[k, 0], xf[k, 1], xf[k, 2], xf[k, 3]
-            nx = w * ex + ew * x + y * ez - z * ey
-            ny = w * ey + ew * y + z * ex - x * ez
-            nz = w * ez + ew * z + x * ey - y * ex
-            nw = w * ew - x * ex - y * ey - z * ez
-            qn = np.sqrt(nx ** 2 + ny ** 2 + nz ** 2 + nw ** 2)
-            xs[k, 0], xs[k, 1], xs[k, 2], xs[k, 3] = nx / qn, ny / qn, nz / qn, nw / qn
+            xs[k, 0], xs[k, 1], xs[k, 2], xs[k, 3] = nb_quat_times_exp(xf[k, 0], xf[k, 1], xf[k, 2], xf[k, 3],
+                                                                       dx[0], dx[1], dx[2])
             for i in range(3):
                 xs[k, 4 + i] = xf[k, 4 + i] + dx[3 + i]
             if i_j >= 0:

@@ -38,6 +38,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from ..errors import InputError
+from ..field import dipole_axis_itrs, dipole_latitude_deg as magnetic_latitude_deg  # noqa: F401 (re-exported)
 
 REFERENCE_RADIUS_KM = 6371.2  # IGRF reference radius
 
@@ -170,20 +171,6 @@ class InternalPerturbation:
 # ------------------------------------------------------------------------------------------
 # external field, model error
 # ------------------------------------------------------------------------------------------
-
-
-def dipole_axis_itrs(g10_nT: float, g11_nT: float, h11_nT: float) -> np.ndarray:
-    """Unit vector (3,) to the geomagnetic north pole (the SM/MAG z axis) in ITRS:
-    ``-(g11, h11, g10) / |.|`` from the degree-1 Gauss coefficients."""
-    v = -np.array([g11_nT, h11_nT, g10_nT], dtype=float)
-    return v / np.linalg.norm(v)
-
-
-def magnetic_latitude_deg(r_itrs_km: np.ndarray, z_dipole_itrs: np.ndarray) -> np.ndarray:
-    """Centred-dipole magnetic latitude (N,), deg: ``asin(r_hat . z_m)``."""
-    r = np.atleast_2d(np.asarray(r_itrs_km, float))
-    s = r @ np.asarray(z_dipole_itrs, float) / np.linalg.norm(r, axis=1)
-    return np.degrees(np.arcsin(np.clip(s, -1.0, 1.0)))
 
 
 @dataclass(frozen=True)
