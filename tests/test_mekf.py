@@ -364,3 +364,26 @@ def test_linearisation_options_are_validated():
         mekf.EstimatorOptions(linearisation_cap_deg=-1.0)
     with pytest.raises(ValueError, match="linearisation_variance"):
         mekf.EstimatorOptions(linearisation_variance=-0.5)
+
+
+def test_reestimate_into_released_buffers_is_identical():
+    """The pipeline's calibration refinement re-estimates into the first estimate's covariance
+    buffers (``Estimate.release_covariances``): same result as fresh memory, bit for bit, and the
+    released estimate keeps its products."""
+    d = synth_spinner(duration_s=120.0, rate_hz=4.0, seed=6)
+    args = (d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    first = mekf.estimate(*args)
+    sigma = first.sigma_body_deg.copy()
+    kept, bufs = first.release_covariances()
+    assert bufs is not None and kept.forward.P_filt is None and kept.smoothed.P is None
+    kw = dict(q0=first.q_gcrs_from_body[0], w0_body_rad_s=first.w_body_rad_s[0], exclude=first.disturbed)
+    fresh = mekf.estimate(*args, **kw)
+    reused = mekf.estimate(*args, buffers=bufs, **kw)
+    assert np.shares_memory(reused.smoothed.P, bufs[3]) and np.shares_memory(reused.forward.P_filt, bufs[1])
+    np.testing.assert_array_equal(reused.q_gcrs_from_body, fresh.q_gcrs_from_body)
+    np.testing.assert_array_equal(reused.smoothed.P, fresh.smoothed.P)
+    np.testing.assert_array_equal(reused.sigma_body_deg, fresh.sigma_body_deg)
+    np.testing.assert_array_equal(kept.sigma_body_deg, sigma)  # the released estimate's products stay
+    assert reused.release_covariances()[1] is not None
+    with pytest.raises(ValueError, match="buffers must be four"):
+        mekf.estimate(*args, buffers=bufs[:3], **kw)

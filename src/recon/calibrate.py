@@ -62,7 +62,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from .config import Magnetometer
 from .errors import ConfigError, ConvergenceError, InputError
@@ -255,6 +254,13 @@ def _robust_weights(u: np.ndarray, loss: str, k: float) -> np.ndarray:
     if loss == "tukey":
         return np.where(a < k, (1.0 - (u / k) ** 2) ** 2, 0.0)
     return np.ones_like(u)
+
+
+def _spd_solve(h: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``h^-1 rhs`` for symmetric positive definite ``h`` by Cholesky (numpy.linalg.LinAlgError
+    if it is not); numpy only, so ``recon run`` does not import scipy.linalg (0.17 s)."""
+    L = np.linalg.cholesky(h)
+    return np.linalg.solve(L.T, np.linalg.solve(L, rhs))
 
 
 def _mad_sigma(r: np.ndarray, w: np.ndarray) -> float:
@@ -776,7 +782,7 @@ def calibrate_vector(
         s2f = sigma ** 2 * f_infl
         h = (a.T * wt) @ a / s2f + np.diag(pinv)
         rhs = (a.T * wt) @ ref_u / s2f + (pinv[:, None] * x0.T)
-        x_new = scipy.linalg.solve(h, rhs, assume_a="pos").T
+        x_new = _spd_solve(h, rhs).T
         step = np.max(np.abs(x_new - x) / psig[None, :])
         x = x_new
         res = ref_u - a @ x.T

@@ -1299,6 +1299,26 @@ class Estimate:
         that may re-estimate (the pipeline's calibration refinement) pays for them once."""
         return self if self.finish is None else self.finish()
 
+    def release_covariances(self) -> tuple["Estimate", tuple | None]:
+        """``(estimate, buffers)``: this estimate without the per-sample covariances and transitions
+        of its raw ``forward`` / ``smoothed`` passes (set to None), and those ``(N, n, n)`` arrays
+        ``(P_pred, P_filt, phi, P_smoothed)`` for ``estimate(..., buffers=...)`` to overwrite.
+        Every product field (``sigma_body_deg``, ``attitude_cov_rad2``, ...) is its own array and
+        stays valid, as do the pending covariance terms.  ``buffers`` is None when the arrays are
+        not whole-pass buffers (e.g. a re-estimate that already reused them)."""
+        fw, sm = self.forward, self.smoothed
+        if fw is None or fw.P_pred is None:
+            return self, None
+        bufs = (fw.P_pred, fw.P_filt, fw.phi, sm.P)
+        try:
+            bufs = _check_buffers(bufs, self.t_ns.size, fw.layout.n)
+        except ValueError:
+            bufs = None
+        if bufs is not None and len({a.ctypes.data for a in bufs}) < 4:
+            bufs = None
+        est = replace(self, forward=replace(fw, P_pred=None, P_filt=None, phi=None), smoothed=replace(sm, P=None))
+        return est, bufs
+
 
 def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
                    opts: EstimatorOptions) -> np.ndarray:
@@ -1396,6 +1416,18 @@ def _pass_buffers(N: int, n: int) -> tuple:
     return tuple(np.empty((N, n, n)) for _ in range(4))
 
 
+def _check_buffers(buffers, N: int, n: int):
+    """``buffers`` as four writeable C-contiguous float64 ``(N, n, n)`` arrays, or None if not given."""
+    if buffers is None:
+        return None
+    bufs = tuple(buffers)
+    if len(bufs) != 4 or any(not isinstance(a, np.ndarray) or a.shape != (N, n, n) or a.dtype != np.float64
+                             or not a.flags.c_contiguous or not a.flags.writeable for a in bufs):
+        raise ValueError(f"buffers must be four writeable C-contiguous float64 ({N}, {n}, {n}) arrays "
+                         "(Estimate.release_covariances() of an estimate of the same pass)")
+    return bufs
+
+
 def _head_tail(head: np.ndarray, tail: np.ndarray, whole) -> np.ndarray:
     """``head`` followed by ``tail``: written into ``whole`` when ``tail`` already is its end (a
     segment run into a view of it), so only ``head`` is copied; else concatenated."""
@@ -1484,7 +1516,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              noise_nT: float, options: EstimatorOptions = EstimatorOptions(),
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
-             mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0) -> Estimate:
+             mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
+             buffers=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1500,7 +1533,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     already found disturbed (by an earlier estimate of the same pass): not used, reported as
     disturbed, and the second detection pass is skipped.  ``q0_index``: the sample ``q0`` /
     ``w0_body_rad_s`` refer to (default 0); a state inside the pass is filtered forward from there
-    and backward in time to the start (see ``Estimate.start_index``).
+    and backward in time to the start (see ``Estimate.start_index``).  ``buffers``: the
+    ``(P_pred, P_filt, phi, P_smoothed)`` whole-pass arrays of an earlier estimate of the same pass
+    that may be overwritten (:meth:`Estimate.release_covariances`; a re-estimate then touches no
+    new memory: first touch of ~0.5 GB per day of 1 Hz pointer data is a large part of the run).
     """
     from . import init as _init
     from .smoother import rts
@@ -1540,6 +1576,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     fs = slice(ks, None)
     trans_all, jq_all = inertia_walk_psd(t, ecl, options)
     trans_cum = np.cumsum(trans_all)
+    spare = [_check_buffers(buffers, t.size, lay.n)]  # used by the first whole-pass run only
 
     if q0 is not None:
         w = np.zeros(3) if w0_body_rad_s is None else np.asarray(w0_body_rad_s, float)
@@ -1625,7 +1662,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         i_f = np.arange(ks, t.size, step)
         i_b = np.arange(ks, -1, -step) if ks > 0 else i_f[:1]
         nb = i_b.size - 1
-        whole = _pass_buffers(nb + i_f.size, lay.n) if joined else None
+        whole = None
+        if joined:
+            whole = spare[0] if spare[0] is not None and nb + i_f.size == t.size else _pass_buffers(nb + i_f.size, lay.n)
+            spare[0] = None
         fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
                              _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags,
                              out=None if whole is None else tuple(a[nb:] for a in whole))

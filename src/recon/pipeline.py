@@ -284,11 +284,12 @@ def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
 
 
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
-                   w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0) -> Estimate:
+                   w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
+                   buffers=None) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
     ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
     ``covariance_terms=False`` defers the consider/mixture covariance terms
-    (:meth:`recon.mekf.Estimate.with_covariance_terms`)."""
+    (:meth:`recon.mekf.Estimate.with_covariance_terms`); ``buffers`` see :func:`recon.mekf.estimate`."""
     m = inp.mission
     est_opt = _options(EstimatorOptions, m, "estimator")
     det_opt = _options(DetectorOptions, m, "detector")
@@ -306,7 +307,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    inp.eclipse, use, m.inertia, m.kind, noise, options=est_opt, detector=det_opt,
                    dipole_Am2=tm.dipole_Am2, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
                    field_bias_cov_body_nT2=offset_cov_body_nT2(inp, cal), mag_lat_deg=geomagnetic_latitude_deg(inp),
-                   exclude=exclude, covariance_terms=covariance_terms, q0_index=q0_index)
+                   exclude=exclude, covariance_terms=covariance_terms, q0_index=q0_index, buffers=buffers)
     return est
 
 
@@ -491,9 +492,11 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                 # (the disturbance flags of the first estimate are kept: a calibration change of a
                 # fraction of a sigma does not move field-aligned currents)
                 k0 = est.start_index  # where the first estimate started (a quiet start inside the pass)
+                # the re-estimate overwrites the first one's covariance buffers (its products stay)
+                est, bufs = est.release_covariances()
                 est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
                                       w0_body_rad_s=est.w_body_rad_s[k0], exclude=est.disturbed,
-                                      covariance_terms=False, q0_index=k0)
+                                      covariance_terms=False, q0_index=k0, buffers=bufs)
                 both = est.used & est2.used
                 r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
                 if est2.converged_ns is not None and r2 <= r1:
@@ -708,8 +711,10 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
         vec = refine_stage(inp, est, cal0)
         if vec is not None:
             cal, k0 = vec, est.start_index
+            est, bufs = est.release_covariances()  # the first estimate is replaced: reuse its memory
             est = estimate_stage(inp, cal, detect=detect, q0=est.q_gcrs_from_body[k0],
-                                 w0_body_rad_s=est.w_body_rad_s[k0], q0_index=k0, covariance_terms=False)
+                                 w0_body_rad_s=est.w_body_rad_s[k0], q0_index=k0, covariance_terms=False,
+                                 buffers=bufs)
         est = est.with_covariance_terms()
     return write_products(inp, cal0, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start, aem=aem,
                           report=report)
