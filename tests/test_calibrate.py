@@ -442,6 +442,29 @@ def test_orsted_scenario(tmp_path_factory):
     assert out["n_used"] > 0.8 * min(out["data"]["n_usable"], CalibrationOptions().max_samples)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2, 13, 14])
+def test_short_spinner_pass_spin_axis_offset_sigma_is_honest(tmp_path_factory, seed):
+    """600 s freja passes at 8 Hz: the field magnitude hardly separates the spin-axis offset from a
+    slow reference error, which the fit absorbs (post-fit residuals ~1.5 nT white, ~0 correlated).
+    Measured 2026-12-20 with the residual-based error model alone: z offset off by 415, -24, -102,
+    35 nT at reported 1-sigma 24, 1.5, 4.2, 1.6 nT (17-24 sigma) on these seeds.  With the
+    covariance's floor of slow reference error (``ref_error_sigma_nT``) the error is within 3 sigma,
+    and the spin-plane offsets keep their accuracy (they are not re-estimated)."""
+    d = _simulated(tmp_path_factory, "freja", seed, duration_s=600.0, rate_hz=8.0)
+    out = _calibrate_pass(d)
+    truth = json.loads((d / "truth.json").read_text())
+    scale = physical_parameters(np.array(truth["gain_nT_per_unit"]))[0]
+    t_ref = out.get("temp_ref_C", truth["offset_reference_temp_C"])
+    o_true = np.array(truth["offset_units"]) + (t_ref - truth["offset_reference_temp_C"]) * np.array(
+        truth["offset_temp_units_per_C"])
+    err_nT = (np.array(out["offset_units"]) - o_true) * scale
+    sig_nT = np.array(out["offset_sigma_units"]) * scale
+    assert abs(err_nT[2]) <= N_SIGMA * sig_nT[2], (err_nT, sig_nT)
+    assert np.all(np.abs(err_nT[:2]) < 3.0), err_nT                      # nT, spin plane
+    assert sig_nT[2] > 20.0                                                  # nT: says it is not determined
+
+
 def test_cli_reports_bad_telemetry_in_one_line(tmp_path):
     from click.testing import CliRunner
 
@@ -458,3 +481,11 @@ def test_cli_reports_bad_telemetry_in_one_line(tmp_path):
     assert res.exit_code != 0
     assert "did you mean 'Time'" in res.output
     assert not (tmp_path / "c.json").exists()
+
+
+@pytest.mark.parametrize("kw", [dict(ref_error_sigma_nT=-1.0), dict(ref_error_tau_s=0.0)])
+def test_reference_error_floor_options_are_validated(kw):
+    from recon.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="ref_error"):
+        CalibrationOptions(**kw)

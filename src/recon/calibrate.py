@@ -35,8 +35,12 @@ Uncertainties (and the balance between data and prior)
     information ``I = H S^-1 H`` (``H = J^T W J``).  Terms whose Jacobian varies fast (a spinner's
     spin-plane offsets) keep white-noise accuracy; terms that vary like the reference error
     (the spin-axis offset, an Earth-pointer's scale factors) are inflated by up to the number of
-    samples per correlation time.  The Gauss-Newton steps use ``I`` against the prior, and
-    ``C = (I + P0^-1)^-1`` is the reported covariance.  A parameter whose posterior sigma
+    samples per correlation time.  The Gauss-Newton steps use ``I`` against the prior.  The
+    reported covariance ``C = (I' + P0^-1)^-1`` uses the same model with the correlated level at
+    least ``ref_error_sigma_nT`` (correlation time at least ``ref_error_tau_s``): the fit absorbs a
+    slow |B| error into the terms whose regressors vary as slowly, so the residuals alone show
+    almost none of it (on 600 s spinner passes the spin-axis offset was then 6 sigma off at the
+    median).  ``extra["offset_sigma_residual_model_units"]`` keeps the residual-model sigmas.  A parameter whose posterior sigma
     exceeds ``unobservable_ratio`` of its prior sigma is "not observable" (a warning, it stays
     near the prior), as is every weak eigen-direction of the prior-scaled ``I``; an offset whose
     sigma is ``poor_ratio`` times the best axis' is "poorly observable" (a spinner's spin axis).
@@ -81,6 +85,8 @@ class CalibrationOptions:
     max_iter: int = 40
     tol: float = 1e-9                   # step size, prior-sigma units
     ref_error_corr_time_s: float = 120.0  # correlation time of the reference-field error (floor)
+    ref_error_sigma_nT: float = 10.0    # slow |B| reference error assumed, at least, in the reported
+    ref_error_tau_s: float = 300.0      # covariance (and its correlation time): see _gn_irls
     prior_offset_sigma_nT: float = 200.0  # prior 1-sigma of each offset, field equivalent
     prior_gain_sigma_rel: float = 0.02    # prior 1-sigma of each scale factor, relative
     prior_nonorth_sigma_deg: float = 1.0  # prior 1-sigma of non-orthogonality terms
@@ -103,6 +109,9 @@ class CalibrationOptions:
             raise ConfigError(f"[calibration] temperature_model = {self.temperature_model!r}; allowed: auto, on, off")
         if self.loss not in ("l2", "huber", "tukey"):
             raise ConfigError(f"[calibration] loss = {self.loss!r}; allowed: l2, huber, tukey")
+        if not (self.ref_error_sigma_nT >= 0 and self.ref_error_tau_s > 0):
+            raise ConfigError(f"[calibration] ref_error_sigma_nT = {self.ref_error_sigma_nT} must be >= 0 and "
+                              f"ref_error_tau_s = {self.ref_error_tau_s} > 0")
         for k in ("huber_k", "tukey_c", "ref_error_corr_time_s", "prior_offset_sigma_nT", "prior_gain_sigma_rel",
                   "prior_nonorth_sigma_deg", "prior_temp_coeff_sigma_nT_per_C", "unobservable_ratio"):
             if not getattr(self, k) > 0:
@@ -545,8 +554,17 @@ def _gn_irls(model, p0, prior_sig, w_prior, t_s, opt: CalibrationOptions, x0=Non
             break
     wt = w_prior * _robust_weights(r / sigma, loss, k)
     em = _error_model(r, t_s, wt, opt)
-    info, _ = _effective_information(j, wt, r, em)
-    return p, dict(r=r, j=j, wt=wt, sigma=sigma, iterations=it, info=info, em=em)
+    # The reported covariance assumes at least ref_error_sigma_nT of slow reference error: the fit
+    # absorbs a slow |B| error into the terms whose regressors vary as slowly (a spinner's spin-axis
+    # offset and gain, a common scale), so the post-fit residuals show ~0 nT of it.  Measured on 20
+    # simulated 600 s freja passes with the residual-based level alone: spin-axis offset median 6x,
+    # up to 24x its sigma off.  The estimates keep the residual-based model (a floor in the steps
+    # moved the spin-plane offsets by tens of nT on some passes).
+    info_res, _ = _effective_information(j, wt, r, em)
+    em_cov = dict(em, s_corr=max(em["s_corr"], opt.ref_error_sigma_nT), tau=max(em["tau"], opt.ref_error_tau_s))
+    info, _ = _effective_information(j, wt, r, em_cov)
+    return p, dict(r=r, j=j, wt=wt, sigma=sigma, iterations=it, info=info, info_residual_model=info_res, em=em,
+                   em_cov=em_cov)
 
 
 def calibrate_scalar(
@@ -649,6 +667,9 @@ def calibrate_scalar(
     f_infl = em["f"]
     cov = np.linalg.inv(info_data + np.diag(1.0 / prior_sig ** 2))
     psig = np.sqrt(np.diag(cov))
+    # the offset sigmas under the residual-based error model alone (what the attitude-dependent fit's
+    # sigmas are computed with: pipeline.merge_refinement compares like with like)
+    psig_res = np.sqrt(np.diag(np.linalg.inv(info["info_residual_model"] + np.diag(1.0 / prior_sig ** 2))))
     ratio = psig / prior_sig
     observable = tuple(bool(x) for x in ratio < opt.unobservable_ratio)
     for nm, rr, ob in zip(names, ratio, observable):
@@ -711,7 +732,10 @@ def calibrate_scalar(
                "residual_rms_definition": "RMS of |b| - |B_ref| over the samples the robust fit used "
                                           "(residual_rms_all_*: all samples given, prior weights)",
                "error_model": {"white_nT": info["em"]["s_white"], "correlated_nT": info["em"]["s_corr"],
-                               "correlation_time_s": info["em"]["tau"]},
+                               "correlation_time_s": info["em"]["tau"],
+                               "covariance_correlated_nT": info["em_cov"]["s_corr"],
+                               "covariance_correlation_time_s": info["em_cov"]["tau"]},
+               "offset_sigma_residual_model_units": psig_res[:3].tolist(),
                "gain_representative": "G = L @ Q0, L lower-triangular, Q0 the rotation of the prior gain "
                                       "(G0 = L0 @ Q0): the sensor rotation is not observable from the field "
                                       "magnitude and is kept at the prior's"},

@@ -423,8 +423,11 @@ def merge_refinement(scalar: Calibration, vec: Calibration) -> Calibration:
     """
     # an axis is taken when the attitude-dependent fit determines it better AND moves it by a
     # meaningful amount (> half the scalar sigma); a negligible change is not worth a second estimation
-    take = (np.isfinite(vec.offset_sigma) & (vec.offset_sigma < scalar.offset_sigma)
-            & (np.abs(vec.offset - scalar.offset) > 0.5 * scalar.offset_sigma))
+    # compared with the scalar sigmas under the same residual-based error model as the vector fit's
+    # (the scalar fit's reported sigmas also assume a floor of slow reference error)
+    s_sig = np.asarray(scalar.extra.get("offset_sigma_residual_model_units", scalar.offset_sigma), float)
+    take = (np.isfinite(vec.offset_sigma) & (vec.offset_sigma < s_sig)
+            & (np.abs(vec.offset - scalar.offset) > 0.5 * s_sig))
     if not take.any():
         return scalar
     off = np.where(take, vec.offset, scalar.offset)
