@@ -20,6 +20,7 @@ from recon.errors import ConvergenceError, InputError
 from recon.gyro import (AkfOptions, ImuOptions, akf_filter, akf_filter_reference,
                         estimate_imu, estimate_spacecraft)
 from recon.gyro.common import F_UP_NED, heading_invariant_error_deg, mag_ref_ned, ned_to_enu
+from recon.gyro.estimate import SpacecraftOptions
 
 DEG = math.pi / 180
 G = 9.80665
@@ -241,7 +242,9 @@ def spacecraft_case(seed=11, hours=1.5, step_s=2.0, bias_deg_s=0.01):
 @pytest.mark.parametrize("method", ["akf", "csmo"])
 def test_spacecraft_three_axis_error_below_half_degree(method):
     t_ns, gyro, b_body, b_ref, sun_body, sun_ref, q_true, ecl = spacecraft_case()
-    q, sig, bias = estimate_spacecraft(t_ns, gyro, b_body, b_ref, sun_body, sun_ref, method=method)
+    # truth_motion's gyro reports the mean rate of each interval (an integrating gyro)
+    q, sig, bias = estimate_spacecraft(t_ns, gyro, b_body, b_ref, sun_body, sun_ref, method=method,
+                                       options=SpacecraftOptions(gyro_samples="interval_mean"))
     err = rms_deg(q, q_true)
     assert err < 0.5
     assert rms_deg(q, q_true, ecl) < 0.5  # gyro-propagated through eclipse
@@ -300,7 +303,9 @@ def test_simulated_cubesat_three_axis_error(method, bound_deg):
     """The simulator's ``cubesat`` pass (gyro bias ~0.01 deg/s, coarse Sun sensors, eclipse):
     magnetometer calibrated attitude-independently, IGRF and the Sun ephemeris along the TLE orbit.
 
-    Measured (seed 1, 30 min at 2 Hz): akf 0.20 deg, csmo 0.30 deg RMS 3-axis error.
+    Measured (seed 1, 30 min at 2 Hz): akf 0.20 deg, csmo 0.30 deg RMS 3-axis error.  Through
+    ``recon run`` (akf, 2026-12-20): 0.27 deg with end-point rate propagation, 0.12 deg (and 24 ->
+    100 % of samples within 3 sigma) with :func:`recon.gyro.common.interval_rates`.
     """
     import recon.sim.truth as truth_mod
     from recon.calibrate import apply_calibration, calibrate_scalar
@@ -384,3 +389,70 @@ def test_heading_recovers_after_a_permanent_field_change(method):
     e = estimate_imu(t, gyr, acc, mag, method, ImuOptions(smooth=False)).q_ned_from_body
     tail = t > 75
     assert rms_deg(e[tail], q_new[t[late] > 75]) < 2.0
+
+
+def test_interval_rates_integrate_a_tumbling_body_to_third_order():
+    """Torque-free asymmetric body (a 3U CubeSat's inertia, 4 deg/s tumble) integrated with
+    scipy's RK45 at 1e-12 tolerance, gyro sampled at 1 Hz (instantaneous rate).  Propagating each
+    interval with its end-point rate drifts by degrees in 120 s; the two-sample trapezoid + coning
+    rule of ``interval_rates`` stays within 0.05 deg (measured 0.036 deg; 0.072 deg without the
+    coning term)."""
+    from scipy.integrate import solve_ivp
+
+    from recon.gyro.common import interval_rates
+
+    inertia = np.array([0.033, 0.034, 0.008])
+
+    def rhs(_, y):
+        w, q = y[:3], y[3:]
+        dw = -np.cross(w, inertia * w) / inertia
+        wx, wy, wz = w
+        omega = 0.5 * np.array([[0, wz, -wy, wx], [-wz, 0, wx, wy], [wy, -wx, 0, wz], [-wx, -wy, -wz, 0]])
+        return np.concatenate([dw, omega @ q])     # dq/dt = q (x) (w/2), scalar-last
+
+    w0 = np.radians([3.0, 1.0, 2.5])
+    t = np.arange(0.0, 121.0, 1.0)
+    sol = solve_ivp(rhs, (0, 120), np.concatenate([w0, [0, 0, 0, 1.0]]), t_eval=t, rtol=1e-12, atol=1e-12)
+    w, q_true = sol.y[:3].T, sol.y[3:].T
+    dt = np.r_[0.0, np.diff(t)]
+
+    def propagate(rates):
+        q = np.empty((t.size, 4))
+        q[0] = q_true[0]
+        for k in range(1, t.size):
+            q[k] = rot.quat_normalize(rot.quat_multiply(q[k - 1], rot.rotvec_to_quat(rates[k] * dt[k])))
+        return q
+
+    def err_deg(q):
+        return np.degrees(np.linalg.norm(rot.quat_to_rotvec(rot.quat_multiply(rot.quat_conj(q_true), q)), axis=1))
+
+    assert err_deg(propagate(w)).max() > 1.0                       # deg: end-point rule
+    assert err_deg(propagate(interval_rates(dt, w))).max() < 0.05  # deg
+
+
+@pytest.mark.slow
+def test_cubesat_pass_at_1hz_accurate_and_honest(tmp_path):
+    """``recon run`` on the simulator's cubesat (tumbling at 1-4 deg/s) sampled at 1 Hz, 54 %
+    in eclipse.  Measured 2026-12-20, seed 1: with end-point rate propagation 0.41 deg 3-axis RMS
+    and 40 % of samples within 3 sigma (seeds 1-6: 0.34-0.96 deg, 0-62 %); with
+    ``interval_rates`` 0.082 deg and 100 % (seeds 1-6: 0.075-0.126 deg, 99.3-100 %)."""
+    import pyarrow.parquet as pq
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.validation import attitude_error_body_deg
+
+    write_simulation(simulate("cubesat", seed=1, duration_s=3600.0, rate_hz=1.0), tmp_path)
+    res = pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                            tmp_path / "out")
+    a = pq.read_table(res.attitude_path).to_pandas()
+    tr = pq.read_table(tmp_path / "truth.parquet").to_pandas()
+    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), tr[["qx", "qy", "qz", "qw"]].to_numpy())
+    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
+    assert np.sqrt(np.sum(np.mean(e ** 2, axis=0))) < 0.15                  # deg
+    assert np.mean(np.all(np.abs(e) < 3 * sig, axis=1)) >= 0.95
+
+
+def test_gyro_samples_option_is_validated():
+    with pytest.raises(InputError, match="gyro_samples"):
+        SpacecraftOptions(gyro_samples="average")

@@ -31,6 +31,7 @@ __all__ = [
     "estimate_dip_rad",
     "estimate_gyro_bias_rad_s",
     "propagate_quat",
+    "interval_rates",
     "ned_to_enu",
     "heading_offset_rad",
     "heading_invariant_error_deg",
@@ -186,3 +187,25 @@ def heading_invariant_error_deg(q_est_zup: np.ndarray, q_ref_zup: np.ndarray, ma
 
     return {"total_rmse_deg": rms(total), "heading_rmse_deg": rms(heading),
             "inclination_rmse_deg": rms(incl), "heading_offset_deg": float(np.degrees(psi0))}
+
+
+def interval_rates(dt_s: np.ndarray, w_rad_s: np.ndarray) -> np.ndarray:
+    """Effective rate of each sampling interval from instantaneous gyro samples, ``(N, 3)`` rad/s.
+
+    ``dt_s (N,)`` with ``dt_s[k] = t_k - t_k-1`` (``dt_s[0]`` unused); ``w_rad_s (N, 3)`` body rates
+    sampled at ``t_k``.  Row ``k`` is ``phi_k / dt_k`` with the two-sample rotation vector
+    ``phi_k = (w_k-1 + w_k) dt / 2 + (w_k-1 x w_k) dt^2 / 12`` (trapezoid plus the coning term;
+    Savage 1998, Strapdown Analytics, eq. 7.1.1.1-11; Bortz 1971), so that a filter that
+    propagates sample ``k`` with ``exp(w_k dt_k)`` has a local error of third order in ``dt``.  The
+    end-point rate instead is first order: a 3U CubeSat tumbling at 4 deg/s, sampled at 1 Hz,
+    changes its body rate by ~1 deg/s per second, an attitude error of ~0.4 deg per step that the
+    gyro noise model does not cover.  Row 0 is ``w_0``.
+    """
+    w = np.asarray(w_rad_s, float)
+    dt = np.asarray(dt_s, float)
+    out = w.copy()
+    if w.shape[0] > 1:
+        w0, w1 = w[:-1], w[1:]
+        out[1:] = 0.5 * (w0 + w1) + np.cross(w0, w1) * (dt[1:, None] / 12.0)
+    return out
+

@@ -22,7 +22,7 @@ import numpy as np
 from .. import rotations as rot
 from ..errors import ConvergenceError, InputError
 from .akf import AkfOptions, akf_filter
-from .common import (F_UP_NED, G_STD_M_S2, estimate_dip_rad, estimate_gyro_bias_rad_s, mag_ref_ned,
+from .common import (F_UP_NED, G_STD_M_S2, estimate_dip_rad, estimate_gyro_bias_rad_s, interval_rates, mag_ref_ned,
                      unit)
 from .csmo import CsmoGains, csmo_filter, csmo_sigma_deg
 from .wahba import quest, triad, wahba_svd
@@ -287,7 +287,10 @@ class SpacecraftOptions:
     ``p0_bias_deg_s``: initial bias 1-sigma; ``csmo_bw_rad_s``: CSMO bandwidth (time constant
     1/K), ``csmo_bias_damping``. ``smooth``: run the filter forward and backward in time and
     combine the two passes (information-weighted for ``akf``, averaged for ``csmo``) - an
-    offline product does not need causality.
+    offline product does not need causality.  ``gyro_samples``: "instantaneous" (the contract's
+    body rate at the sample time; propagated with the two-sample trapezoid + coning rule of
+    :func:`~recon.gyro.common.interval_rates`) or "interval_mean" (an integrating gyro whose
+    sample is the mean rate since the previous one; used as is).
     """
 
     sigma_mag_deg: float = 0.5
@@ -301,6 +304,12 @@ class SpacecraftOptions:
     csmo_rho: float = 0.01
     csmo_bias_damping: float = 1.0
     smooth: bool = True
+    gyro_samples: str = "instantaneous"
+
+    def __post_init__(self) -> None:
+        if self.gyro_samples not in ("instantaneous", "interval_mean"):
+            raise InputError(f"[gyro] gyro_samples = {self.gyro_samples!r}; allowed: instantaneous (rate at the "
+                             "sample time), interval_mean (integrating gyro: mean rate since the previous sample)")
 
 
 def _check_sc(t_ns, gyro, b_body, b_ref, sun_body, sun_ref):
@@ -385,6 +394,8 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
     t, dt, (gyr, b_body, b_ref, sun_body, sun_ref) = _check_sc(t_ns, gyro_rad_s, b_body_nT, b_ref_gcrs_nT,
                                                                 sun_body, sun_ref_gcrs)
     gyr = _hold_gyro(gyr)
+    if options.gyro_samples == "instantaneous":
+        gyr = interval_rates(dt, gyr)  # -> the rate of each interval (the filters' propagation input)
     sol = wahba_svd(np.stack([b_body, sun_body], 1), np.stack([b_ref, sun_ref], 1),
                     np.radians([options.sigma_mag_deg, options.sigma_sun_deg]))
     have = np.isfinite(sol.q_ref_from_body).all(axis=1)
