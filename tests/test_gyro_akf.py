@@ -456,3 +456,26 @@ def test_cubesat_pass_at_1hz_accurate_and_honest(tmp_path):
 def test_gyro_samples_option_is_validated():
     with pytest.raises(InputError, match="gyro_samples"):
         SpacecraftOptions(gyro_samples="average")
+
+
+@pytest.mark.slow
+def test_cubesat_pass_at_10hz_is_honest(tmp_path):
+    """Same cubesat (seed 2, 60 % in eclipse) at 10 Hz.  Measured 2026-12-20: with the vector
+    sigmas per sample at any rate the 10x more samples were taken as 10x more information about a
+    slow error: 0.112 deg with 68 % of samples within 3 sigma; stated at 1 Hz and scaled by
+    sqrt(rate) (``sigma_ref_rate_hz``): 0.105 deg, 99.1 %."""
+    import pyarrow.parquet as pq
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.validation import attitude_error_body_deg
+
+    write_simulation(simulate("cubesat", seed=2, duration_s=3600.0, rate_hz=10.0), tmp_path)
+    res = pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                            tmp_path / "out")
+    a = pq.read_table(res.attitude_path).to_pandas()
+    tr = pq.read_table(tmp_path / "truth.parquet").to_pandas()
+    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), tr[["qx", "qy", "qz", "qw"]].to_numpy())
+    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
+    assert np.sqrt(np.sum(np.mean(e ** 2, axis=0))) < 0.15                  # deg
+    assert np.mean(np.all(np.abs(e) < 3 * sig, axis=1)) >= 0.95

@@ -281,7 +281,9 @@ class SpacecraftOptions:
     """Settings of :func:`estimate_spacecraft` (units in the names).
 
     ``sigma_mag_deg``: direction error of the calibrated field against IGRF (model error and
-    residual calibration dominate: ~100 nT of 20-50 uT); ``sigma_sun_deg``: Sun-sensor error
+    residual calibration dominate: ~100 nT of 20-50 uT), per sample at ``sigma_ref_rate_hz``
+    (scaled by ``sqrt(rate / sigma_ref_rate_hz)`` at higher rates, as are both sigmas: the error
+    is slow, so more samples per second carry no more information); ``sigma_sun_deg``: Sun-sensor error
     (0.7 deg by default: the 3-sigma bound then holds on the cubesat scenario, whose coarse photodiode heads err by ~0.7 deg; a fine Sun sensor is ~0.05 deg);
     ``gyro_noise_rad_s_sqrt_hz`` / ``bias_rw_rad_s2_sqrt_hz``: gyro ARW and bias walk;
     ``p0_bias_deg_s``: initial bias 1-sigma; ``csmo_bw_rad_s``: CSMO bandwidth (time constant
@@ -305,11 +307,14 @@ class SpacecraftOptions:
     csmo_bias_damping: float = 1.0
     smooth: bool = True
     gyro_samples: str = "instantaneous"
+    sigma_ref_rate_hz: float = 1.0
 
     def __post_init__(self) -> None:
         if self.gyro_samples not in ("instantaneous", "interval_mean"):
             raise InputError(f"[gyro] gyro_samples = {self.gyro_samples!r}; allowed: instantaneous (rate at the "
                              "sample time), interval_mean (integrating gyro: mean rate since the previous sample)")
+        if not self.sigma_ref_rate_hz > 0:
+            raise InputError(f"[gyro] sigma_ref_rate_hz = {self.sigma_ref_rate_hz}: must be > 0 Hz")
 
 
 def _check_sc(t_ns, gyro, b_body, b_ref, sun_body, sun_ref):
@@ -393,6 +398,12 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
         raise InputError(f"unknown spacecraft gyro method {method!r}; choose 'akf' or 'csmo'")
     t, dt, (gyr, b_body, b_ref, sun_body, sun_ref) = _check_sc(t_ns, gyro_rad_s, b_body_nT, b_ref_gcrs_nT,
                                                                 sun_body, sun_ref_gcrs)
+    # the vector errors are mostly slow (field-model, orbit and calibration error; Sun-head
+    # modelling), so their information per second does not grow with the sampling rate: the
+    # per-sample sigmas are stated at sigma_ref_rate_hz and grow as sqrt(rate) above it
+    rate_hz = 1.0 / float(np.median(dt[1:]))
+    f = math.sqrt(max(1.0, rate_hz / options.sigma_ref_rate_hz))
+    options = replace(options, sigma_mag_deg=options.sigma_mag_deg * f, sigma_sun_deg=options.sigma_sun_deg * f)
     gyr = _hold_gyro(gyr)
     if options.gyro_samples == "instantaneous":
         gyr = interval_rates(dt, gyr)  # -> the rate of each interval (the filters' propagation input)
