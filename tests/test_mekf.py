@@ -131,10 +131,15 @@ def test_residuals_are_measured_minus_model(quiet_pass, quiet_estimate):
     assert np.sqrt(np.mean(est.residual_body_nT**2)) < 4.0
 
 
-def test_compiled_matches_reference_path():
+@pytest.mark.parametrize("gap", [False, True])
+def test_compiled_matches_reference_path(gap):
     d = synth_spinner(duration_s=40.0, rate_hz=4.0, fac=(15.0, 30.0, 400.0), seed=4)
+    if gap:  # a 3 s hole before the disturbance: detection restarts after it (gap_reset_s = 2 s)
+        t_s = (d["t_ns"] - d["t_ns"][0]) * 1e-9
+        keep = (t_s < 7.0) | (t_s > 10.0)
+        d = {k: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v) for k, v in d.items()}
     kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0] + [0, 0, 1e-3], kind="spinner", noise_nT=1.5,
-              detector=DetectorOptions(start_after_s=5.0, max_outage_s=8.0),
+              detector=DetectorOptions(start_after_s=5.0, max_outage_s=8.0, gap_reset_s=2.0),
               # every noise path on: inertia-error torque, slow aero torque, an auroral zone entered
               # at ~1 deg latitude within the 40 s (field-error variance step), H1 updates
               options=mekf.EstimatorOptions(dipole_states="on", outage_att_noise_rad_rtHz=1e-3, inertia_rel_sigma=1e-4,

@@ -152,6 +152,67 @@ def test_one_row_per_telemetry_sample(cli_run, good):
     np.testing.assert_array_equal(t_att, t_tel)
 
 
+def test_repeated_time_tags_become_rows_of_their_first_sample(cli_run, good, tmp_path):
+    """Five rows repeated in the telemetry (same time tag, same data): ingest flags them DUPLICATE,
+    the estimator runs on the samples with a time of their own (it needs increasing time; before
+    2026-12-20 ``recon run`` stopped with 't_ns must be strictly increasing'), and each repeated row
+    gets its first sample's attitude, no residual and no disturbance flag."""
+    p = _copy_pass(good, tmp_path / "dups")
+    t = pq.read_table(p / "telemetry.parquet")
+    pq.write_table(pa.concat_tables([t, t.slice(100, 5)]).sort_by("time"), p / "telemetry.parquet")
+    res = _cli(_args(p, tmp_path / "out"))
+    assert res.exit_code == 0, res.output
+    a = _columns(tmp_path / "out" / "attitude.parquet")
+    ref = _columns(cli_run[1] / "attitude.parquet")
+    assert a["time"].size == ref["time"].size + 5
+    tt = a["time"].astype("datetime64[ns]").astype(np.int64)
+    rep = np.r_[False, tt[1:] == tt[:-1]]
+    assert rep.sum() == 5
+    q = np.stack([a[c] for c in ("qx", "qy", "qz", "qw")], 1)
+    np.testing.assert_array_equal(q[rep], q[np.flatnonzero(rep) - 1])
+    assert np.all(np.isnan(a["res_x_nT"][rep])) and not np.any(a["disturbed"][rep])
+    q_ref = np.stack([ref[c] for c in ("qx", "qy", "qz", "qw")], 1)
+    np.testing.assert_allclose(q[~rep], q_ref, atol=1e-9)   # the same estimate as without the repeats
+
+
+def _scored(out: Path, truth_dir: Path):
+    """(3-axis RMS error deg, fraction within 3 sigma on every axis, fraction disturbed) of a product."""
+    from recon.validation import attitude_error_body_deg
+
+    a = _columns(out / "attitude.parquet")
+    tr = _columns(truth_dir / "truth.parquet")
+    ta, tt = (x.astype("datetime64[ns]").astype(np.int64) for x in (a["time"], tr["time"]))
+    idx = np.searchsorted(tt, ta)
+    e = attitude_error_body_deg(np.stack([a[c] for c in ("qx", "qy", "qz", "qw")], 1),
+                                np.stack([tr[c][idx] for c in ("qx", "qy", "qz", "qw")], 1))
+    sig = np.stack([a[f"sigma_{c}_deg"] for c in "xyz"], 1)
+    return (float(np.sqrt(np.sum(np.mean(e ** 2, axis=0)))), float(np.mean(np.all(np.abs(e) < 3 * sig, axis=1))),
+            float(np.mean(a["disturbed"])))
+
+
+def test_data_gap_restarts_detection(tmp_path):
+    """A 120 s hole in a freja pass (seed 5, 600 s at 8 Hz).  The spinner is propagated across it
+    on the dynamics; the first innovations after it then carry the propagated error.  Measured
+    2026-12-20: when the CUSUM simply ran on, it took them for a disturbance and rejected ~70 s
+    of good data (41.6 % flagged, 1.05 deg 3-axis RMS; 0.025 deg without the hole).  Detection now
+    restarts after a gap longer than ``gap_reset_s``, as at the pass start: 0.11 deg, and in the
+    minute after the hole the samples flagged are those flagged without it."""
+    p = _simulate(tmp_path / "pass", seed=5, duration_s=600.0, rate_hz=8.0)
+    assert _cli(_args(p, tmp_path / "base")).exit_code == 0
+    t = pq.read_table(p / "telemetry.parquet")
+    ts = _telemetry_times_ns(p)
+    keep = ~((ts - ts[0] > 200e9) & (ts - ts[0] < 320e9))
+    pq.write_table(t.filter(pa.array(keep)), p / "telemetry.parquet")
+    res = _cli(_args(p, tmp_path / "out"))
+    assert res.exit_code == 0, res.output
+    rms, inside, _ = _scored(tmp_path / "out", p)
+    assert rms < 0.3 and inside >= 0.95, (rms, inside)
+    after = ((ts - ts[0] >= 320e9) & (ts - ts[0] < 380e9))[keep]
+    flagged = _columns(tmp_path / "out" / "attitude.parquet")["disturbed"][after]
+    flagged_base = _columns(tmp_path / "base" / "attitude.parquet")["disturbed"][keep][after]
+    assert np.mean(flagged != flagged_base) < 0.05, (flagged.mean(), flagged_base.mean())
+
+
 def test_quaternions_unit_with_nonnegative_scalar(cli_run):
     _, out = cli_run
     c = _columns(out / "attitude.parquet")

@@ -49,6 +49,7 @@ class DetectorOptions:
     g_max_factor: float = 2.0      # cap g at g_max_factor * threshold
     gate_sigma: float = 3.0        # innovation gate on |r| / sqrt(S), per axis
     start_after_s: float = 5.0    # no detection during the first seconds (filter transient)
+    gap_reset_s: float = 10.0      # a data gap longer than this restarts detection (CUSUM 0, start_after_s)
     max_outage_s: float = 300.0    # rejected longer than this: declare divergence, resume updates
     deweight: str = "auto"         # during an alarm, update with the H1 variance instead of not at all:
                                    # "on" | "off" | "auto" (spinners only: measured on the simulator, a
@@ -70,7 +71,7 @@ class DetectorOptions:
 
     def __post_init__(self) -> None:
         for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit",
-                     "deweight_factor"):
+                     "deweight_factor", "gap_reset_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.sigma1_nT <= self.sigma0_nT:

@@ -561,7 +561,7 @@ def _store_perm(dst, src, ip, ident):
                 dst[i, j] = src[a, ip[j]]
 
 
-def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
                     out=None):
     """Compiled forward pass (same algorithm as :func:`_reference_kernel`).  The per-sample
     outputs are allocated here with numpy, which backs large arrays with huge pages (half the
@@ -581,13 +581,13 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia
             np.empty((N, 7)), *out, np.empty((N, 3)),
             np.empty((N, 3)), np.empty((N, 3)), np.empty(N, np.bool_), np.empty(N, np.bool_),
             np.empty(N, np.bool_), np.empty(N, np.bool_))
-    _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+    _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
                   *outs)
     return outs
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
                   q_pred, h_pred, par_pred, q_filt, h_filt, par_filt, P_pred, P_filt, phi, innov, s_pred, gout,
                   used, tripped, gated, forced):
     """The loop of :func:`_forward_kernel`, in the internal error-state order of
@@ -659,6 +659,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
     block_until = -1
     prev_trip = False
     rejecting = False
+    t_det0 = t_s[0]  # detection starts start_after_s after this: the pass start or the end of a gap
     for a in range(n):
         for b in range(n):
             phi[N - 1, a, b] = 0.0
@@ -682,7 +683,12 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
             qc[4] = prm[1] + qi1 + prm[29]
             qc[5] = prm[1] + qi2 + prm[30]
             # while the data are rejected the model alone carries the attitude: widen it
-            qa = prm[0] + (prm[24] if rejecting else 0.0)
+            qa = prm[0] + (prm[24] if rejecting or gap[k] else 0.0)
+            if gap[k]:
+                # a data gap: the model alone carried the state across it, so restart detection
+                # as at the pass start (a propagated error is not a disturbance)
+                t_det0 = t_s[k]
+                g[:] = 0.0
             qc[0] = qa
             qc[1] = qa
             qc[2] = qa
@@ -764,7 +770,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0,
                     dewt = True
                     for i in range(3):
                         Rk[i] = Rm + prm[32] * Rnl[i] + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
-            elif det_on and t_s[k] - t_s[0] >= prm[12]:
+            elif det_on and t_s[k] - t_det0 >= prm[12]:
                 trip = False
                 gate = False
                 for i in range(3):
@@ -913,7 +919,7 @@ def _linearisation_variance_reference(zhat, Pa):
     return out
 
 
-def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
+def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
     """Readable numpy version of :func:`_forward_kernel`; physics from the dynamics kernels'
     interpreted ``py_func``."""
     jac = nb_error_jacobian.py_func
@@ -937,6 +943,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inert
     block_until = -1
     prev_trip = False
     rejecting = False
+    t_det0 = t_s[0]
     k = 0
     while k < N:
         for lst in out.values():  # a rewind overwrites the re-run samples
@@ -954,7 +961,10 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inert
                 qc[i_e:i_e + 3] = 2.0 * ve[k] / prm[5]
             qc[3:6] = prm[1] + nb_inertia_torque_psd.py_func(q, h, inertia, r_km[k - 1], prm[10] > 0.5, prm[22], prm[23],
                                                              prm[26]) + prm[28:31]
-            qc[0:3] = prm[0] + (prm[24] if rejecting else 0.0)
+            qc[0:3] = prm[0] + (prm[24] if rejecting or gap[k] else 0.0)
+            if gap[k]:
+                t_det0 = t_s[k]
+                g = np.zeros(3)
             F = jac(q, h, inertia, r_km[k - 1], bg, dip_tot, prm[10] > 0.5, layout, prm[5])
             levels = int(math.ceil(math.log2(nsub))) if nsub > 1 else 0
             Phi, Qd = disc(F, qc, dt / 2**levels)
@@ -998,7 +1008,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, transition, jq, ve, inert
                 trip, use = True, False
                 if long_trip:
                     dewt, Rk = True, h1_variance()
-            elif prm[11] > 0.5 and t_s[k] - t_s[0] >= prm[12]:
+            elif prm[11] > 0.5 and t_s[k] - t_det0 >= prm[12]:
                 s0 = np.maximum(S, prm[14])
                 s1 = s0 * prm[15]
                 g = np.minimum(np.maximum(0.0, g + np.log(np.sqrt(s0 / s1)) + res**2 / (2 * s0) - res**2 / (2 * s1)), prm[17])
@@ -1223,8 +1233,10 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
             use_code[fl] = 2
         else:  # no H1 updates: the flagged samples are simply not used (bridged on the dynamics)
             use_code[fl] = 0
+    gap = np.zeros(t.size, np.int8)  # 1: the sample ends a data gap longer than detector.gap_reset_s
+    gap[1:] = np.diff(t_s) > detector.gap_reset_s
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
-                np.ascontiguousarray(dip), use_code, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
+                np.ascontiguousarray(dip), use_code, gap, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
                 np.ascontiguousarray(P0, dtype=float), prm, **({} if out is None or reference else {"out": out}))
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
