@@ -479,3 +479,18 @@ def test_cubesat_pass_at_10hz_is_honest(tmp_path):
     sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
     assert np.sqrt(np.sum(np.mean(e ** 2, axis=0))) < 0.15                  # deg
     assert np.mean(np.all(np.abs(e) < 3 * sig, axis=1)) >= 0.95
+
+
+def test_stretch_after_a_gap_without_two_vectors_is_reported_unknown():
+    """A gap, then only the magnetometer (no Sun): nothing ties the attitude after the gap to the
+    one before it, so that stretch is reported with a 180 deg sigma instead of a confident value."""
+    t_ns, gyro, b_body, b_ref, sun_body, sun_ref, q_true, ecl = spacecraft_case(hours=0.5)
+    n = len(t_ns)
+    t_ns = t_ns.copy()
+    t_ns[n // 2:] += 60 * 10**9                                   # a 60 s gap at the middle
+    sun_body = sun_body.copy()
+    sun_body[n // 2:] = np.nan                                    # no Sun after it
+    q, sig, _ = estimate_spacecraft(t_ns, gyro, b_body, b_ref, sun_body, sun_ref, method="akf",
+                                    options=SpacecraftOptions(gyro_samples="interval_mean"))
+    assert np.all(sig[n // 2:] == 180.0)
+    assert np.all(sig[: n // 2] < 5.0) and np.all(np.isfinite(q))

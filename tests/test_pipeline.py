@@ -213,6 +213,23 @@ def test_data_gap_restarts_detection(tmp_path):
     assert np.mean(flagged != flagged_base) < 0.05, (flagged.mean(), flagged_base.mean())
 
 
+def test_data_gap_splits_the_gyro_aided_record(tmp_path):
+    """The cubesat (gyro path, tumbling at 1-4 deg/s; seed 3, 600 s at 4 Hz) with a 120 s hole.
+    Measured 2026-12-20: integrating the gyro across the hole with the rates at its two ends left
+    the forward pass after it and the backward pass before it degrees off with gyro-noise sigmas
+    (1.89 deg 3-axis RMS, 0 % within 3 sigma); each stretch between gaps longer than
+    ``[gyro] gap_s`` is now initialised on its own: 0.11 deg, 100 %."""
+    p = _simulate(tmp_path / "pass", scenario="cubesat", seed=3, duration_s=600.0, rate_hz=4.0)
+    t = pq.read_table(p / "telemetry.parquet")
+    ts = _telemetry_times_ns(p)
+    keep = ~((ts - ts[0] > 200e9) & (ts - ts[0] < 320e9))
+    pq.write_table(t.filter(pa.array(keep)), p / "telemetry.parquet")
+    res = _cli(_args(p, tmp_path / "out"))
+    assert res.exit_code == 0, res.output
+    rms, inside, _ = _scored(tmp_path / "out", p)
+    assert rms < 0.3 and inside >= 0.95, (rms, inside)
+
+
 def test_quaternions_unit_with_nonnegative_scalar(cli_run):
     _, out = cli_run
     c = _columns(out / "attitude.parquet")

@@ -292,7 +292,9 @@ class SpacecraftOptions:
     offline product does not need causality.  ``gyro_samples``: "instantaneous" (the contract's
     body rate at the sample time; propagated with the two-sample trapezoid + coning rule of
     :func:`~recon.gyro.common.interval_rates`) or "interval_mean" (an integrating gyro whose
-    sample is the mean rate since the previous one; used as is).
+    sample is the mean rate since the previous one; used as is).  ``gap_s``: a gap in the data
+    longer than this splits the record; each part is initialised on its own (a part without any
+    epoch with both vectors keeps the gyro attitude from before the gap with a 180 deg sigma).
     """
 
     sigma_mag_deg: float = 0.5
@@ -308,11 +310,14 @@ class SpacecraftOptions:
     smooth: bool = True
     gyro_samples: str = "instantaneous"
     sigma_ref_rate_hz: float = 1.0
+    gap_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.gyro_samples not in ("instantaneous", "interval_mean"):
             raise InputError(f"[gyro] gyro_samples = {self.gyro_samples!r}; allowed: instantaneous (rate at the "
                              "sample time), interval_mean (integrating gyro: mean rate since the previous sample)")
+        if not self.gap_s > 0:
+            raise InputError(f"[gyro] gap_s = {self.gap_s}: must be > 0 s")
         if not self.sigma_ref_rate_hz > 0:
             raise InputError(f"[gyro] sigma_ref_rate_hz = {self.sigma_ref_rate_hz}: must be > 0 Hz")
 
@@ -413,12 +418,44 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
     if not np.any(have):
         raise ConvergenceError("no epoch has both a valid magnetometer and a valid Sun-sensor vector; "
                                "the gyro-aided estimator cannot be initialised - use the magnetometer-only MEKF")
-    i0 = int(np.argmax(have))
     n = t.shape[0]
-    # forward pass from the first two-vector epoch (Wahba initialisation)
+    # a gap longer than gap_s cannot be bridged by the gyro (the rate is unknown inside it): each
+    # stretch between such gaps is estimated on its own, from its own two-vector initialisation
+    cut = np.flatnonzero(dt > options.gap_s)
+    bounds = np.r_[0, cut, n]
+    q, s, bias = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 3))
+    lost = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        sl = slice(a, b)
+        if not have[sl].any():
+            lost.append((a, b))
+            continue
+        q[sl], s[sl], bias[sl] = _one_record(dt[sl], gyr[sl], b_body[sl], b_ref[sl], sun_body[sl], sun_ref[sl],
+                                             method, options, sol.q_ref_from_body[sl], have[sl])
+    for a, b in lost:
+        # no epoch with both vectors after the gap: the attitude is the gyro's from the nearest
+        # estimated stretch, but nothing ties it to the one before the gap: reported as unknown
+        k = a - 1 if a > 0 and np.isfinite(q[a - 1]).all() and not any(a - 1 in range(x, y) for x, y in lost) else None
+        if k is None:
+            q[a:b], bias[a:b] = [0.0, 0.0, 0.0, 1.0], 0.0
+        else:
+            qq = q[k].copy()
+            for i in range(a, b):
+                qq = rot.quat_normalize(rot.quat_multiply(qq, rot.rotvec_to_quat((gyr[i] - bias[k]) * (dt[i] if i > a else 0.0))))
+                q[i] = qq
+            bias[a:b] = bias[k]
+        s[a:b] = math.pi
+    return rot.quat_positive(q), np.degrees(s), bias
+
+
+def _one_record(dt, gyr, b_body, b_ref, sun_body, sun_ref, method, options, q_wahba, have):
+    """Forward (from the first two-vector epoch, Wahba initialisation) and backward passes over
+    one stretch without gaps; ``dt[0]`` is ignored.  Returns ``(q, sigma_rad, bias)``."""
+    n = dt.shape[0]
+    i0 = int(np.argmax(have))
     sl = slice(i0, None)
     qf, bf, sf = _sc_pass(dt[sl] * np.r_[0.0, np.ones(n - i0 - 1)], gyr[sl], b_body[sl], b_ref[sl],
-                          sun_body[sl], sun_ref[sl], method, options, sol.q_ref_from_body[i0], np.zeros(3))
+                          sun_body[sl], sun_ref[sl], method, options, q_wahba[i0], np.zeros(3))
     # backward pass (reversed order, negated rates) from the forward pass's last state over the
     # whole record when smoothing, else only over the samples before i0 (which the forward pass
     # never saw; the field keeps correcting two axes there)
@@ -429,7 +466,7 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
     q[i0:], s[i0:], bias[i0:] = qf, sf, bf
     if end > 1 and (options.smooth or i0 > 0):
         bsl = slice(0, end)
-        rdt, rw = _reversed_rates(dt[bsl], gyr[bsl] - bf[-1])
+        rdt, rw = _reversed_rates(np.r_[0.0, dt[1:end]], gyr[bsl] - bf[-1])
         qb, bb, sb = _sc_pass(rdt, rw, b_body[bsl][::-1], b_ref[bsl][::-1], sun_body[bsl][::-1],
                               sun_ref[bsl][::-1], method, options, qf[end - 1 - i0], np.zeros(3))
         qb, sb = qb[::-1], sb[::-1]
@@ -437,4 +474,4 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
         q[:i0], s[:i0], bias[:i0] = qb[:i0], sb[:i0], bb[:i0]
         if options.smooth:
             q[i0:], s[i0:] = _combine(qf, sf, qb[i0:], sb[i0:])
-    return rot.quat_positive(q), np.degrees(s), bias
+    return q, s, bias
