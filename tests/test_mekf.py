@@ -392,3 +392,32 @@ def test_reestimate_into_released_buffers_is_identical():
     assert reused.release_covariances()[1] is not None
     with pytest.raises(ValueError, match="buffers must be four"):
         mekf.estimate(*args, buffers=bufs[:3], **kw)
+
+
+def test_white_reference_variance_has_a_fixed_psd_above_its_rate():
+    o = mekf.EstimatorOptions(ref_white_nT=3.0, ref_white_rate_hz=1.0)
+    assert mekf.white_reference_variance_nT2(o, 0.2) == pytest.approx(9.0)    # nT^2: independent samples
+    assert mekf.white_reference_variance_nT2(o, 1.0) == pytest.approx(9.0)
+    assert mekf.white_reference_variance_nT2(o, 16.0) == pytest.approx(144.0)  # 9 nT^2 s * 16 Hz
+    with pytest.raises(ValueError, match="ref_white_rate_hz"):
+        mekf.EstimatorOptions(ref_white_rate_hz=0.0)
+
+
+@pytest.mark.slow
+def test_pointer_at_4hz_is_not_worse_than_at_1hz(tmp_path):
+    """orsted seed 3, 6000 s.  Measured 2026-12-20 with the white reference error at the same
+    per-sample level at any rate: 1.76 deg 3-axis RMS at 1 Hz, 5.17 deg (53 % within 3 sigma) at
+    4 Hz; with its PSD fixed above 1 Hz: 1.59 deg (87 %) at 4 Hz."""
+    import pyarrow.parquet as pq
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.validation import attitude_error_body_deg
+
+    write_simulation(simulate("orsted", seed=3, duration_s=6000.0, rate_hz=4.0), tmp_path)
+    res = pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                            tmp_path / "out")
+    a = pq.read_table(res.attitude_path).to_pandas()
+    tr = pq.read_table(tmp_path / "truth.parquet").to_pandas()
+    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), tr[["qx", "qy", "qz", "qw"]].to_numpy())
+    assert np.sqrt(np.sum(np.mean(e ** 2, axis=0))) < 2.0                    # deg

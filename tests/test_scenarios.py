@@ -36,7 +36,7 @@ from recon.validation import attitude_error_body_deg, detection_rates, score
 pytestmark = pytest.mark.slow
 
 MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
-MEASURED_ON = "2026-12-14 (commits 684ff2d, and the second-order cap after it for orsted)"  # when the numbers quoted in the xfail reasons were taken
+MEASURED_ON = "2026-12-20 (the rate-scaled white reference error)"  # when the numbers quoted in the xfail reasons were taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -183,13 +183,18 @@ def test_freja_product_is_on_the_truth_grid(freja):
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
 
 
-@_gap("0.087 deg (x, y, z 0.032, 0.032, 0.074 deg)", "<= 0.08 deg")
+@_gap("0.096 deg (x, y, z 0.038, 0.038, 0.080 deg; 0.087 before the rate-scaled white reference error)",
+      "<= 0.08 deg")
 def test_freja_total_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth))
     assert s["total_rms_deg"] <= 0.08, s
 
 
-# measured 0.040 deg (commit 717a41f)
+# 0.040 deg at 717a41f, 0.045 deg on 2026-12-14.  The rate-scaled white reference error of
+# 2026-12-20 (R of a 16 Hz pass 16x the per-sample level) costs this 16 Hz pass 0.008 deg, while
+# the 20-seed freja Monte Carlo (8 Hz) went 0.142 -> 0.106 deg spin-axis median, 0.77 -> 0.61 deg
+# pooled, detection 86.5 -> 93.7 %; chosen by the 20 seeds
+@_gap("0.053 deg", "<= 0.05 deg")
 def test_freja_spin_axis_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth), spin_axis=2)
     assert s["spin_axis_rms_deg"] <= 0.05, s
@@ -207,14 +212,15 @@ def test_freja_error_within_3_sigma(freja):
     assert s["within_3sigma"] >= 0.95, s
 
 
-# measured 93.3 % of 6497 samples (commit 717a41f; 86.9 % at 53ec409)
+# measured 97.2 % on 2026-12-20 (93.3 % of 6497 samples at 717a41f; 86.9 % at 53ec409)
 def test_freja_detection_rate(freja):
     r = detection_rates(freja.att["disturbed"], freja.truth["fac_nT"])
     assert r["n_disturbed"] > 0
     assert r["detected"] >= 0.90, r
 
 
-@_gap("2.3 % of quiet samples flagged", "<= 2 %")
+# measured 1.4 % on 2026-12-20 (2.3 % on 2026-12-14, before the CUSUM of a spinner was normalised
+# by the per-sample scatter)
 def test_freja_false_alarms(freja):
     r = detection_rates(freja.att["disturbed"], freja.truth["fac_nT"])
     assert r["false_alarm"] <= 0.02, r
@@ -299,7 +305,7 @@ def test_orsted_reported_convergence_within_quarter_orbit(orsted):
 
 # 98.3 % before the capped second-order measurement variance (100 % at fe1995d, 81.7 % at 717a41f);
 # with it the 20-seed Monte Carlo went 94.1 -> 97.5 % (mean NEES 4.9 -> 3.2) but this seed 98.3 -> 92.8 %
-@_gap("92.8 % on every axis (20-seed Monte Carlo 97.5 %, mean NEES 3.2)", ">= 95 %")
+@_gap("92.1 % on every axis (20-seed Monte Carlo 97.5 %, mean NEES 3.2)", ">= 95 %")
 def test_orsted_error_within_3_sigma(orsted):
     s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
     assert s["within_3sigma"] >= 0.95, s

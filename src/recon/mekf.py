@@ -107,6 +107,9 @@ class EstimatorOptions:
                                               # (spinner 0: momentum carries it; else 5e-3)
     # measurement
     ref_white_nT: float = 3.0                 # white part of the reference-field error (added to noise_nT)
+    ref_white_rate_hz: float = 1.0            # ... independent from sample to sample up to this rate; above
+                                              # it R carries ref_white^2 * rate / ref_white_rate_hz (a fixed
+                                              # PSD: more samples per second add no information about it)
     linearisation_variance: float = 1.0       # scale of the second-order term added to R while the attitude is
                                               # uncertain (Gaussian second-order filter, see
                                               # :func:`linearisation_variance_nT2`); 0: plain EKF
@@ -163,6 +166,8 @@ class EstimatorOptions:
         for name in ("aero_torque_corr_s", "hypothesis_corr_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.ref_white_rate_hz > 0:
+            raise ValueError(f"ref_white_rate_hz must be > 0 Hz, got {self.ref_white_rate_hz}")
         for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT", "initial_auroral_sigma_nT",
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
                      "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s",
@@ -302,8 +307,18 @@ class ForwardPass:
 # --------------------------------------------------------------------------------------------
 # kernel parameters
 # --------------------------------------------------------------------------------------------
+def white_reference_variance_nT2(opts: EstimatorOptions, rate_hz: float) -> float:
+    """Per-sample variance (nT^2) the filter's R carries for the white part of the reference error:
+    ``ref_white_nT^2`` up to ``ref_white_rate_hz``, growing with the rate above it (a fixed power
+    spectral density).  Measured 2026-12-20 with the per-sample level at any rate: orsted seed 3,
+    6000 s, 3-axis RMS 1.76 / 1.99 / 5.17 / 2.85 deg at 1 / 2 / 4 / 8 Hz, the field error's power
+    at periods of seconds to minutes (which its Gauss-Markov states leave out) taken as 4x more
+    information at 4 Hz."""
+    return opts.ref_white_nT ** 2 * max(1.0, rate_hz / opts.ref_white_rate_hz)
+
+
 def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_gg: bool, inertia: np.ndarray,
-            spin_axis: int, kind: str = "free") -> np.ndarray:
+            spin_axis: int, kind: str = "free", rate_hz: float = 1.0) -> np.ndarray:
     """Flat float64 parameter vector of the compiled kernel (documented by the names below)."""
     tau = opts.field_error_tau_s
     p = np.array([
@@ -313,7 +328,7 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         2.0 * opts.field_error_sigma_nT**2 / tau,         # 3 q_field (GM drive)
         opts.dipole_noise_Am2_rtHz**2,                    # 4 q_dipole
         tau,                                              # 5 tau_e
-        noise_nT**2 + opts.ref_white_nT**2,               # 6 R
+        noise_nT**2 + white_reference_variance_nT2(opts, rate_hz),  # 6 R
         opts.inertia_reset_sigma_kgm2**2 if opts.eclipse_resets else 0.0,  # 7 reset variance
         opts.max_rot_per_substep_rad,                     # 8
         opts.max_substep_s,                               # 9
@@ -339,6 +354,8 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         1.0 if kind == "spinner" and det.deweight_hold_axis else 0.0,  # 31 H1 updates hold the spin axis
         opts.linearisation_variance,                      # 32 scale of the second-order measurement variance
         math.radians(opts.linearisation_cap_deg) ** 4,    # 33 its cap: the isotropic value at this sigma
+        (white_reference_variance_nT2(opts, rate_hz) - opts.ref_white_nT ** 2) if kind == "spinner" else 0.0,  # 34 R above the per-sample
+        # scatter (the rate-scaled white level): left out of the CUSUM's and the gate's innovation variance
     ], dtype=np.float64)
     return p
 
@@ -774,12 +791,14 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, iner
                 trip = False
                 gate = False
                 for i in range(3):
-                    s0 = max(S[i], prm[14])
+                    # the test asks whether this one innovation is consistent: its scatter, i.e.
+                    # R with the per-sample white level, not the rate-scaled one of the update
+                    s0 = max(S[i] - prm[34], prm[14])
                     llr = llr0 + 0.5 * res[i] * res[i] * (1.0 / s0 - 1.0 / (s0 * prm[15]))
                     g[i] = min(max(0.0, g[i] + llr), prm[17])
                     if g[i] > prm[16]:
                         trip = True
-                    if abs(res[i]) > prm[13] * np.sqrt(S[i]):
+                    if abs(res[i]) > prm[13] * np.sqrt(S[i] - prm[34]):
                         gate = True
                 if trip and not prev_trip and t_s[k] - (t_s[0] if snap_k < 0 else t_s[snap_k]) <= prm[20]:
                     # alarm onset: the samples since the change point were already absorbed;
@@ -1009,11 +1028,11 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                 if long_trip:
                     dewt, Rk = True, h1_variance()
             elif prm[11] > 0.5 and t_s[k] - t_det0 >= prm[12]:
-                s0 = np.maximum(S, prm[14])
+                s0 = np.maximum(S - prm[34], prm[14])
                 s1 = s0 * prm[15]
                 g = np.minimum(np.maximum(0.0, g + np.log(np.sqrt(s0 / s1)) + res**2 / (2 * s0) - res**2 / (2 * s1)), prm[17])
                 trip = bool(np.any(g > prm[16]))
-                gate = bool(np.any(np.abs(res) > prm[13] * np.sqrt(S)))
+                gate = bool(np.any(np.abs(res) > prm[13] * np.sqrt(S - prm[34])))
                 t_snap = t_s[0] if snap[0] < 0 else t_s[snap[0]]
                 if trip and not prev_trip and t_s[k] - t_snap <= prm[20]:
                     prev_trip = True
@@ -1224,7 +1243,8 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     ve = field_error_variance_nT2(bref, r, options, mag_lat_deg)
     if field_var_extra_nT2 is not None:
         ve = ve + np.asarray(field_var_extra_nT2, float)
-    prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind)
+    rate_hz = 1.0 / max(float(np.median(np.diff(t_s))), 1e-9) if t_s.size > 1 else 1.0
+    prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind, rate_hz)
     kern = _reference_kernel if reference else _forward_kernel
     use_code = use.astype(np.int8)  # 0 unusable, 1 usable, 2 usable but flagged disturbed
     if flagged is not None:
