@@ -38,6 +38,33 @@ def make_pass(folder: Path, seed: int, scenario: str = "freja", duration_s: floa
     return folder
 
 
+def score_product(out_dir: Path, truth_dir: Path) -> tuple[float, float]:
+    """``(3-axis RMS error deg, fraction of samples within 3 sigma on every axis)`` of the
+    ``attitude.parquet`` in ``out_dir`` against the simulator's ``truth.parquet`` in ``truth_dir``
+    (rows matched by time: a product may lack samples, or repeat them)."""
+    import pyarrow.parquet as pq
+
+    from recon.validation import attitude_error_body_deg
+
+    a = pq.read_table(Path(out_dir) / "attitude.parquet").to_pandas()
+    tr = pq.read_table(Path(truth_dir) / "truth.parquet").to_pandas()
+    idx = np.searchsorted(tr["time"].astype("int64").to_numpy(), a["time"].astype("int64").to_numpy())
+    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), tr[["qx", "qy", "qz", "qw"]].to_numpy()[idx])
+    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
+    return float(np.sqrt(np.sum(np.mean(e ** 2, axis=0)))), float(np.mean(np.all(np.abs(e) < 3 * sig, axis=1)))
+
+
+def simulate_run_score(folder: Path, scenario: str, seed: int, duration_s: float, rate_hz: float):
+    """Simulate a pass into ``folder``, run ``recon.pipeline.run_pass`` on it and score it
+    (:func:`score_product`)."""
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+
+    write_simulation(simulate(scenario, seed=seed, duration_s=duration_s, rate_hz=rate_hz), folder)
+    pipeline.run_pass(folder / "telemetry.parquet", folder / "tle.txt", folder / "mission.toml", folder / "out")
+    return score_product(folder / "out", folder)
+
+
 def corrupt_pass(folder: Path, template: Path) -> Path:
     """A pass whose telemetry.parquet is truncated garbage (a failed downlink)."""
     folder.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,8 @@ from recon.gyro import (AkfOptions, ImuOptions, akf_filter, akf_filter_reference
 from recon.gyro.common import F_UP_NED, heading_invariant_error_deg, mag_ref_ned, ned_to_enu
 from recon.gyro.estimate import SpacecraftOptions
 
+from conftest import simulate_run_score
+
 DEG = math.pi / 180
 G = 9.80665
 DIP = 67 * DEG
@@ -436,21 +438,8 @@ def test_cubesat_pass_at_1hz_accurate_and_honest(tmp_path):
     in eclipse.  Measured 2026-12-20, seed 1: with end-point rate propagation 0.41 deg 3-axis RMS
     and 40 % of samples within 3 sigma (seeds 1-6: 0.34-0.96 deg, 0-62 %); with
     ``interval_rates`` 0.082 deg and 100 % (seeds 1-6: 0.075-0.126 deg, 99.3-100 %)."""
-    import pyarrow.parquet as pq
-
-    from recon import pipeline
-    from recon.sim import simulate, write_simulation
-    from recon.validation import attitude_error_body_deg
-
-    write_simulation(simulate("cubesat", seed=1, duration_s=3600.0, rate_hz=1.0), tmp_path)
-    res = pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
-                            tmp_path / "out")
-    a = pq.read_table(res.attitude_path).to_pandas()
-    tr = pq.read_table(tmp_path / "truth.parquet").to_pandas()
-    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), tr[["qx", "qy", "qz", "qw"]].to_numpy())
-    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
-    assert np.sqrt(np.sum(np.mean(e ** 2, axis=0))) < 0.15                  # deg
-    assert np.mean(np.all(np.abs(e) < 3 * sig, axis=1)) >= 0.95
+    rms, inside = simulate_run_score(tmp_path, "cubesat", 1, 3600.0, 1.0)
+    assert rms < 0.15 and inside >= 0.95, (rms, inside)                     # deg
 
 
 def test_gyro_samples_option_is_validated():
@@ -464,21 +453,8 @@ def test_cubesat_pass_at_10hz_is_honest(tmp_path):
     sigmas per sample at any rate the 10x more samples were taken as 10x more information about a
     slow error: 0.112 deg with 68 % of samples within 3 sigma; stated at 1 Hz and scaled by
     sqrt(rate) (``sigma_ref_rate_hz``): 0.105 deg, 99.1 %."""
-    import pyarrow.parquet as pq
-
-    from recon import pipeline
-    from recon.sim import simulate, write_simulation
-    from recon.validation import attitude_error_body_deg
-
-    write_simulation(simulate("cubesat", seed=2, duration_s=3600.0, rate_hz=10.0), tmp_path)
-    res = pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
-                            tmp_path / "out")
-    a = pq.read_table(res.attitude_path).to_pandas()
-    tr = pq.read_table(tmp_path / "truth.parquet").to_pandas()
-    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), tr[["qx", "qy", "qz", "qw"]].to_numpy())
-    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
-    assert np.sqrt(np.sum(np.mean(e ** 2, axis=0))) < 0.15                  # deg
-    assert np.mean(np.all(np.abs(e) < 3 * sig, axis=1)) >= 0.95
+    rms, inside = simulate_run_score(tmp_path, "cubesat", 2, 3600.0, 10.0)
+    assert rms < 0.15 and inside >= 0.95, (rms, inside)                     # deg
 
 
 def test_stretch_after_a_gap_without_two_vectors_is_reported_unknown():

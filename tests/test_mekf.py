@@ -408,16 +408,7 @@ def test_pointer_at_4hz_is_not_worse_than_at_1hz(tmp_path):
     """orsted seed 3, 6000 s.  Measured 2026-12-20 with the white reference error at the same
     per-sample level at any rate: 1.76 deg 3-axis RMS at 1 Hz, 5.17 deg (53 % within 3 sigma) at
     4 Hz; with its PSD fixed above 1 Hz: 1.59 deg (87 %) at 4 Hz."""
-    import pyarrow.parquet as pq
+    from conftest import simulate_run_score
 
-    from recon import pipeline
-    from recon.sim import simulate, write_simulation
-    from recon.validation import attitude_error_body_deg
-
-    write_simulation(simulate("orsted", seed=3, duration_s=6000.0, rate_hz=4.0), tmp_path)
-    res = pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
-                            tmp_path / "out")
-    a = pq.read_table(res.attitude_path).to_pandas()
-    tr = pq.read_table(tmp_path / "truth.parquet").to_pandas()
-    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), tr[["qx", "qy", "qz", "qw"]].to_numpy())
-    assert np.sqrt(np.sum(np.mean(e ** 2, axis=0))) < 2.0                    # deg
+    rms, _ = simulate_run_score(tmp_path, "orsted", 3, 6000.0, 4.0)
+    assert rms < 2.0, rms                                                    # deg

@@ -36,6 +36,8 @@ from click.testing import CliRunner
 from recon.cli import main
 from recon.sim import simulate, write_simulation
 
+from conftest import score_product
+
 RECON = str(Path(sys.executable).with_name("recon"))
 CONTRACT_COLUMNS = ("time", "qx", "qy", "qz", "qw", "wx", "wy", "wz", "sigma_x_deg", "sigma_y_deg",
                     "sigma_z_deg", "disturbed", "eclipse", "res_x_nT", "res_y_nT", "res_z_nT", "spin_inertia_kgm2")
@@ -175,19 +177,16 @@ def test_repeated_time_tags_become_rows_of_their_first_sample(cli_run, good, tmp
     np.testing.assert_allclose(q[~rep], q_ref, atol=1e-9)   # the same estimate as without the repeats
 
 
-def _scored(out: Path, truth_dir: Path):
-    """(3-axis RMS error deg, fraction within 3 sigma on every axis, fraction disturbed) of a product."""
-    from recon.validation import attitude_error_body_deg
-
-    a = _columns(out / "attitude.parquet")
-    tr = _columns(truth_dir / "truth.parquet")
-    ta, tt = (x.astype("datetime64[ns]").astype(np.int64) for x in (a["time"], tr["time"]))
-    idx = np.searchsorted(tt, ta)
-    e = attitude_error_body_deg(np.stack([a[c] for c in ("qx", "qy", "qz", "qw")], 1),
-                                np.stack([tr[c][idx] for c in ("qx", "qy", "qz", "qw")], 1))
-    sig = np.stack([a[f"sigma_{c}_deg"] for c in "xyz"], 1)
-    return (float(np.sqrt(np.sum(np.mean(e ** 2, axis=0)))), float(np.mean(np.all(np.abs(e) < 3 * sig, axis=1))),
-            float(np.mean(a["disturbed"])))
+def _run_with_hole(p: Path, out: Path, start_s: float, stop_s: float):
+    """Cut the telemetry of pass ``p`` between ``start_s`` and ``stop_s`` after its first sample,
+    run ``recon run`` into ``out`` and score it: ``(rms_deg, within_3sigma, keep (N,), t_ns (N,))``."""
+    t = pq.read_table(p / "telemetry.parquet")
+    ts = _telemetry_times_ns(p)
+    keep = ~((ts - ts[0] > start_s * 1e9) & (ts - ts[0] < stop_s * 1e9))
+    pq.write_table(t.filter(pa.array(keep)), p / "telemetry.parquet")
+    res = _cli(_args(p, out))
+    assert res.exit_code == 0, res.output
+    return (*score_product(out, p), keep, ts)
 
 
 def test_data_gap_restarts_detection(tmp_path):
@@ -201,13 +200,7 @@ def test_data_gap_restarts_detection(tmp_path):
     H1-weighted updates.)"""
     p = _simulate(tmp_path / "pass", seed=5, duration_s=600.0, rate_hz=8.0)
     assert _cli(_args(p, tmp_path / "base")).exit_code == 0
-    t = pq.read_table(p / "telemetry.parquet")
-    ts = _telemetry_times_ns(p)
-    keep = ~((ts - ts[0] > 400e9) & (ts - ts[0] < 460e9))
-    pq.write_table(t.filter(pa.array(keep)), p / "telemetry.parquet")
-    res = _cli(_args(p, tmp_path / "out"))
-    assert res.exit_code == 0, res.output
-    rms, inside, _ = _scored(tmp_path / "out", p)
+    rms, inside, keep, ts = _run_with_hole(p, tmp_path / "out", 400.0, 460.0)
     assert rms < 0.3 and inside >= 0.95, (rms, inside)
     after = ((ts - ts[0] >= 460e9) & (ts - ts[0] < 520e9))[keep]
     flagged = _columns(tmp_path / "out" / "attitude.parquet")["disturbed"][after]
@@ -222,13 +215,7 @@ def test_data_gap_splits_the_gyro_aided_record(tmp_path):
     (1.89 deg 3-axis RMS, 0 % within 3 sigma); each stretch between gaps longer than
     ``[gyro] gap_s`` is now initialised on its own: 0.11 deg, 100 %."""
     p = _simulate(tmp_path / "pass", scenario="cubesat", seed=3, duration_s=600.0, rate_hz=4.0)
-    t = pq.read_table(p / "telemetry.parquet")
-    ts = _telemetry_times_ns(p)
-    keep = ~((ts - ts[0] > 200e9) & (ts - ts[0] < 320e9))
-    pq.write_table(t.filter(pa.array(keep)), p / "telemetry.parquet")
-    res = _cli(_args(p, tmp_path / "out"))
-    assert res.exit_code == 0, res.output
-    rms, inside, _ = _scored(tmp_path / "out", p)
+    rms, inside, _, _ = _run_with_hole(p, tmp_path / "out", 200.0, 320.0)
     assert rms < 0.3 and inside >= 0.95, (rms, inside)
 
 
