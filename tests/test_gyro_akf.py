@@ -470,3 +470,17 @@ def test_stretch_after_a_gap_without_two_vectors_is_reported_unknown():
                                     options=SpacecraftOptions(gyro_samples="interval_mean"))
     assert np.all(sig[n // 2:] == 180.0)
     assert np.all(sig[: n // 2] < 5.0) and np.all(np.isfinite(q))
+
+
+def test_integrate_quat_matches_a_loop_of_strapdown_steps():
+    from recon.gyro.common import integrate_quat, propagate_quat
+
+    rng = np.random.default_rng(3)
+    w = rng.normal(0.0, 0.1, (37, 3))
+    dt = rng.uniform(0.1, 1.0, 37)
+    q0 = rot.quat_normalize(rng.normal(size=4))
+    q = integrate_quat(q0, w, dt)
+    ref = [q0]
+    for k in range(1, 37):
+        ref.append(rot.quat_normalize(propagate_quat(ref[-1], w[k], dt[k])))
+    np.testing.assert_allclose(q, np.array(ref), atol=1e-12)

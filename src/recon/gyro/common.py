@@ -32,6 +32,7 @@ __all__ = [
     "estimate_gyro_bias_rad_s",
     "propagate_quat",
     "interval_rates",
+    "integrate_quat",
     "ned_to_enu",
     "heading_offset_rad",
     "heading_invariant_error_deg",
@@ -126,6 +127,21 @@ def propagate_quat(q_nav_from_body: np.ndarray, w_body_rad_s: np.ndarray, dt_s: 
     """
     dt = np.asarray(dt_s, float)[..., None]
     return rot.quat_multiply(q_nav_from_body, rot.rotvec_to_quat(np.asarray(w_body_rad_s, float) * dt))
+
+
+def integrate_quat(q0_nav_from_body: np.ndarray, w_body_rad_s: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+    """Strapdown attitude at every sample, ``(N, 4)``: ``q_k = q0 (x) exp(w_1 dt_1/2) (x) ... (x)
+    exp(w_k dt_k/2)`` (``dt_s[0]`` is ignored: ``q_0 = q0``).  The running product is a parallel
+    prefix scan (``log2 N`` vectorised quaternion products) instead of a loop over samples."""
+    w = np.asarray(w_body_rad_s, float)
+    dt = np.asarray(dt_s, float).copy()
+    dt[0] = 0.0
+    p = rot.rotvec_to_quat(w * dt[:, None])
+    s = 1
+    while s < p.shape[0]:
+        p[s:] = rot.quat_multiply(p[:-s], p[s:])
+        s *= 2
+    return rot.quat_normalize(rot.quat_multiply(np.broadcast_to(np.asarray(q0_nav_from_body, float), p.shape), p))
 
 
 # --- compiled scalar helpers shared by the numba loops (scalar-last, nav_from_body) ---

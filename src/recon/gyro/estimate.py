@@ -22,8 +22,8 @@ import numpy as np
 from .. import rotations as rot
 from ..errors import ConvergenceError, InputError
 from .akf import AkfOptions, akf_filter
-from .common import (F_UP_NED, G_STD_M_S2, estimate_dip_rad, estimate_gyro_bias_rad_s, interval_rates, mag_ref_ned,
-                     unit)
+from .common import (F_UP_NED, G_STD_M_S2, estimate_dip_rad, estimate_gyro_bias_rad_s, integrate_quat, interval_rates,
+                     mag_ref_ned, unit)
 from .csmo import CsmoGains, csmo_filter, csmo_sigma_deg
 from .wahba import quest, triad, wahba_svd
 
@@ -439,10 +439,7 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
         if k is None:
             q[a:b], bias[a:b] = [0.0, 0.0, 0.0, 1.0], 0.0
         else:
-            qq = q[k].copy()
-            for i in range(a, b):
-                qq = rot.quat_normalize(rot.quat_multiply(qq, rot.rotvec_to_quat((gyr[i] - bias[k]) * (dt[i] if i > a else 0.0))))
-                q[i] = qq
+            q[a:b] = integrate_quat(q[k], gyr[a:b] - bias[k], dt[a:b])
             bias[a:b] = bias[k]
         s[a:b] = math.pi
     return rot.quat_positive(q), np.degrees(s), bias
