@@ -412,3 +412,29 @@ def test_pointer_at_4hz_is_not_worse_than_at_1hz(tmp_path):
 
     rms, _ = simulate_run_score(tmp_path, "orsted", 3, 6000.0, 4.0)
     assert rms < 2.0, rms                                                    # deg
+
+
+def test_non_finite_smoothed_samples_become_flagged_not_nan(monkeypatch):
+    """A numerical failure of the smoother at some samples (NaN injected here) must not put NaN in
+    the product: the filtered attitude is reported there with a 180 deg sigma and a divergence event."""
+    import dataclasses
+
+    from recon import smoother
+
+    real = smoother.rts
+
+    def broken(fw, *a, **k):
+        sm = real(fw, *a, **k)
+        q, sig = sm.q_gcrs_from_body.copy(), sm.sigma_body_deg.copy()
+        q[100:120] = np.nan
+        sig[100:120] = np.nan
+        return dataclasses.replace(sm, q_gcrs_from_body=q, sigma_body_deg=sig)
+
+    monkeypatch.setattr(smoother, "rts", broken)
+    d = synth_spinner(duration_s=120.0, rate_hz=4.0, seed=6)
+    est = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    assert np.all(np.isfinite(est.q_gcrs_from_body)) and np.all(np.isfinite(est.sigma_body_deg))
+    np.testing.assert_array_equal(est.sigma_body_deg[100:120], 180.0)
+    np.testing.assert_allclose(np.abs(np.sum(est.q_gcrs_from_body[100:120] * est.q_filt[100:120], axis=1)), 1.0)
+    assert any(e.kind == "divergence" and "finite" in e.detail for e in est.events)
+    assert np.all(est.sigma_body_deg[:100] < 180.0)

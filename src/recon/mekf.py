@@ -1811,7 +1811,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             # sigma (a spin-axis offset on a narrow sweep moves the axis ~20x that angle; 5 nT on a
             # 40,000 nT pointer does nothing the covariance would show)
             bmed = float(np.nanmedian(np.linalg.norm(bref[use], axis=1))) if use.any() else 1.0
-            sig_med = float(np.median(np.radians(sm.sigma_body_deg)))
+            sig_med = float(np.nanmedian(np.radians(sm.sigma_body_deg)))
             for i in range(3):
                 sd = math.sqrt(max(lam[i], 0.0))
                 if sd < options.consider_bias_min_nT or sd / bmed < 0.25 * sig_med:
@@ -1825,6 +1825,27 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
 
     disturbed = (use & ~fw.used) | flagged
     q_s = sm.q_gcrs_from_body
+    sig_s = sm.sigma_body_deg
+    cov_s = sm.P[:, 0:3, 0:3].copy()
+    lost = ~(np.all(np.isfinite(q_s), axis=1) & np.all(np.isfinite(sig_s), axis=1))
+    if lost.any():
+        # a numerical failure at some samples is a flag, not NaN in the product: the filtered
+        # attitude there (or the nearest finite one), reported as unknown (180 deg sigma)
+        q_s, sig_s = q_s.copy(), sig_s.copy()
+        q_f = quat_positive(fw.q_filt)
+        ok_f = lost & np.all(np.isfinite(q_f), axis=1)
+        q_s[ok_f] = q_f[ok_f]
+        fin = np.flatnonzero(np.all(np.isfinite(q_s), axis=1))
+        if fin.size == 0:
+            raise ConvergenceError("the estimator produced no finite attitude on this pass; check the calibration "
+                                   "and [spacecraft] kind / inertia_kgm2")
+        still = np.flatnonzero(~np.all(np.isfinite(q_s), axis=1))
+        near = fin[np.clip(np.searchsorted(fin, still), 0, fin.size - 1)]
+        q_s[still] = q_s[near]
+        sig_s[lost] = 180.0
+        cov_s[lost] = np.eye(3) * math.pi ** 2
+        msgs.append(f"WARNING: the smoother gave no finite attitude at {int(lost.sum())} samples: the filtered (or "
+                    "nearest) attitude is reported there with a 180 deg sigma")
     res = z - quat_rotate(quat_conj(q_s), bref)
     res[~np.all(np.isfinite(np.asarray(b_body_meas_nT, float)), axis=1)] = np.nan
     events: list[Event] = []
@@ -1835,6 +1856,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         events.append(Event("divergence", a, b, f"mean NIS per axis > {detector.nis_limit}: innovations "
                                                "inconsistent with the predicted covariance"))
         msgs.append(f"WARNING: innovation inconsistency {(b - a) * 1e-9:.0f} s from t0+{(a - t[0]) * 1e-9:.0f} s")
+    for a, b in _detect.intervals(t, lost):
+        events.append(Event("divergence", a, b, "no finite smoothed attitude: the filtered or nearest attitude, "
+                                                "180 deg sigma"))
     for k in np.flatnonzero(fw.forced):
         events.append(Event("resume", int(t[k]), int(t[k]), f"updates resumed after > {detector.max_outage_s:.0f} s "
                                                              "of rejected data (possible divergence)"))
@@ -1863,13 +1887,13 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     for m in msgs:
         log.info(m)
     inr_f = fw.inertia_series("filt")
-    est = Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=sm.w_body_rad_s, sigma_body_deg=sm.sigma_body_deg,
+    est = Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=sm.w_body_rad_s, sigma_body_deg=sig_s,
                     spin_inertia_kgm2=sm.spin_inertia_kgm2, spin_inertia_sigma_kgm2=sm.spin_inertia_sigma_kgm2,
                     residual_body_nT=res, field_error_gcrs_nT=sm.field_error_gcrs_nT, dipole_body_Am2=sm.dipole_body_Am2,
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
-                    attitude_cov_rad2=sm.P[:, 0:3, 0:3].copy(), start_index=int(ks))
+                    attitude_cov_rad2=cov_s, start_index=int(ks))
 
     def finish():
         extra, notes = covariance_extra()
@@ -1877,7 +1901,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             log.info(m)
         if not np.any(extra):
             return replace(est, log=est.log + tuple(notes), finish=None)
-        Pa = est.attitude_cov_rad2 + extra
+        Pa = est.attitude_cov_rad2 + np.where(np.isfinite(extra), extra, 0.0)
         sig = np.degrees(np.sqrt(np.maximum(np.stack([Pa[:, i, i] for i in range(3)], 1), 0.0)))
         return replace(est, sigma_body_deg=sig, attitude_cov_rad2=Pa, log=est.log + tuple(notes), finish=None)
 
