@@ -484,3 +484,21 @@ def test_integrate_quat_matches_a_loop_of_strapdown_steps():
     for k in range(1, 37):
         ref.append(rot.quat_normalize(propagate_quat(ref[-1], w[k], dt[k])))
     np.testing.assert_allclose(q, np.array(ref), atol=1e-12)
+
+
+def test_non_finite_samples_of_the_gyro_path_are_reported_unknown(monkeypatch):
+    import recon.gyro.estimate as ge
+
+    real = ge._one_record
+
+    def broken(*a, **k):
+        q, s, b = real(*a, **k)
+        q, s = q.copy(), s.copy()
+        q[50:60] = np.nan
+        return q, s, b
+
+    monkeypatch.setattr(ge, "_one_record", broken)
+    t_ns, gyro, b_body, b_ref, sun_body, sun_ref, q_true, ecl = spacecraft_case(hours=0.5)
+    q, sig, _ = estimate_spacecraft(t_ns, gyro, b_body, b_ref, sun_body, sun_ref, method="akf",
+                                    options=SpacecraftOptions(gyro_samples="interval_mean"))
+    assert np.all(np.isfinite(q)) and np.all(sig[50:60] == 180.0) and np.all(sig[:50] < 180.0)

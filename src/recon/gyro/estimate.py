@@ -442,6 +442,16 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
             q[a:b] = integrate_quat(q[k], gyr[a:b] - bias[k], dt[a:b])
             bias[a:b] = bias[k]
         s[a:b] = math.pi
+    bad = ~(np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(s), axis=1))
+    if bad.any() and not bad.all():
+        # a numerical failure at some samples is a flag, not NaN in the product: the nearest
+        # finite attitude, reported as unknown
+        fin = np.flatnonzero(~bad)
+        near = fin[np.clip(np.searchsorted(fin, np.flatnonzero(bad)), 0, fin.size - 1)]
+        q[bad], bias[bad], s[bad] = q[near], bias[near], math.pi
+    elif bad.all():
+        raise ConvergenceError("the gyro-aided estimator produced no finite attitude; check the gyro, "
+                               "magnetometer and Sun-sensor columns")
     return rot.quat_positive(q), np.degrees(s), bias
 
 
