@@ -425,15 +425,17 @@ def test_non_finite_smoothed_samples_become_flagged_not_nan(monkeypatch):
 
     def broken(fw, *a, **k):
         sm = real(fw, *a, **k)
-        q, sig = sm.q_gcrs_from_body.copy(), sm.sigma_body_deg.copy()
+        q, sig, w = sm.q_gcrs_from_body.copy(), sm.sigma_body_deg.copy(), sm.w_body_rad_s.copy()
         q[100:120] = np.nan
         sig[100:120] = np.nan
-        return dataclasses.replace(sm, q_gcrs_from_body=q, sigma_body_deg=sig)
+        w[100:120] = np.nan
+        return dataclasses.replace(sm, q_gcrs_from_body=q, sigma_body_deg=sig, w_body_rad_s=w)
 
     monkeypatch.setattr(smoother, "rts", broken)
     d = synth_spinner(duration_s=120.0, rate_hz=4.0, seed=6)
     est = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
     assert np.all(np.isfinite(est.q_gcrs_from_body)) and np.all(np.isfinite(est.sigma_body_deg))
+    assert np.all(np.isfinite(est.w_body_rad_s))
     np.testing.assert_array_equal(est.sigma_body_deg[100:120], 180.0)
     np.testing.assert_allclose(np.abs(np.sum(est.q_gcrs_from_body[100:120] * est.q_filt[100:120], axis=1)), 1.0)
     assert any(e.kind == "divergence" and "finite" in e.detail for e in est.events)

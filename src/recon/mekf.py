@@ -1826,22 +1826,24 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     disturbed = (use & ~fw.used) | flagged
     q_s = sm.q_gcrs_from_body
     sig_s = sm.sigma_body_deg
+    w_s = sm.w_body_rad_s
     cov_s = sm.P[:, 0:3, 0:3].copy()
-    lost = ~(np.all(np.isfinite(q_s), axis=1) & np.all(np.isfinite(sig_s), axis=1))
+    lost = ~(np.all(np.isfinite(q_s), axis=1) & np.all(np.isfinite(sig_s), axis=1) & np.all(np.isfinite(w_s), axis=1))
     if lost.any():
         # a numerical failure at some samples is a flag, not NaN in the product: the filtered
         # attitude there (or the nearest finite one), reported as unknown (180 deg sigma)
-        q_s, sig_s = q_s.copy(), sig_s.copy()
-        q_f = quat_positive(fw.q_filt)
-        ok_f = lost & np.all(np.isfinite(q_f), axis=1)
-        q_s[ok_f] = q_f[ok_f]
-        fin = np.flatnonzero(np.all(np.isfinite(q_s), axis=1))
+        q_s, sig_s, w_s = q_s.copy(), sig_s.copy(), w_s.copy()
+        q_f, w_f = quat_positive(fw.q_filt), fw.h_filt / fw.inertia_series("filt")
+        ok_f = lost & np.all(np.isfinite(q_f), axis=1) & np.all(np.isfinite(w_f), axis=1)
+        q_s[ok_f], w_s[ok_f] = q_f[ok_f], w_f[ok_f]
+        good = np.all(np.isfinite(q_s), axis=1) & np.all(np.isfinite(w_s), axis=1)
+        fin = np.flatnonzero(good)
         if fin.size == 0:
             raise ConvergenceError("the estimator produced no finite attitude on this pass; check the calibration "
                                    "and [spacecraft] kind / inertia_kgm2")
-        still = np.flatnonzero(~np.all(np.isfinite(q_s), axis=1))
+        still = np.flatnonzero(~good)
         near = fin[np.clip(np.searchsorted(fin, still), 0, fin.size - 1)]
-        q_s[still] = q_s[near]
+        q_s[still], w_s[still] = q_s[near], w_s[near]
         sig_s[lost] = 180.0
         cov_s[lost] = np.eye(3) * math.pi ** 2
         msgs.append(f"WARNING: the smoother gave no finite attitude at {int(lost.sum())} samples: the filtered (or "
@@ -1887,7 +1889,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     for m in msgs:
         log.info(m)
     inr_f = fw.inertia_series("filt")
-    est = Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=sm.w_body_rad_s, sigma_body_deg=sig_s,
+    est = Estimate(t_ns=t, q_gcrs_from_body=q_s, w_body_rad_s=w_s, sigma_body_deg=sig_s,
                     spin_inertia_kgm2=sm.spin_inertia_kgm2, spin_inertia_sigma_kgm2=sm.spin_inertia_sigma_kgm2,
                     residual_body_nT=res, field_error_gcrs_nT=sm.field_error_gcrs_nT, dipole_body_Am2=sm.dipole_body_Am2,
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
