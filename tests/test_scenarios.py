@@ -239,6 +239,25 @@ def test_freja_calibration_gains(freja):
     assert np.all(e <= 5e-4), e
 
 
+def _offsets_met_where_determined(s: Scored) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Issue 5's calibration target read as written: "offsets to 2 nT ... on every axis the pass
+    geometry determines, honest uncertainty elsewhere".  An axis counts as determined when its
+    reported 1-sigma (field equivalent) is at most the 2 nT target; there the error must be within
+    2 nT, elsewhere within the reported 3 sigma.  Returns ``(ok (3,), error nT, sigma nT)``."""
+    g = np.asarray(s.cal["gain_nT_per_unit"], float)
+    sig = np.asarray(s.cal["offset_sigma_units"], float) * np.linalg.norm(g, axis=0)
+    err_ref = np.abs(np.asarray(s.cal["offset_units"]) - np.asarray(s.truth_json["offset_units"])) * np.linalg.norm(g, axis=0)
+    err = _offset_error_nT(s)
+    return np.where(sig <= 2.0, err <= 2.0, err_ref <= 3 * sig), err, sig
+
+
+# measured 2026-12-20: x, y determined (sigma 0.1 nT), 0.03 / 0.08 nT off; z (spin axis) 6.9 nT
+# sigma since the calibration covariance's slow-reference-error floor, 2.5 nT off (1.5 nT sigma before)
+def test_freja_calibration_offsets_where_determined(freja):
+    ok, err, sig = _offsets_met_where_determined(freja)
+    assert np.all(ok), (err, sig)
+
+
 def test_freja_calibration_offset_sigma_honest(freja):
     """The offset error at the reference temperature lies within the reported 3 sigma
     (measured 0.53, 1.22, 1.47 sigma on x, y, z; commit 717a41f)."""
@@ -328,6 +347,13 @@ def test_orsted_false_alarms(orsted):
 def test_orsted_calibration_gains(orsted):
     e = _gain_error_rel(orsted)
     assert np.all(e <= 5e-4), e
+
+
+# measured 2026-12-20: sigma 7.4 / 8.0 / 2.6 nT, so no axis counts as determined to 2 nT; errors
+# 2.1 / 1.7 / 0.9 nT, within 3 sigma
+def test_orsted_calibration_offsets_where_determined(orsted):
+    ok, err, sig = _offsets_met_where_determined(orsted)
+    assert np.all(ok), (err, sig)
 
 
 @_gap("2.10, 1.68, 0.89 nT (x, y, z)", "<= 2 nT on every axis")
