@@ -404,7 +404,7 @@ def test_white_reference_variance_has_a_fixed_psd_above_its_rate():
 
 
 @pytest.mark.slow
-def test_pointer_at_4hz_is_not_worse_than_at_1hz(tmp_path):
+def test_pointer_at_4hz_within_2_deg(tmp_path):
     """orsted seed 3, 6000 s.  Measured 2026-12-20 with the white reference error at the same
     per-sample level at any rate: 1.76 deg 3-axis RMS at 1 Hz, 5.17 deg (53 % within 3 sigma) at
     4 Hz; with its PSD fixed above 1 Hz: 1.59 deg (87 %) at 4 Hz."""

@@ -267,7 +267,8 @@ def _robust_weights(u: np.ndarray, loss: str, k: float) -> np.ndarray:
 
 def _spd_solve(h: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """``h^-1 rhs`` for symmetric positive definite ``h`` by Cholesky (numpy.linalg.LinAlgError
-    if it is not); numpy only, so ``recon run`` does not import scipy.linalg (0.17 s)."""
+    if it is not); numpy only (the module needs no scipy; numba still loads scipy.linalg for its
+    BLAS on the first compiled call, so ``recon run`` as a whole gains nothing from this)."""
     L = np.linalg.cholesky(h)
     return np.linalg.solve(L.T, np.linalg.solve(L, rhs))
 
@@ -562,7 +563,7 @@ def _gn_irls(model, p0, prior_sig, w_prior, t_s, opt: CalibrationOptions, x0=Non
     # moved the spin-plane offsets by tens of nT on some passes).
     info_res, _ = _effective_information(j, wt, r, em)
     em_cov = dict(em, s_corr=max(em["s_corr"], opt.ref_error_sigma_nT), tau=max(em["tau"], opt.ref_error_tau_s))
-    info, _ = _effective_information(j, wt, r, em_cov)
+    info = info_res if em_cov == em else _effective_information(j, wt, r, em_cov)[0]
     return p, dict(r=r, j=j, wt=wt, sigma=sigma, iterations=it, info=info, info_residual_model=info_res, em=em,
                    em_cov=em_cov)
 

@@ -283,18 +283,27 @@ def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
     return dipole_latitude_deg(inp.ephemeris.r_itrs_km, dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1]))
 
 
-def _own_time_rows(inp: PassInputs):
-    """``(sel, back)`` when some samples repeat an earlier time tag (ingest flag DUPLICATE, kept in
-    the pass so the product has a row for each): ``sel`` the indices of the samples with a time of
-    their own (what the estimators run on: they need strictly increasing time), ``back (N,)`` the
-    position in ``sel`` of each sample's time.  None when every time tag is unique."""
+@dataclass(frozen=True)
+class _OwnTimeRows:
+    """Samples that repeat an earlier time tag (ingest flag DUPLICATE, kept in the pass so the
+    product has a row for each): ``sel`` the indices of the samples with a time of their own (what
+    the estimators run on: they need strictly increasing time), ``back (N,)`` the position in
+    ``sel`` of each sample's time, ``dup (N,)`` the repeats."""
+
+    sel: np.ndarray
+    back: np.ndarray
+    dup: np.ndarray
+
+
+def _own_time_rows(inp: PassInputs) -> _OwnTimeRows | None:
+    """:class:`_OwnTimeRows` of the pass, None when every time tag is unique."""
     dup = (np.asarray(inp.quality, np.uint32) & np.uint32(int(Flag.DUPLICATE))) != 0
     if not dup.any():
         return None
-    return np.flatnonzero(~dup), np.cumsum(~dup) - 1
+    return _OwnTimeRows(np.flatnonzero(~dup), np.cumsum(~dup) - 1, dup)
 
 
-def _expand_rows(obj, back: np.ndarray, n_sub: int, t_full: np.ndarray, dup: np.ndarray):
+def _expand_rows(obj, rows: _OwnTimeRows, t_full: np.ndarray):
     """A per-sample result dataclass on the own-time rows, expanded to every row: a repeated time
     tag gets the attitude of its first sample, is not ``used``/``disturbed`` (it is flagged
     DUPLICATE) and has no residual."""
@@ -303,19 +312,18 @@ def _expand_rows(obj, back: np.ndarray, n_sub: int, t_full: np.ndarray, dup: np.
         v = getattr(obj, f.name)
         if f.name == "t_ns":
             kw[f.name] = t_full
-        elif isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == n_sub:
-            v = v[back]
+        elif isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == rows.sel.size:
+            v = v[rows.back]
             if f.name in ("used", "disturbed"):
-                v = v & ~dup
+                v = v & ~rows.dup
             elif f.name == "residual_body_nT":
-                v = np.where(dup[:, None], np.nan, v)
+                v = np.where(rows.dup[:, None], np.nan, v)
             kw[f.name] = v
     if isinstance(obj, Estimate):
-        sel = np.flatnonzero(~dup)
-        kw["start_index"] = int(sel[obj.start_index])
+        kw["start_index"] = int(rows.sel[obj.start_index])
         if obj.finish is not None:
             fin = obj.finish
-            kw["finish"] = lambda: _expand_rows(fin(), back, n_sub, t_full, dup)
+            kw["finish"] = lambda: _expand_rows(fin(), rows, t_full)
     return dataclasses.replace(obj, **kw)
 
 
@@ -340,12 +348,12 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                          "see the ingest log for why samples were flagged")
     noise = math.hypot(m.magnetometer.noise_nT, 0.0)
     rows = _own_time_rows(inp)
-    sel = slice(None) if rows is None else rows[0]
+    sel = slice(None) if rows is None else rows.sel
 
     def pick(a):
         return None if a is None else np.asarray(a)[sel]
 
-    k0 = q0_index if rows is None else int(rows[1][q0_index])
+    k0 = q0_index if rows is None else int(rows.back[q0_index])
     est = estimate(tm.t_ns[sel], np.where(use[:, None], z, np.nan)[sel], inp.b_ref_gcrs_nT[sel],
                    inp.ephemeris.r_gcrs_km[sel], pick(inp.eclipse), use[sel], m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=pick(tm.dipole_Am2), q0=q0,
@@ -353,7 +361,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], exclude=pick(exclude),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
     if rows is not None:
-        est = _expand_rows(est, rows[1], rows[0].size, tm.t_ns, ~np.isin(np.arange(tm.t_ns.size), rows[0]))
+        est = _expand_rows(est, rows, tm.t_ns)
     return est
 
 
@@ -418,11 +426,11 @@ def gyro_estimate_stage(inp: PassInputs, cal: Calibration) -> GyroEstimate:
     bref = np.where(use[:, None], inp.b_ref_gcrs_nT, np.nan)
     sun_ref = inp.sun_gcrs_km / np.linalg.norm(inp.sun_gcrs_km, axis=1, keepdims=True)
     rows = _own_time_rows(inp)
-    sel = slice(None) if rows is None else rows[0]
+    sel = slice(None) if rows is None else rows.sel
     q, sig, bias = estimate_spacecraft(tm.t_ns[sel], tm.gyro_rad_s[sel], np.where(use[:, None], z, np.nan)[sel],
                                        bref[sel], tm.sun_body[sel], sun_ref[sel], method=path.method, options=sc)
     if rows is not None:  # a repeated time tag gets the attitude of its first sample
-        q, sig, bias = q[rows[1]], sig[rows[1]], bias[rows[1]]
+        q, sig, bias = q[rows.back], sig[rows.back], bias[rows.back]
     res = z - quat_rotate(quat_conj(q), inp.b_ref_gcrs_nT)
     n = tm.t_ns.size
     msgs = (f"gyro-aided estimator '{path.method}' (gyro + magnetometer + Sun sensor); "

@@ -435,12 +435,11 @@ def estimate_spacecraft(t_ns: np.ndarray, gyro_rad_s: np.ndarray, b_body_nT: np.
     for a, b in lost:
         # no epoch with both vectors after the gap: the attitude is the gyro's from the nearest
         # estimated stretch, but nothing ties it to the one before the gap: reported as unknown
-        k = a - 1 if a > 0 and np.isfinite(q[a - 1]).all() and not any(a - 1 in range(x, y) for x, y in lost) else None
-        if k is None:
+        if a == 0:
             q[a:b], bias[a:b] = [0.0, 0.0, 0.0, 1.0], 0.0
         else:
-            q[a:b] = integrate_quat(q[k], gyr[a:b] - bias[k], dt[a:b])
-            bias[a:b] = bias[k]
+            q[a:b] = integrate_quat(q[a - 1], gyr[a:b] - bias[a - 1], dt[a:b])
+            bias[a:b] = bias[a - 1]
         s[a:b] = math.pi
     bad = ~(np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(s), axis=1))
     if bad.any() and not bad.all():
