@@ -616,6 +616,57 @@ def test_refinement_skipped_when_the_estimate_used_too_few_samples(good, caplog)
     assert pipeline.refine_stage(inp, est, scalar) is not None
 
 
+def _with_ring(cal, d_nT: float, observable: bool):
+    extra = {**cal.extra, "external_field_nT": {"ring_current_nT": d_nT},
+             "external_field_sigma_nT": {"ring_current_nT": 5.0},
+             "external_field_observable": {"ring_current_nT": observable}}
+    return dataclasses.replace(cal, extra=extra)
+
+
+def test_reference_field_includes_the_fitted_ring_current(good):
+    """``with_external_field`` adds ``D m_hat`` to the reference (ITRS) and its rotation to GCRS,
+    with ``m_hat`` the IGRF-14 dipole axis computed here from the degree-1 Gauss coefficients
+    (g10, g11, h11, Langel 1987 eq. 4.7: north geomagnetic pole at -(g11, h11, g10)/|.|); the
+    rest of the pass inputs is unchanged."""
+    import recon.pipeline as pipeline
+    from recon.field import coefficients_at
+    from recon.frames import itrs_to_gcrs_matrix
+    from recon.time import decimal_year
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    cal = _with_ring(pipeline.calibrate_stage(inp), -30.0, True)
+    out = pipeline.with_external_field(inp, cal)
+    g, h = coefficients_at(float(decimal_year(np.array([inp.t_ns[inp.t_ns.size // 2]]))[0]), nmax=1)
+    m_hat = -np.array([g[1, 1], h[1, 1], g[1, 0]]) / math.sqrt(g[1, 1] ** 2 + h[1, 1] ** 2 + g[1, 0] ** 2)
+    np.testing.assert_allclose(out.b_ref_itrs_nT - inp.b_ref_itrs_nT, np.broadcast_to(-30.0 * m_hat, inp.b_ref_itrs_nT.shape),
+                               atol=1e-9)  # nT
+    d_gcrs = np.einsum("nij,j->ni", itrs_to_gcrs_matrix(inp.t_ns), -30.0 * m_hat)
+    np.testing.assert_allclose(out.b_ref_gcrs_nT - inp.b_ref_gcrs_nT, d_gcrs, atol=1e-9)
+    np.testing.assert_array_equal(out.quality, inp.quality)
+    np.testing.assert_array_equal(out.ephemeris.r_gcrs_km, inp.ephemeris.r_gcrs_km)
+
+
+def test_reference_field_unchanged_where_the_ring_current_is_not_determined(good, tmp_path):
+    """A ring current the field magnitude did not determine (posterior sigma near its prior) is
+    not applied, nor any with ``[calibration] external_field_reference = false``; the terms survive
+    a calibration.json round trip (``recon estimate`` applies the same reference as ``recon run``)."""
+    import recon.pipeline as pipeline
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    scalar = pipeline.calibrate_stage(inp)
+    assert pipeline.with_external_field(inp, _with_ring(scalar, -30.0, False)) is inp
+    mission = (good / "mission.toml").read_text() + "\n[calibration]\nexternal_field_reference = false\n"
+    (tmp_path / "mission.toml").write_text(mission)
+    off = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", tmp_path / "mission.toml")
+    assert pipeline.with_external_field(off, _with_ring(scalar, -30.0, True)) is off
+    cal = _with_ring(scalar, -30.0, True)
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({k: v for k, v in cal.to_dict().items() if k != "covariance"}, default=float))
+    loaded = pipeline.load_calibration(path)
+    np.testing.assert_allclose(pipeline.with_external_field(inp, loaded).b_ref_gcrs_nT,
+                               pipeline.with_external_field(inp, cal).b_ref_gcrs_nT, atol=0)
+
+
 def test_cli_help_summaries_match_the_commands_and_import_nothing():
     """``recon --help`` lists every sub-command from COMMAND_SUMMARY without importing its module;
     each summary must equal the command's own short help (the docstring is the source)."""

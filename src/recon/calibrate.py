@@ -98,6 +98,9 @@ class CalibrationOptions:
     poor_offset_sigma_nT: float = 3.0   # ... and above this field-equivalent 1-sigma
     prior_external_sigma_nT: float = 50.0  # prior 1-sigma of each external-field (nuisance) coefficient
     external_field: bool = True         # fit a uniform field along the dipole axis (ring current), CLI
+    external_field_reference: bool = True  # add that fitted field, where the fit determines it (posterior
+                                        # sigma < unobservable_ratio x prior), to the reference the estimator,
+                                        # the refinement and the products use (docs/validation.md)
     high_mlat_deg: float = 60.0         # |magnetic latitude| above which samples are down-weighted
     high_mlat_weight: float = 0.1       # their prior weight (auroral zone)
     max_samples: int = 8000             # uniform decimation above this: the reference error is correlated over
@@ -737,6 +740,9 @@ def calibrate_scalar(
                                "covariance_correlated_nT": info["em_cov"]["s_corr"],
                                "covariance_correlation_time_s": info["em_cov"]["tau"]},
                "offset_sigma_residual_model_units": psig_res[:3].tolist(),
+               "external_field_nT": {nm: float(p[model.k0 + i]) for i, nm in enumerate(nn)},
+               "external_field_sigma_nT": {nm: float(psig[model.k0 + i]) for i, nm in enumerate(nn)},
+               "external_field_observable": {nm: bool(observable[model.k0 + i]) for i, nm in enumerate(nn)},
                "gain_representative": "G = L @ Q0, L lower-triangular, Q0 the rotation of the prior gain "
                                       "(G0 = L0 @ Q0): the sensor rotation is not observable from the field "
                                       "magnitude and is kept at the prior's"},

@@ -161,28 +161,75 @@ def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str 
                       paths=paths, recipe=recipe, log=tuple(msgs))
 
 
+def _ring_current_basis(t_ns: np.ndarray, t_first_ns: int, t_last_ns: int) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """The ring-current model shared by the calibration's regressors and the reference correction:
+    a uniform field ``D(t) m_hat`` along the IGRF dipole axis ``m_hat (3,)`` (ITRS, at the median
+    epoch of ``t_first_ns..t_last_ns``) with ``D(t) = sum_k c_k f_k(t)``; returns ``(m_hat, f (N, k),
+    names)``: ``f_0 = 1`` (nT), and over a span longer than two hours ``f_1`` a linear drift, -1 at
+    ``t_first_ns`` to +1 at ``t_last_ns``."""
+    from .field import coefficients_at
+    from .time import decimal_year
+
+    mid = np.array([t_first_ns + (t_last_ns - t_first_ns) // 2], np.int64)
+    g, h = coefficients_at(float(decimal_year(mid)[0]), nmax=1)
+    m_hat = -np.array([g[1, 1], h[1, 1], g[1, 0]])
+    m_hat /= np.linalg.norm(m_hat)
+    span_s = (t_last_ns - t_first_ns) * 1e-9
+    cols, names = [np.ones(t_ns.size)], ["ring_current_nT"]
+    if span_s > 7200.0:
+        cols.append(((t_ns - t_first_ns) * 1e-9 - 0.5 * span_s) / (0.5 * span_s))
+        names.append("ring_current_drift_nT")
+    return m_hat, np.column_stack(cols), tuple(names)
+
+
 def external_field_regressors(t_ns: np.ndarray, b_ref_nT: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
     """Regressors of the reference-field error for the scalar calibration, ``(N, k)`` and names.
 
     A uniform external field along the IGRF dipole axis (the ring current, tens of nT, slowly
-    varying) changes |B| by ``B_hat . m_hat`` per nT; a pass longer than two hours also gets a
-    linear drift of it. Frame-independent (the dipole axis and ``b_ref`` are both ITRS).
+    varying) changes |B| by ``B_hat . m_hat`` per nT (to first order); a pass longer than two
+    hours also gets a linear drift of it (:func:`_ring_current_basis`). Frame-independent (the
+    dipole axis and ``b_ref`` are both ITRS). ``t_ns`` sorted.
     """
-    from .field import coefficients_at
-    from .time import decimal_year
-
-    g, h = coefficients_at(float(np.median(decimal_year(t_ns))), nmax=1)
-    m_hat = -np.array([g[1, 1], h[1, 1], g[1, 0]])
-    m_hat /= np.linalg.norm(m_hat)
+    if t_ns.size == 0:
+        return np.zeros((0, 1)), ("ring_current_nT",)
+    m_hat, f, names = _ring_current_basis(t_ns, int(t_ns[0]), int(t_ns[-1]))
     with np.errstate(invalid="ignore", divide="ignore"):
         proj = (b_ref_nT @ m_hat) / np.linalg.norm(b_ref_nT, axis=1)
-    span_s = (t_ns[-1] - t_ns[0]) * 1e-9 if t_ns.size else 0.0
-    cols, names = [proj], ["ring_current_nT"]
-    if span_s > 7200.0:
-        tau = ((t_ns - t_ns[0]) * 1e-9 - 0.5 * span_s) / (0.5 * span_s)
-        cols.append(proj * tau)
-        names.append("ring_current_drift_nT")
-    return np.column_stack(cols), tuple(names)
+    return proj[:, None] * f, names
+
+
+def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
+    """``inp`` with the external field the scalar calibration fitted (``cal.extra
+    ["external_field_nT"]``, the ring current of :func:`external_field_regressors`) added to the
+    reference field, ITRS and GCRS, (N, 3) nT: ``B_ref = IGRF + D(t) m_hat``.  The estimator, the
+    attitude-dependent refinement and the products' model field then all use it (the ring current is
+    the largest part of the reference error outside the auroral zone: 20-40 nT, nearly constant over
+    a pass, which a 300 s Gauss-Markov field-error state cannot hold at the ends of a pass).  ``inp``
+    unchanged when the calibration has no such term or ``[calibration] external_field_reference`` is
+    off."""
+    opt = _options(CalibrationOptions, inp.mission, "calibration")
+    ex = cal.extra or {}
+    seen = ex.get("external_field_observable") or {}
+    # only the terms the field magnitude determined: a 10-minute pass leaves the ring current at
+    # nearly its prior sigma, and its estimate then takes up other reference errors
+    coef = {k: v for k, v in (ex.get("external_field_nT") or {}).items() if seen.get(k, False)}
+    ok = inp.usable
+    if not (opt.external_field_reference and coef and ok.any()):
+        return inp
+    t = inp.t_ns
+    t_ok = t[ok]
+    m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
+    if not set(coef) <= set(names):
+        raise InputError(f"calibration external-field terms {sorted(coef)} do not match this pass's ring-current "
+                         f"model {list(names)} (a calibration.json from a pass of another length?)")
+    d_nT = f @ np.array([float(coef.get(n, 0.0)) for n in names])
+    b_ext_itrs = d_nT[:, None] * m_hat[None, :]
+    b_ext_gcrs = apply(itrs_to_gcrs_matrix(t, eop=inp.eop), b_ext_itrs)
+    log.info("reference field: + ring current %s nT along the dipole axis (from the scalar calibration)",
+             ", ".join(f"{n} {coef[n]:+.1f}" for n in names if n in coef))
+    return dataclasses.replace(inp, b_ref_itrs_nT=inp.b_ref_itrs_nT + b_ext_itrs,
+                               b_ref_gcrs_nT=inp.b_ref_gcrs_nT + b_ext_gcrs,
+                               log=inp.log + (f"reference field includes the fitted ring current {coef}",))
 
 
 def calibrate_stage(inp: PassInputs) -> Calibration:
@@ -529,6 +576,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
     stages = _stages(inp.recipe)
     tick(1, "calibration")
     scalar = calibrate_stage(inp)
+    inp = with_external_field(inp, scalar)
     tick(2, "estimation")
     cal = scalar
     if wants_gyro_path(inp):
@@ -753,7 +801,9 @@ def load_calibration(path: str | Path) -> Calibration:
         temp_coeff_sigma=None if d.get("offset_temp_coeff_sigma_units_per_C") is None
         else np.asarray(d["offset_temp_coeff_sigma_units_per_C"], float),
         temp_ref_C=d.get("temp_ref_C"),
-        extra={"loaded_from": str(p)},
+        extra={"loaded_from": str(p),
+               **{k: dict(d[k]) for k in ("external_field_nT", "external_field_sigma_nT", "external_field_observable")
+                  if d.get(k)}},
     )
 
 
@@ -764,7 +814,7 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
     t_start = time.perf_counter()
     inp = prepare(telemetry_path, tle_path, mission_path, eop_path=eop_path, recipe=recipe)
     cal0 = load_calibration(calibration_path)
-    inp = dataclasses.replace(inp, paths={**inp.paths, "calibration": str(calibration_path)})
+    inp = dataclasses.replace(with_external_field(inp, cal0), paths={**inp.paths, "calibration": str(calibration_path)})
     # covariance terms once, on the estimate that is written (a refinement re-estimates)
     est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine)
     cal = cal0
@@ -787,6 +837,7 @@ def detect_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: 
     ``(inputs, estimate, events)`` for the caller to write (``recon detect``)."""
     inp = prepare(telemetry_path, tle_path, mission_path, eop_path=eop_path, recipe=recipe)
     cal = load_calibration(calibration_path)
+    inp = with_external_field(inp, cal)
     est = estimate_stage(inp, cal, detect=True)
     return inp, est, _events(inp, est, cal)
 
