@@ -240,6 +240,74 @@ def test_hypotheses_include_other_axis_minima():
     assert any(f"{len(hyps)} initial hypotheses" in m for m in msgs)
 
 
+def _spin_fit_of(A, c, s_fit, rms, n_ind):
+    return init.SpinFit(rate_rad_s=1.0, axis=2, s_gcrs=s_fit, s_alt_gcrs=-s_fit, rms=rms, rms_alt=1.0,
+                        coherent=True, message="", field_moment=A.T @ A / len(c), n_independent=n_ind)
+
+
+@pytest.mark.parametrize("span_deg, tilt_deg", [(30.0, 14.0), (12.0, 5.0)])
+def test_axis_covariance_matches_the_scatter_of_repeated_fits(span_deg, tilt_deg):
+    """White direction-cosine errors (n_independent = N): the covariance SpinFit.axis_covariance
+    reports is the scatter of the fitted axis over 300 noise draws, along the weak and the strong
+    direction (to 15 %: 300 draws give a sigma to ~6 % at 1-sigma), and is perpendicular to the
+    axis.  Noise 1e-5 keeps the fit in its linear regime (at 1e-3 the weak direction of the wider
+    arc is 1.2 deg and the valley's curvature biases the strong one)."""
+    s_true = _unit([-0.7532, 0.6301, -0.1889])
+    A = _arc(400, span_deg, tilt_deg)
+    rng = np.random.default_rng(11)
+    noise = 1e-5
+    fits = []
+    for _ in range(300):
+        c = A @ s_true + noise * rng.standard_normal(400)
+        fits.append(init._refine_axis(s_true, A, c)[0])
+    d = np.array(fits) - s_true
+    cov = _spin_fit_of(A, A @ s_true, s_true, noise, 400.0).axis_covariance()
+    np.testing.assert_allclose(cov @ s_true, 0.0, atol=1e-12)
+    lam, vec = np.linalg.eigh(cov)
+    for i in (1, 2):  # the two non-zero eigenvalues
+        emp = math.sqrt(np.mean((d @ vec[:, i]) ** 2))
+        assert emp == pytest.approx(math.sqrt(lam[i]), rel=0.15), (i, emp, math.sqrt(lam[i]))
+
+
+@pytest.mark.parametrize("angle_deg", [20.0, 45.0, 160.0])
+def test_triad_covariance_turns_a_tilt_out_of_the_field_plane_into_phase(angle_deg):
+    """TRIAD with the spin axis first: tilting the axis by d out of the plane of axis and field
+    turns the attitude about the spin axis by d / tan(angle(B, s)) (spherical geometry: the
+    field's azimuth about the axis moves by that), tilting it within the plane does not."""
+    s = np.array([0.0, 0.0, 1.0])
+    a = math.radians(angle_deg)
+    b_ref = np.array([math.sin(a), 0.0, math.cos(a)])
+    e = np.array([0.0, 0.0, 1.0])
+    b_body = b_ref.copy()  # body = GCRS at the hypothesis
+    d = 1e-3
+    out_of_plane = init.triad_attitude_covariance(e, s, b_body, b_ref, np.zeros(3), 0.0, d**2 * np.diag([0.0, 1.0, 0.0]))
+    in_plane = init.triad_attitude_covariance(e, s, b_body, b_ref, np.zeros(3), 0.0, d**2 * np.diag([1.0, 0.0, 0.0]))
+    assert math.sqrt(out_of_plane[2, 2]) == pytest.approx(d / abs(math.tan(a)), rel=1e-3)
+    assert math.sqrt(in_plane[2, 2]) < 1e-6 * d
+    assert math.sqrt(in_plane[1, 1]) == pytest.approx(d, rel=1e-3)  # the tilt itself
+
+
+def test_narrow_sweep_offers_a_wide_start_with_the_axis_covariance():
+    """On the narrow 5-deg sweep the axis is weakly determined along one direction: besides each
+    spin-axis hypothesis, a "(wide start)" one with the same state and the TRIAD-propagated axis
+    covariance is offered; its largest sigma exceeds WIDE_START_RATIO x the isotropic one."""
+    s_true = _unit([-0.8984, -0.3808, -0.2188])
+    t_ns, z, B, r, _ = _static_arc_spinner(s_true, seed=8)
+    use = np.ones(t_ns.size, bool)
+    hyps, _ = init.hypotheses(t_ns, z, B, r, use, INERTIA, "spinner")
+    wide = [h for h in hyps if h.label.endswith("(wide start)")]
+    assert wide
+    by_label = {h.label: h for h in hyps}
+    for h in wide:
+        base = by_label[h.label[: -len(" (wide start)")]]
+        np.testing.assert_array_equal(h.q_gcrs_from_body, base.q_gcrs_from_body)
+        assert base.att_cov_extra_rad2 is None
+        assert math.sqrt(np.linalg.eigvalsh(h.att_cov_extra_rad2)[-1]) > init.WIDE_START_RATIO * h.att_sigma_rad
+        P0 = mekf._hypothesis_P0(h, mekf.choose_layout("spinner", INERTIA, OPTS), INERTIA, h.att_sigma_rad,
+                                 h.rate_sigma_rad_s, OPTS)
+        np.testing.assert_allclose(P0[0:3, 0:3], h.att_sigma_rad**2 * np.eye(3) + h.att_cov_extra_rad2, rtol=1e-12)
+
+
 # ============================================================================================
 # hypothesis weights
 # ============================================================================================

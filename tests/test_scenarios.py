@@ -36,7 +36,7 @@ from recon.validation import attitude_error_body_deg, detection_rates, score
 pytestmark = pytest.mark.slow
 
 MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
-MEASURED_ON = "2026-12-20 (the rate-scaled white reference error)"  # when the numbers quoted in the xfail reasons were taken
+MEASURED_ON = "2026-12-21 (ring current in the reference, wide-start spinner hypotheses)"  # when the numbers quoted in the xfail reasons were taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -183,18 +183,17 @@ def test_freja_product_is_on_the_truth_grid(freja):
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
 
 
-@_gap("0.096 deg (x, y, z 0.038, 0.038, 0.080 deg; 0.087 before the rate-scaled white reference error)",
-      "<= 0.08 deg")
+# measured 0.057 deg on 2026-12-21 (x, y, z 0.009, 0.009, 0.055 deg); 0.096 deg before the fitted ring
+# current entered the reference and the spin-axis fit's covariance entered a second start (0.082 deg
+# with the second start alone)
 def test_freja_total_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth))
     assert s["total_rms_deg"] <= 0.08, s
 
 
-# 0.040 deg at 717a41f, 0.045 deg on 2026-12-14.  The rate-scaled white reference error of
-# 2026-12-20 (R of a 16 Hz pass 16x the per-sample level) costs this 16 Hz pass 0.008 deg, while
-# the 20-seed freja Monte Carlo (8 Hz) went 0.142 -> 0.106 deg spin-axis median, 0.77 -> 0.61 deg
-# pooled, detection 86.5 -> 93.7 %; chosen by the 20 seeds
-@_gap("0.053 deg", "<= 0.05 deg")
+# measured 0.012 deg on 2026-12-21 (0.053 deg on 2026-12-20, 0.045 with the second start alone, 0.040
+# with the ring current alone): the ring current (-37.9 +- 13.9 nT fitted, -36.6 nT true) is nearly
+# constant over the pass, which the 300 s field-error states cannot hold at the ends of the pass
 def test_freja_spin_axis_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth), spin_axis=2)
     assert s["spin_axis_rms_deg"] <= 0.05, s
@@ -226,7 +225,8 @@ def test_freja_false_alarms(freja):
     assert r["false_alarm"] <= 0.02, r
 
 
-@_gap("0.03, 0.08, 2.54 nT (x, y, z; z = spin axis)", "<= 2 nT on every axis")
+@_gap("0.03, 0.08, 2.54 nT (x, y, z; z = spin axis; z sigma 6.9 nT: not determined by this pass)",
+      "<= 2 nT on every axis")
 def test_freja_calibration_offsets(freja):
     e = _offset_error_nT(freja)
     assert np.all(e <= 2.0), e
@@ -256,6 +256,17 @@ def _offsets_met_where_determined(s: Scored) -> tuple[np.ndarray, np.ndarray, np
 def test_freja_calibration_offsets_where_determined(freja):
     ok, err, sig = _offsets_met_where_determined(freja)
     assert np.all(ok), (err, sig)
+
+
+def test_freja_ring_current_within_3_sigma(freja):
+    """The scalar calibration's ring current (``calibration.json`` external_field_nT; it enters the
+    reference field) against the simulator's Dst over the pass: within 3 sigma, and determined
+    (measured -37.9 +- 13.9 nT vs -36.6 nT true on 2026-12-21)."""
+    d = freja.cal["external_field_nT"]["ring_current_nT"]
+    sig = freja.cal["external_field_sigma_nT"]["ring_current_nT"]
+    assert freja.cal["external_field_observable"]["ring_current_nT"]
+    assert abs(d - float(np.mean(freja.truth["dst_nT"]))) <= 3 * sig, (d, sig)
+    assert sig < 25.0  # nT, half its 50 nT prior
 
 
 def test_freja_calibration_offset_sigma_honest(freja):
@@ -290,7 +301,8 @@ def test_orsted_roll_pitch_within_orsted_requirement(orsted):
     assert np.all(rms[:2] <= 2.0), rms
 
 
-@_gap("yaw 3.04 deg (20-seed Monte Carlo median 1.97 deg, 2.19 before the capped second-order variance)", "<= 2 deg")
+@_gap("yaw 2.95 deg (20-seed Monte Carlo median 1.94 deg; 3.04 / 1.97 before the ring current entered the "
+      "reference)", "<= 2 deg")
 def test_orsted_yaw_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert rms[2] <= 2.0, rms
@@ -324,7 +336,8 @@ def test_orsted_reported_convergence_within_quarter_orbit(orsted):
 
 # 98.3 % before the capped second-order measurement variance (100 % at fe1995d, 81.7 % at 717a41f);
 # with it the 20-seed Monte Carlo went 94.1 -> 97.5 % (mean NEES 4.9 -> 3.2) but this seed 98.3 -> 92.8 %
-@_gap("92.1 % on every axis (20-seed Monte Carlo 97.5 %, mean NEES 3.2)", ">= 95 %")
+@_gap("94.5 % on every axis (92.1 % before the ring current entered the reference; 20-seed Monte Carlo "
+      "97.3 %, mean NEES 3.02)", ">= 95 %")
 def test_orsted_error_within_3_sigma(orsted):
     s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
     assert s["within_3sigma"] >= 0.95, s
@@ -360,3 +373,35 @@ def test_orsted_calibration_offsets_where_determined(orsted):
 def test_orsted_calibration_offsets(orsted):
     e = _offset_error_nT(orsted)
     assert np.all(e <= 2.0), e
+
+
+# ----------------------------------------------------------------------------------------------
+# a start where the field lies near the spin axis (a weakly determined spin-axis fit)
+# ----------------------------------------------------------------------------------------------
+def test_freja_start_with_weak_axis_fit_is_honest(tmp_path):
+    """freja seed 7's 1800 s geometry, first 600 s at 8 Hz: the field is 21 deg from the
+    (anti-)spin axis at the start and sweeps a narrow arc, so the direction-cosine fit leaves the
+    axis 3.7 deg off along its weak direction (0.0016 of the strong direction's information) and the
+    TRIAD phase 9.5 deg off.  Started with the isotropic 0.66 deg sigma, the filter settled 3.0 deg
+    off with 0 % of samples within 3 sigma (measured 2026-12-21); the "(wide start)" hypothesis with
+    the propagated axis covariance ends 0.5 deg off, and the spread of the two starts is in the
+    covariance: measured 3.0 deg total RMS, 100 % within 3 sigma."""
+    import pyarrow as pa
+
+    from conftest import score_product
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+
+    full = tmp_path / "full"
+    write_simulation(simulate("freja", seed=7, duration_s=1800.0, rate_hz=8.0), full)
+    d = tmp_path / "first600"
+    d.mkdir()
+    for n in ("tle.txt", "mission.toml", "truth.parquet", "truth.json"):
+        (d / n).write_bytes((full / n).read_bytes())
+    tel = pq.read_table(full / "telemetry.parquet")
+    t = tel.column("time").cast(pa.int64()).to_numpy()
+    pq.write_table(tel.filter(pa.array((t - t[0]) < 600 * 10**9)), d / "telemetry.parquet")
+    pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
+    rms, within = score_product(d / "out", d)
+    assert within >= 0.95, (rms, within)
+    assert rms <= 3.5, rms  # deg: the chosen start may be either; the honesty is what is asserted

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ConvergenceError, InputError
-from .rotations import dcm_to_quat, quat_multiply, quat_normalize, rotvec_to_quat
+from .rotations import dcm_to_quat, quat_conj, quat_multiply, quat_normalize, quat_to_rotvec, rotvec_to_quat
 
 __all__ = ["PriorOptions", "Hypothesis", "SpinFit", "fit_spin", "hypotheses", "triad_dcm"]
 
@@ -79,6 +79,8 @@ class Hypothesis:
     att_sigma_rad: float
     rate_sigma_rad_s: float
     label: str
+    att_cov_extra_rad2: np.ndarray | None = None  # (3,3) body-frame attitude covariance added to the
+    # isotropic att_sigma_rad^2 (e.g. a spin-axis fit's uncertainty along its weak direction)
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,26 @@ class SpinFit:
     coherent: bool
     message: str
     minima: tuple = ()  # ((s_gcrs (3,), rms), ...) local minima of the axis fit, best first
+    field_moment: np.ndarray | None = None  # (3,3) A^T A / N of the unit reference directions the axis fit used
+    n_independent: float = 1.0  # independent direction-cosine errors in the fit window (see axis_covariance)
+
+    def axis_covariance(self, s_gcrs: np.ndarray | None = None) -> np.ndarray | None:
+        """(3,3) covariance of the fitted spin axis (GCRS, rank 2: in the plane perpendicular to
+        it), at ``s_gcrs`` (default the best axis): ``rms^2 / N_ind U (U^T M U)^-1 U^T`` with ``U``
+        a basis of that plane and ``M`` :attr:`field_moment`: the Gauss-Newton covariance of
+        ``c = A s`` with the residual rms as the error, counted as :attr:`n_independent`
+        independent errors (the reference-field error that dominates it is correlated over
+        minutes).  Along the weak direction of a narrow field sweep this is degrees."""
+        if self.field_moment is None:
+            return None
+        s = _unit(self.s_gcrs if s_gcrs is None else s_gcrs)
+        u1 = np.cross(s, [1.0, 0.0, 0.0] if abs(s[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u1 = _unit(u1)
+        U = np.stack([u1, np.cross(s, u1)], axis=1)
+        H = U.T @ self.field_moment @ U
+        if not np.all(np.isfinite(H)) or np.linalg.det(H) <= 0:
+            return None
+        return (self.rms ** 2 / max(self.n_independent, 1.0)) * (U @ np.linalg.inv(H) @ U.T)
 
 
 def _unit(v):
@@ -282,6 +304,11 @@ def _fit_rate(t_s, u, b_norm_nT, min_turns=2.0):
     return _RateFit(-2 * math.pi * fr, r2, mirror, float(inl.mean()), turns, span, coherent)
 
 
+# correlation time of the direction-cosine errors of the axis fit: the reference-field error
+# (ring current, crust, orbit error; the estimator's field_error_tau_s) that dominates them.  A
+# first-order Gauss-Markov error averages down as the mean over T >> tau: N_ind = 1 + T / (2 tau)
+AXIS_ERROR_CORR_S = 300.0
+
 # grid for the global spin-axis search: 100,000 directions (~0.65 deg apart).  The cost is the
 # quadratic form s^T M s - 2 b.s + <c^2>, so the grid costs O(grid), not O(grid x samples).
 AXIS_GRID = 100_000
@@ -419,8 +446,11 @@ def fit_spin(t_ns, b_body_nT, b_ref_gcrs_nT, usable, axis: int, window_s: float,
     if len(minima) > 1:
         msg += "; other minima " + ", ".join(
             f"{math.degrees(math.acos(min(1.0, float(m @ s_best)))):.1f} deg away (rms {r:.4f})" for m, r in minima[1:])
+    span = float(tt[ok][-1] - tt[ok][0]) if ok.any() else 0.0
     return SpinFit(rate_rad_s=float(rate), axis=axis, s_gcrs=s_best, s_alt_gcrs=s_alt, rms=rms, rms_alt=rms_alt,
-                   coherent=coherent, message=msg, minima=tuple((np.asarray(m), float(r)) for m, r in minima))
+                   coherent=coherent, message=msg, minima=tuple((np.asarray(m), float(r)) for m, r in minima),
+                   field_moment=A[ok].T @ A[ok] / max(int(ok.sum()), 1),
+                   n_independent=1.0 + span / (2.0 * AXIS_ERROR_CORR_S))
 
 
 def _fit_spin_any_axis(t_ns, b_body_nT, b_ref_gcrs_nT, usable, inertia_kgm2, window_s) -> SpinFit:
@@ -447,6 +477,7 @@ ALT_RMS_RATIO = 1.5
 # filter walk 3-6 deg about the field line (the direction one epoch cannot see) before the
 # field's turn pinned it, and the smoother kept a 0.2-0.9 deg bias at 3-6 sigma.
 SPIN_ATT_SIGMA_FLOOR_DEG = 0.5
+WIDE_START_RATIO = 2.0
 SPIN_ATT_SIGMA_RMS_FACTOR = 5.0
 
 
@@ -517,6 +548,9 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
                 R = triad_dcm(e, s, b[k0], br[k0])
                 q = _propagate_back(dcm_to_quat(R), w, dt0)
                 out.append(Hypothesis(q, w, att_sig, 0.02 * abs(sf.rate_rad_s) + 1e-3, lab))
+                extra = triad_attitude_covariance(e, s, b[k0], br[k0], w, dt0, sf.axis_covariance(s))
+                if extra is not None and np.sqrt(max(np.linalg.eigvalsh(extra)[-1], 0.0)) > WIDE_START_RATIO * att_sig:
+                    out.append(Hypothesis(q, w, att_sig, 0.02 * abs(sf.rate_rad_s) + 1e-3, lab + " (wide start)", extra))
     if kind == "gravity_gradient" or (kind == "free" and not out):
         a = int(np.argmin(inr))
         e = np.zeros(3)
@@ -542,6 +576,34 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
             f"found, {sf.message}); check [spacecraft] kind and inertia_kgm2, or give [prior] q_gcrs_from_body_xyzw")
     msgs.append(f"{len(out)} initial hypotheses: " + ", ".join(h.label for h in out))
     return out, msgs
+
+
+def triad_attitude_covariance(e_body, s_gcrs, b_body, b_ref, w_body_rad_s, dt0_s, cov_s) -> np.ndarray | None:
+    """(3,3) rad^2, body frame: the attitude covariance a spin-axis covariance ``cov_s (3,3)``
+    (GCRS, rank 2) induces in the TRIAD attitude of :func:`hypotheses` (spin axis ``e_body`` ->
+    ``s_gcrs`` first, the field ``b_body`` -> ``b_ref`` second, propagated back ``dt0_s`` at
+    ``w_body_rad_s``), by central differences along the two axis directions: ``J C J^T`` with
+    ``J`` the change of ``rotvec(q^-1 q(s + ds))`` (the MEKF's body-frame error).  A tilt of the
+    axis also turns the phase by about ``tilt / tan(angle(B, s))``: near a field along the spin
+    axis the phase is the uncertain part.  None when ``cov_s`` is None."""
+    if cov_s is None:
+        return None
+    lam, vec = np.linalg.eigh(0.5 * (cov_s + cov_s.T))
+
+    def att(s):
+        return _propagate_back(dcm_to_quat(triad_dcm(e_body, _unit(s), b_body, b_ref)), w_body_rad_s, dt0_s)
+
+    q0 = att(s_gcrs)
+    out = np.zeros((3, 3))
+    h = 1e-4
+    for lam_i, v in zip(lam, vec.T):
+        if lam_i <= 0:
+            continue
+        dp = quat_to_rotvec(quat_multiply(quat_conj(q0), att(s_gcrs + h * v)))
+        dn = quat_to_rotvec(quat_multiply(quat_conj(q0), att(s_gcrs - h * v)))
+        col = (dp - dn) / (2 * h) * math.sqrt(lam_i)
+        out += np.outer(col, col)
+    return out
 
 
 def _rotation_about(u, ang):
