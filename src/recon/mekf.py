@@ -1358,7 +1358,7 @@ def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_
     plus the hypothesis' own attitude covariance (``att_cov_extra_rad2``, e.g. the spin-axis fit's
     weak direction) unless ``[estimator] att_sigma0_deg`` sets the start sigma."""
     P = initial_covariance(lay, inr, att_sigma_rad, rate_sigma_rad_s, opts, hy.w_body_rad_s)
-    extra = getattr(hy, "att_cov_extra_rad2", None)
+    extra = hy.att_cov_extra_rad2
     if extra is not None and not opts.att_sigma0_deg > 0:
         P[0:3, 0:3] += 0.5 * (extra + extra.T)
     return P

@@ -62,7 +62,8 @@ class PassInputs:
     telemetry: RawTelemetry
     elements: tuple[ElementSet, ...]
     ephemeris: Ephemeris
-    b_ref_gcrs_nT: np.ndarray          # (N, 3) IGRF-14 at the SGP4 position, GCRS
+    b_ref_gcrs_nT: np.ndarray          # (N, 3) IGRF-14 at the SGP4 position, GCRS (+ the fitted ring
+                                       # current once with_external_field has run)
     b_ref_itrs_nT: np.ndarray          # (N, 3) the same in ITRS
     sun_gcrs_km: np.ndarray            # (N, 3)
     eclipse: np.ndarray                # (N,) bool, conical shadow (umbra or penumbra)
@@ -163,8 +164,8 @@ def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str 
 
 def _ring_current_basis(t_ns: np.ndarray, t_first_ns: int, t_last_ns: int) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
     """The ring-current model shared by the calibration's regressors and the reference correction:
-    a uniform field ``D(t) m_hat`` along the IGRF dipole axis ``m_hat (3,)`` (ITRS, at the median
-    epoch of ``t_first_ns..t_last_ns``) with ``D(t) = sum_k c_k f_k(t)``; returns ``(m_hat, f (N, k),
+    a uniform field ``D(t) m_hat`` along the IGRF dipole axis ``m_hat (3,)`` (ITRS, at the middle
+    of ``t_first_ns..t_last_ns``) with ``D(t) = sum_k c_k f_k(t)``; returns ``(m_hat, f (N, k),
     names)``: ``f_0 = 1`` (nT), and over a span longer than two hours ``f_1`` a linear drift, -1 at
     ``t_first_ns`` to +1 at ``t_last_ns``."""
     from .field import coefficients_at
@@ -228,8 +229,7 @@ def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
     log.info("reference field: + ring current %s nT along the dipole axis (from the scalar calibration)",
              ", ".join(f"{n} {coef[n]:+.1f}" for n in names if n in coef))
     return dataclasses.replace(inp, b_ref_itrs_nT=inp.b_ref_itrs_nT + b_ext_itrs,
-                               b_ref_gcrs_nT=inp.b_ref_gcrs_nT + b_ext_gcrs,
-                               log=inp.log + (f"reference field includes the fitted ring current {coef}",))
+                               b_ref_gcrs_nT=inp.b_ref_gcrs_nT + b_ext_gcrs)
 
 
 def calibrate_stage(inp: PassInputs) -> Calibration:
