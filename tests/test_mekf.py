@@ -440,3 +440,43 @@ def test_non_finite_smoothed_samples_become_flagged_not_nan(monkeypatch):
     np.testing.assert_allclose(np.abs(np.sum(est.q_gcrs_from_body[100:120] * est.q_filt[100:120], axis=1)), 1.0)
     assert any(e.kind == "divergence" and "finite" in e.detail for e in est.events)
     assert np.all(est.sigma_body_deg[:100] < 180.0)
+
+
+def _random_unit_quats(rng, n):
+    q = rng.standard_normal((n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def test_smoother_filter_split_leaves_a_consistent_pair_alone():
+    """Smoothed = filtered (x) exp(d) with d drawn from N(0, P_f - P_s): a right model.  About
+    0.27 % of samples exceed the chi-square(3) 99.73 % point by chance; nowhere else does the
+    covariance change (seeded draw: 4000 samples)."""
+    rng = np.random.default_rng(5)
+    n = 4000
+    q_f = _random_unit_quats(rng, n)
+    A = rng.standard_normal((3, 3)) * 1e-3
+    P_f = np.broadcast_to(A @ A.T + 1e-6 * np.eye(3), (n, 3, 3))
+    P_s = 0.3 * P_f
+    L = np.linalg.cholesky(P_f[0] - P_s[0])
+    d = rng.standard_normal((n, 3)) @ L.T
+    q_s = quat_multiply(q_f, rotvec_to_quat(d))
+    out, k = mekf.smoother_filter_split(q_f, P_f, q_s, P_s)
+    assert k <= 0.01 * n  # expected ~0.0027 n, chi-square(3) beyond 14.16
+    m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(P_f[0]), d)
+    np.testing.assert_array_equal(np.any(out != P_s, axis=(1, 2)), m2 > mekf.SPLIT_CHI2)
+
+
+def test_smoother_filter_split_covers_a_smoother_gone_wrong():
+    """A smoothed attitude 0.75 deg from a filtered one with a 0.1 deg sigma (freja 1800 s seed 10
+    before an eclipse exit): that difference enters the covariance, so the smoothed estimate's
+    distance to the filtered one is now inside its 1-sigma ellipsoid (d^T (P + d d^T)^-1 d =
+    m / (1 + m) < 1, Sherman-Morrison)."""
+    q_f = np.array([[0.0, 0.0, 0.0, 1.0]])
+    P_f = np.eye(3)[None] * math.radians(0.1) ** 2
+    P_s = 0.5 * P_f
+    d = np.array([[0.0, 0.0, math.radians(0.75)]])
+    q_s = quat_multiply(q_f, rotvec_to_quat(d))
+    out, k = mekf.smoother_filter_split(q_f, P_f, q_s, P_s)
+    assert k == 1
+    np.testing.assert_allclose(out[0], P_s[0] + np.outer(d[0], d[0]), rtol=1e-9)
+    assert float(d[0] @ np.linalg.solve(out[0], d[0])) < 1.0

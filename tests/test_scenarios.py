@@ -405,3 +405,17 @@ def test_freja_start_with_weak_axis_fit_is_honest(tmp_path):
     rms, within = score_product(d / "out", d)
     assert within >= 0.95, (rms, within)
     assert rms <= 3.5, rms  # deg: the chosen start may be either; the honesty is what is asserted
+
+
+def test_freja_pass_leaving_eclipse_is_honest(tmp_path):
+    """freja seed 10, 1800 s at 8 Hz: the pass starts in eclipse and leaves it at 612 s, where the
+    spin-axis moment rises 6.3 kg m^2 through the thermal lag.  The forward filter's phase is right
+    to 0.03 deg up to the exit; the smoother bends the rate by up to 80 urad/s before it and puts the
+    phase 0.75 deg off at a 0.10 deg sigma (83 % within 3 sigma, measured 2026-12-21).  The
+    smoothed-vs-filtered consistency test (``mekf.smoother_filter_split``) adds the difference to
+    the covariance there: measured 0.46 deg total RMS, 100 % within 3 sigma."""
+    from conftest import simulate_run_score
+
+    rms, within = simulate_run_score(tmp_path, "freja", 10, 1800.0, 8.0)
+    assert within >= 0.95, (rms, within)
+    assert rms <= 1.0, rms  # deg

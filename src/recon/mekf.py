@@ -1364,6 +1364,38 @@ def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_
     return P
 
 
+# chi-square(3) 99.73 % point (the 3-sigma probability of one Gaussian coordinate)
+SPLIT_CHI2 = 14.16
+
+
+def smoother_filter_split(q_filt: np.ndarray, P_filt_att: np.ndarray, q_smooth: np.ndarray,
+                          P_smooth_att: np.ndarray) -> tuple[np.ndarray, int]:
+    """Consistency of the smoothed with the filtered attitude, and the covariance that covers a
+    failure.  With a right model the smoothed-minus-filtered error ``d = rotvec(q_f^-1 q_s)`` (body,
+    rad) has covariance ``P_f - P_s <= P_f``, so ``d^T P_f^-1 d`` beyond the chi-square(3) 99.73 %
+    point (:data:`SPLIT_CHI2`) says the model is wrong there (measured: freja 1800 s seed 10, a
+    rate the smoother bent by 80 urad/s before an eclipse exit put the phase 0.75 deg off at a
+    0.10 deg sigma, while the filter was right to 0.03 deg).  At those samples ``d d^T`` is added
+    to the smoothed attitude covariance (the second moment of the two estimates about the
+    smoothed one, as for the hypothesis mixture).  ``q_* (N,4)``, ``P_*_att (N,3,3)`` rad^2.
+    Returns ``(covariance (N,3,3), number of samples changed)``."""
+    d = quat_to_rotvec(quat_multiply(quat_conj(np.asarray(q_filt, float)), np.asarray(q_smooth, float)))
+    P = np.asarray(P_filt_att, float)
+    ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
+    m2 = np.full(d.shape[0], np.nan)
+    if ok.any():
+        try:
+            m2[ok] = np.einsum("ni,ni->n", d[ok], np.linalg.solve(P[ok], d[ok][:, :, None])[:, :, 0])
+        except np.linalg.LinAlgError:
+            return P_smooth_att, 0
+    bad = ok & (m2 > SPLIT_CHI2)
+    if not bad.any():
+        return P_smooth_att, 0
+    out = np.array(P_smooth_att, float, copy=True)
+    out[bad] += d[bad][:, :, None] * d[bad][:, None, :]
+    return out, int(bad.sum())
+
+
 def _score(fw: ForwardPass) -> float:
     """Negative log-likelihood per used scalar innovation over the second half of the window."""
     N = len(fw.t_ns)
@@ -1834,6 +1866,12 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     sig_s = sm.sigma_body_deg
     w_s = sm.w_body_rad_s
     cov_s = sm.P[:, 0:3, 0:3].copy()
+    cov_s, n_split = smoother_filter_split(fw.q_filt, fw.P_filt[:, 0:3, 0:3], q_s, cov_s)
+    if n_split:
+        sig_s = np.degrees(np.sqrt(np.maximum(np.stack([cov_s[:, i, i] for i in range(3)], 1), 0.0)))
+        msgs.append(f"WARNING: at {n_split} samples the smoothed attitude lies beyond the 3-sigma ellipsoid of the "
+                    "filtered one (a model mismatch, e.g. an inertia change the random walk follows poorly): their "
+                    "difference is added to the reported covariance")
     lost = ~(np.all(np.isfinite(q_s), axis=1) & np.all(np.isfinite(sig_s), axis=1) & np.all(np.isfinite(w_s), axis=1))
     if lost.any():
         # a numerical failure at some samples is a flag, not NaN in the product: the filtered
