@@ -477,8 +477,10 @@ ALT_RMS_RATIO = 1.5
 # filter walk 3-6 deg about the field line (the direction one epoch cannot see) before the
 # field's turn pinned it, and the smoother kept a 0.2-0.9 deg bias at 3-6 sigma.
 SPIN_ATT_SIGMA_FLOOR_DEG = 0.5
-WIDE_START_RATIO = 2.0
 SPIN_ATT_SIGMA_RMS_FACTOR = 5.0
+# a "(wide start)" twin is offered when the spin-axis fit's covariance, through TRIAD, has a sigma
+# above this multiple of the isotropic one (a wide start alone walks off on good geometries)
+WIDE_START_RATIO = 2.0
 
 
 def _first_usable(usable):

@@ -1384,10 +1384,9 @@ def smoother_filter_split(q_filt: np.ndarray, P_filt_att: np.ndarray, q_smooth: 
     ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
     m2 = np.full(d.shape[0], np.nan)
     if ok.any():
-        try:
-            m2[ok] = np.einsum("ni,ni->n", d[ok], np.linalg.solve(P[ok], d[ok][:, :, None])[:, :, 0])
-        except np.linalg.LinAlgError:
-            return P_smooth_att, 0
+        # pseudo-inverse: a singular filtered covariance tests the directions it has, not none
+        Pi = np.linalg.pinv(0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2)), hermitian=True)
+        m2[ok] = np.einsum("ni,nij,nj->n", d[ok], Pi, d[ok])
     bad = ok & (m2 > SPLIT_CHI2)
     if not bad.any():
         return P_smooth_att, 0
