@@ -4,6 +4,7 @@ integrated independently with scipy's DOP853), compiled vs reference path, input
 
 import math
 
+import numba
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -480,3 +481,39 @@ def test_smoother_filter_split_covers_a_smoother_gone_wrong():
     assert k == 1
     np.testing.assert_allclose(out[0], P_s[0] + np.outer(d[0], d[0]), rtol=1e-9)
     assert float(d[0] @ np.linalg.solve(out[0], d[0])) < 1.0
+
+
+def test_mahalanobis3_matches_a_pseudo_inverse_also_where_singular():
+    """The closed-form 3x3 ``d^T S^-1 d`` against numpy's SVD pseudo-inverse (independent path),
+    on well-conditioned covariances of 1e-6..1 rad^2 and on rank-2 ones (a direction the filter
+    has no information about tests nothing there): relative 1e-6 (random draws reach condition 1e8)."""
+    rng = np.random.default_rng(11)
+    n = 2000
+    A = rng.standard_normal((n, 3, 3)) * 10.0 ** rng.uniform(-3, 0, (n, 1, 1))
+    S = A @ np.swapaxes(A, 1, 2)
+    S[:200, 2, :] = 0.0
+    S[:200, :, 2] = 0.0
+    d = rng.standard_normal((n, 3)) * 1e-3
+    ref = np.einsum("ni,nij,nj->n", d, np.linalg.pinv(S, hermitian=True), d)
+    np.testing.assert_allclose(mekf._mahalanobis3(S, d), ref, rtol=1e-6)
+
+
+def test_consider_runs_on_threads_match_one_thread(monkeypatch):
+    """The consider runs behind the reported covariance (here a 20 nT calibration-offset sigma
+    along the spin axis) run on up to NUMBA_NUM_THREADS threads: the same covariance, bit for
+    bit, as one thread, and the offset term is really in it (sigma above the run without it)."""
+    d = synth_spinner(duration_s=120.0, rate_hz=4.0, seed=6)
+    args = (d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    cov = np.diag([1.0, 1.0, 400.0])  # nT^2, body
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 1)
+    one = mekf.estimate(*args, field_bias_cov_body_nT2=cov)
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 2)
+    two = mekf.estimate(*args, field_bias_cov_body_nT2=cov)
+    np.testing.assert_array_equal(two.sigma_body_deg, one.sigma_body_deg)
+    np.testing.assert_array_equal(two.q_gcrs_from_body, one.q_gcrs_from_body)
+    bare = mekf.estimate(*args)
+    # a positive semi-definite term added: nowhere smaller, somewhere > 1 % larger
+    assert np.all(one.sigma_body_deg >= bare.sigma_body_deg - 1e-12)
+    assert np.any(one.sigma_body_deg > 1.01 * bare.sigma_body_deg)
+    assert any("calibration offset direction" in m for m in one.log)
+    assert mekf.thread_map(lambda x: x * x, range(5)) == [0, 1, 4, 9, 16]

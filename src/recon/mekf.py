@@ -603,7 +603,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, in
     return outs
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
                   q_pred, h_pred, par_pred, q_filt, h_filt, par_filt, P_pred, P_filt, phi, innov, s_pred, gout,
                   used, tripped, gated, forced):
@@ -1368,6 +1368,28 @@ def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_
 SPLIT_CHI2 = 14.16
 
 
+def _mahalanobis3(S: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``d^T S^-1 d`` for symmetric ``S (N,3,3)`` and ``d (N,3)``: the adjugate over the
+    determinant where ``S`` is well conditioned (det > 1e-9 (tr S / 3)^3), a pseudo-inverse
+    elsewhere (a singular covariance tests the directions it has, not none).  The closed form is
+    ~20x faster than a batched SVD over a day of samples."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    e, f, i = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    A, B, C = e * i - f * f, c * f - b * i, b * f - c * e  # cofactors (symmetric adjugate)
+    E, F, I = a * i - c * c, b * c - a * f, a * e - b * b
+    det = a * A + b * B + c * C
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    q = A * x * x + E * y * y + I * z * z + 2.0 * (B * x * y + C * x * z + F * y * z)
+    tr = (a + e + i) / 3.0
+    good = (det > 1e-9 * tr ** 3) & (tr > 0)
+    out = np.empty(d.shape[0])
+    out[good] = q[good] / det[good]
+    if not good.all():
+        Pi = np.linalg.pinv(S[~good], hermitian=True)
+        out[~good] = np.einsum("ni,nij,nj->n", d[~good], Pi, d[~good])
+    return out
+
+
 def smoother_filter_split(q_filt: np.ndarray, P_filt_att: np.ndarray, q_smooth: np.ndarray,
                           P_smooth_att: np.ndarray) -> tuple[np.ndarray, int]:
     """Consistency of the smoothed with the filtered attitude, and the covariance that covers a
@@ -1384,9 +1406,7 @@ def smoother_filter_split(q_filt: np.ndarray, P_filt_att: np.ndarray, q_smooth: 
     ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
     m2 = np.full(d.shape[0], np.nan)
     if ok.any():
-        # pseudo-inverse: a singular filtered covariance tests the directions it has, not none
-        Pi = np.linalg.pinv(0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2)), hermitian=True)
-        m2[ok] = np.einsum("ni,nij,nj->n", d[ok], Pi, d[ok])
+        m2[ok] = _mahalanobis3(0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2)), d[ok])
     bad = ok & (m2 > SPLIT_CHI2)
     if not bad.any():
         return P_smooth_att, 0
@@ -1477,6 +1497,21 @@ def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOpt
     t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
     rest = t_s[-1] - t_s[k]
     return k if rest >= min(opts.init_window_s, 0.25 * t_s[-1]) else 0
+
+
+def thread_map(fn, items) -> list:
+    """``[fn(x) for x in items]``, on up to ``numba.config.NUMBA_NUM_THREADS`` threads (the
+    compiled filter and smoother release the GIL, so independent runs overlap on the cores;
+    ``recon batch`` sets NUMBA_NUM_THREADS=1 per worker, which makes this a plain loop).  The
+    results keep the order of ``items``; an exception in one is raised here."""
+    items = list(items)
+    workers = min(len(items), max(1, int(numba.config.NUMBA_NUM_THREADS)))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recon-run") as ex:
+        return list(ex.map(fn, items))
 
 
 def _pass_buffers(N: int, n: int) -> tuple:
@@ -1763,8 +1798,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     def sensitivity(dz, nodet):
         """Attitude change (N,3) rad, body, per unit of the constant-or-slow measurement perturbation
         ``dz (N,3)`` nT: central difference of two consider runs, interpolated to every sample."""
-        _, qp, _, kept = solve(hy, fw.used, z + dz, nodet, second=False, step=c_step, joined=False)
-        _, qn, _, _ = solve(hy, fw.used, z - dz, nodet, second=False, step=c_step, joined=False)
+        (_, qp, _, kept), (_, qn, _, _) = thread_map(
+            lambda sgn: solve(hy, fw.used, z + sgn * dz, nodet, second=False, step=c_step, joined=False), (1.0, -1.0))
         d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(qn), qp))
         if kept.size == t.size:
             return d

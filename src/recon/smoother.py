@@ -81,7 +81,7 @@ def _chol_into(A, L, Linv, jitter):
     return True
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
     """Backward pass (eq. 7.4-7.5) into the preallocated ``xs`` (= ``xf`` on entry) and ``Ps``
     (its last matrix = ``Pf[-1]``).  ``xf, xp (N, d)``: for ``manifold`` the full state rows
