@@ -517,3 +517,22 @@ def test_consider_runs_on_threads_match_one_thread(monkeypatch):
     assert np.any(one.sigma_body_deg > 1.01 * bare.sigma_body_deg)
     assert any("calibration offset direction" in m for m in one.log)
     assert mekf.thread_map(lambda x: x * x, range(5)) == [0, 1, 4, 9, 16]
+
+
+def test_pointer_gets_a_random_constant_inertia_state_by_default():
+    """``inertia_state = "auto"``: a gravity-gradient pointer gets the inertia state on its larger
+    transverse moment without eclipse resets (it carries the error of I_yy - I_xx: orsted seed 1
+    yaw 2.95 -> 2.27 deg, docs/validation.md); "on" keeps the resets, "off" has no state, a
+    spinner keeps its spin-axis state with resets, a free body has none."""
+    inr = np.array([184.5, 178.87, 1.27])
+    auto = mekf.resolve_options(mekf.EstimatorOptions(), "gravity_gradient")
+    lay = mekf.choose_layout("gravity_gradient", inr, auto)
+    assert lay.i_j >= 0 and lay.spin_axis == 0 and not auto.eclipse_resets
+    on = mekf.resolve_options(mekf.EstimatorOptions(inertia_state="on"), "gravity_gradient")
+    assert on.eclipse_resets
+    off = mekf.resolve_options(mekf.EstimatorOptions(inertia_state="off"), "gravity_gradient")
+    assert mekf.choose_layout("gravity_gradient", inr, off).i_j == -1
+    spin = mekf.resolve_options(mekf.EstimatorOptions(), "spinner")
+    assert spin.eclipse_resets and mekf.choose_layout("spinner", inr, spin).i_j >= 0
+    free = mekf.resolve_options(mekf.EstimatorOptions(), "free")
+    assert mekf.choose_layout("free", inr, free).i_j == -1

@@ -36,7 +36,7 @@ from recon.validation import attitude_error_body_deg, detection_rates, score
 pytestmark = pytest.mark.slow
 
 MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
-MEASURED_ON = "2026-12-21 (ring current in the reference, wide-start spinner hypotheses)"  # when the numbers quoted in the xfail reasons were taken
+MEASURED_ON = "2026-12-21 (ring current in the reference, wide-start spinner hypotheses, pointer inertia state)"  # when the numbers quoted in the xfail reasons were taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -232,7 +232,9 @@ def test_freja_calibration_offsets(freja):
     assert np.all(e <= 2.0), e
 
 
-@_gap("0.062 %, 0.063 %, 0.007 % (x, y, z)", "<= 0.05 % on every axis")
+@_gap("0.062 %, 0.063 %, 0.007 % (x, y, z; reported 1-sigma 0.037 % on x, y). The reference's own error "
+      "sets it: with IGRF at the true position and the true ring current 0.059 %, with the true field "
+      "0.0006 % (docs/validation.md)", "<= 0.05 % on every axis")
 def test_freja_calibration_gains(freja):
     # truth vs calibration.json: within 0.05 % of the axis scale on every sensor axis
     e = _gain_error_rel(freja)
@@ -289,7 +291,8 @@ def _orsted_axis_rms(s: Scored) -> np.ndarray:
     return np.asarray(score(_q(s.att), _q(s.truth))["axis_rms_deg"])
 
 
-# measured roll 0.59 deg, pitch 0.70 deg (20-seed Monte Carlo median 0.41 / 0.38 deg)
+# measured roll 0.46 deg, pitch 0.49 deg with the pointer's inertia state (0.56 / 0.68 before; 20-seed
+# Monte Carlo median 0.31 / 0.32 deg)
 def test_orsted_roll_pitch_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert np.all(rms[:2] <= 1.0), rms
@@ -301,8 +304,8 @@ def test_orsted_roll_pitch_within_orsted_requirement(orsted):
     assert np.all(rms[:2] <= 2.0), rms
 
 
-@_gap("yaw 2.95 deg (20-seed Monte Carlo median 1.94 deg; 3.04 / 1.97 before the ring current entered the "
-      "reference)", "<= 2 deg")
+@_gap("yaw 2.27 deg (20-seed Monte Carlo median 1.41 deg, 14/20 seeds <= 2 deg; 2.95 / 1.94 before the "
+      "pointer's inertia state)", "<= 2 deg")
 def test_orsted_yaw_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert rms[2] <= 2.0, rms
@@ -334,10 +337,10 @@ def test_orsted_reported_convergence_within_quarter_orbit(orsted):
     assert tc is not None and tc <= _period_s(orsted.truth_json) / 4, tc
 
 
-# 98.3 % before the capped second-order measurement variance (100 % at fe1995d, 81.7 % at 717a41f);
-# with it the 20-seed Monte Carlo went 94.1 -> 97.5 % (mean NEES 4.9 -> 3.2) but this seed 98.3 -> 92.8 %
-@_gap("94.5 % on every axis (92.1 % before the ring current entered the reference; 20-seed Monte Carlo "
-      "97.3 %, mean NEES 3.02)", ">= 95 %")
+# measured 95.3 % with the pointer's inertia state (random constant on the larger transverse moment:
+# it carries the error of I_yy - I_xx, the gravity-gradient torque about the boom); 94.5 % before it,
+# 92.1 % before the ring current entered the reference.  20-seed Monte Carlo 98.3 % pooled, 19/20 seeds
+# >= 95 % (97.4 %, 17/20 before)
 def test_orsted_error_within_3_sigma(orsted):
     s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
     assert s["within_3sigma"] >= 0.95, s
@@ -369,7 +372,8 @@ def test_orsted_calibration_offsets_where_determined(orsted):
     assert np.all(ok), (err, sig)
 
 
-@_gap("2.10, 1.68, 0.89 nT (x, y, z)", "<= 2 nT on every axis")
+@_gap("2.10, 1.68, 0.89 nT (x, y, z); the scalar fit with the true field as reference: 0.03, 0.14, 0.10 nT "
+      "(the reference's own error, docs/validation.md)", "<= 2 nT on every axis")
 def test_orsted_calibration_offsets(orsted):
     e = _offset_error_nT(orsted)
     assert np.all(e <= 2.0), e

@@ -119,7 +119,7 @@ class EstimatorOptions:
                                               # updates so much that the bank picks a wrong yaw (orsted seed 9:
                                               # 21 deg off uncapped or capped at 5 deg, 1.6 deg capped at 2)
     # states
-    inertia_state: str = "auto"               # "auto" (spinners) | "on" | "off"
+    inertia_state: str = "auto"               # "auto" (spinners; pointers without resets) | "on" | "off"
     field_error_states: bool = True           # first-order Gauss-Markov field-model error (GCRS)
     field_error_sigma_nT: float = 30.0        # its steady-state sigma
     field_error_tau_s: float = 300.0          # its correlation time
@@ -196,6 +196,14 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # current samples are flagged; the missed ones pull the axis, seeds 2, 13, 14, 20); 300 nT
         # gives 100 %, more than the missed currents need
         kw["auroral_consider_nT"] = {"gravity_gradient": 300.0, "spinner": 100.0}.get(kind, 0.0)
+    if options.inertia_state == "auto" and kind == "gravity_gradient":
+        # a random-constant moment about the larger transverse axis (no eclipse resets: nothing
+        # on a pointer changes its inertia at a transition): it carries the error of I_yy - I_xx,
+        # which sets the gravity-gradient torque about the boom.  orsted seed 1 with a 6 kg m^2
+        # error in that difference (the mission file's 184.5/178.87 vs the truth's 181.25/181.78):
+        # yaw 2.95 -> 2.27 deg, within 3 sigma 94.5 -> 95.3 % (with the true difference 2.25 deg)
+        kw["inertia_state"] = "on"
+        kw["eclipse_resets"] = False
     return replace(options, **kw) if kw else options
 
 
