@@ -536,3 +536,19 @@ def test_pointer_gets_a_random_constant_inertia_state_by_default():
     assert spin.eclipse_resets and mekf.choose_layout("spinner", inr, spin).i_j >= 0
     free = mekf.resolve_options(mekf.EstimatorOptions(), "free")
     assert mekf.choose_layout("free", inr, free).i_j == -1
+
+
+def test_perpendicular_attitude_variance_matches_sampling():
+    """``tr cov(dtheta x b)`` against 200000 seeded draws of dtheta ~ N(0, P) (independent path),
+    for a pointer-like covariance (0.2 / 0.2 / 3 deg about x / y / z) with the field 5 deg from z
+    and along x: 2 % (sampling error ~0.5 %).  A rotation about the field adds nothing."""
+    rng = np.random.default_rng(3)
+    P = np.diag(np.radians([0.2, 0.2, 3.0]) ** 2)
+    for b in (45000.0 * np.array([math.sin(math.radians(5.0)), 0.0, math.cos(math.radians(5.0))]),
+              np.array([30000.0, 0.0, 0.0])):
+        d = rng.multivariate_normal(np.zeros(3), P, 200_000)
+        ref = np.sum(np.var(np.cross(d, b), axis=0))  # nT^2
+        got = mekf.perpendicular_attitude_variance_nT2(P[None], b[None])[0]
+        assert got == pytest.approx(ref, rel=0.02)
+    u = np.array([0.0, 0.6, 0.8])
+    assert mekf.perpendicular_attitude_variance_nT2((1e-4 * np.outer(u, u))[None], 40000.0 * u[None])[0] == pytest.approx(0.0, abs=1e-6)

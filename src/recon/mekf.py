@@ -183,7 +183,9 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
     kw = {}
     if options.torque_noise_Nm_rtHz < 0:
         # gravity_gradient 1e-4: orsted 6 seeds, within 3 sigma 73 -> 84 %, yaw 2.46 -> 2.36 deg
-        # (3e-5: 76 %, 3e-4: 69 % and twice the error)
+        # (3e-5: 76 %, 3e-4: 69 % and twice the error).  With the pointer's inertia state 5e-5 was
+        # better at 1 Hz over 4 orbits (20 seeds: median yaw 1.41 -> 1.21 deg) but worse at 4 Hz
+        # over one orbit (orsted seed 3: 1.65 -> 2.67 deg), so 1e-4 stays
         kw["torque_noise_Nm_rtHz"] = 1e-4 if kind in ("spinner", "gravity_gradient") else 1e-5
     if options.outage_att_noise_rad_rtHz < 0:
         kw["outage_att_noise_rad_rtHz"] = 0.0 if kind == "spinner" else 5e-3
@@ -1470,6 +1472,17 @@ def _rms_deg(d: np.ndarray) -> float:
     return math.degrees(float(np.sqrt(np.mean(np.sum(d * d, 1)))))
 
 
+def perpendicular_attitude_variance_nT2(P_att_rad2: np.ndarray, b_body_nT: np.ndarray) -> np.ndarray:
+    """(N,) nT^2: the variance an attitude error ``dtheta ~ N(0, P)`` (body, rad) puts into the
+    field ``b (N,3)`` (body, nT), summed over the two directions perpendicular to it:
+    ``tr([b x] P [b x]^T) = |b|^2 (tr P - u^T P u)``, ``u = b / |b|`` (isotropic ``P = s^2 I``:
+    ``2 s^2 |b|^2``).  Non-finite covariances give NaN."""
+    P = np.asarray(P_att_rad2, float)
+    b = np.asarray(b_body_nT, float)
+    bn2 = np.einsum("ni,ni->n", b, b)
+    return np.maximum(bn2 * np.trace(P, axis1=1, axis2=2) - np.einsum("ni,nij,nj->n", b, P, b), 0.0)
+
+
 def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector):
     """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
     extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
@@ -1478,10 +1491,11 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector):
     res = z - bmod
     an = _detect.perpendicular_anomaly_nT(t, np.where(use[:, None], res, np.nan), bmod, detector.anomaly_window_s)
     # expected scatter of the high-passed perpendicular residual: sensor + white reference error
-    # and the smoothed attitude uncertainty times the field (two perpendicular components)
-    bn = np.linalg.norm(bmod, axis=1)
+    # (two perpendicular components) and the smoothed attitude error's part perpendicular to the
+    # field, var(dtheta x b) summed over both = |b|^2 (tr P - u^T P u), u = b/|b|: a rotation about
+    # the field moves nothing (a pointer's yaw sigma is degrees where the field lies along the boom)
     sig = np.sqrt(2.0 * (noise_nT**2 + options.ref_white_nT**2)
-                  + (np.radians(sm.sigma_body_deg).mean(axis=1) * bn) ** 2 * 2.0)
+                  + perpendicular_attitude_variance_nT2(sm.P[:, 0:3, 0:3], bmod))
     lim = np.maximum(detector.anomaly_floor_nT, detector.anomaly_sigma * sig)
     cus = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
     flagged = _detect.dilate(t, (np.nan_to_num(an) > lim) | cus, detector.dilate_s) & use
