@@ -103,3 +103,54 @@ def test_options():
     assert o.threshold == 30.0 and o.sigma1_nT == 200.0 and o.sigma0_nT == 10.0
     with pytest.raises(ConfigError, match="sigma1_nT"):
         options_from_mapping(DetectorOptions, {"sigma1_nT": 5.0}, "detector")
+
+
+def _sheet_crossing(seed=4, width_s=3.0):
+    """1 Hz, 3000 s: a perpendicular residual with a slow ramp (a drifting attitude or reference
+    error, 0.5 nT/s) and white noise 2 nT, plus one current crossing 1000-1600 s made of four tanh
+    edges (``width_s`` wide; 0: ideal steps) of +120, +80, -150, -50 nT along body x, and a zone
+    800-1800 s."""
+    rng = np.random.default_rng(seed)
+    t_s = np.arange(3000.0)
+    x = np.zeros((t_s.size, 3))
+    x[:, 1] = 0.5 * t_s
+    for t0, a in ((1000.0, 120.0), (1200.0, 80.0), (1400.0, -150.0), (1600.0, -50.0)):
+        edge = np.sign(t_s - t0) if width_s == 0 else np.tanh((t_s - t0) / width_s)
+        x[:, 0] += 0.5 * a * (1.0 + edge)
+    x += rng.normal(0.0, 2.0, x.shape)
+    t_ns = (t_s * 1e9).astype(np.int64)
+    zone = (t_s >= 800) & (t_s <= 1800)
+    return t_ns, t_s, x, zone
+
+
+def test_step_statistic_reads_a_step_and_ignores_a_ramp():
+    t_ns, t_s, x, _ = _sheet_crossing(width_s=0.0)
+    s = detect.step_statistic_nT(t_ns, x, np.ones(t_s.size, bool), 10.0)
+    # at each ideal edge its size (nT) within the noise (2 nT white: ~2 nT on the statistic); on
+    # the 0.5 nT/s ramp alone (no edge within 25 s) below 8 nT
+    for t0, a in ((1000, 120.0), (1200, 80.0), (1400, 150.0), (1600, 50.0)):
+        assert s[t0] == pytest.approx(a, abs=8.0)
+    # a 3 s tanh edge reads ~0.7 of its size (part of it falls inside the inner windows)
+    t_ns, t_s, x, _ = _sheet_crossing(width_s=3.0)
+    s3 = detect.step_statistic_nT(t_ns, x, np.ones(t_s.size, bool), 10.0)
+    assert 0.6 * 120.0 < s3[1000] < 0.85 * 120.0
+    far = np.ones(t_s.size, bool)
+    for t0 in (1000, 1200, 1400, 1600):
+        far &= np.abs(t_s - t0) > 25
+    assert np.nanmax(s[far]) < 8.0
+    assert np.isnan(s[0]) and np.isnan(s[-1])  # no window before / after
+
+
+def test_step_crossings_flag_the_crossing_between_its_edges():
+    t_ns, t_s, x, zone = _sheet_crossing()
+    s = detect.step_statistic_nT(t_ns, x, np.ones(t_s.size, bool), 10.0)
+    f = detect.step_crossings(t_ns, s, zone, 25.0, 250.0)
+    on = (t_s >= 1005) & (t_s <= 1595)
+    assert f[on].all()                                   # the plateaus between the edges
+    assert not f[(t_s < 980) | (t_s > 1620)].any()       # nothing outside the crossing
+    # edges further apart than the group gap (200 s > 150 s): each edge its own group, the
+    # plateaus between them not flagged
+    g = detect.step_crossings(t_ns, s, zone, 25.0, 150.0)
+    assert g[1000] and g[1400] and not g[(t_s >= 1030) & (t_s <= 1170)].any() and not g[1300]
+    # outside the zone nothing is flagged
+    assert not detect.step_crossings(t_ns, s, np.zeros(t_s.size, bool), 25.0, 250.0).any()

@@ -36,7 +36,7 @@ from recon.validation import attitude_error_body_deg, detection_rates, score
 pytestmark = pytest.mark.slow
 
 MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
-MEASURED_ON = "2026-12-21 (ring current in the reference, wide-start spinner hypotheses, pointer inertia state)"  # when the numbers quoted in the xfail reasons were taken
+MEASURED_ON = "2026-12-21 (ring current in the reference, wide-start spinner hypotheses, pointer inertia state, sheet edges)"  # when the numbers quoted in the xfail reasons were taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -291,8 +291,8 @@ def _orsted_axis_rms(s: Scored) -> np.ndarray:
     return np.asarray(score(_q(s.att), _q(s.truth))["axis_rms_deg"])
 
 
-# measured roll 0.46 deg, pitch 0.49 deg with the pointer's inertia state (0.56 / 0.68 before; 20-seed
-# Monte Carlo median 0.31 / 0.32 deg)
+# measured roll 0.31 deg, pitch 0.19 deg with the pointer's inertia state and the sheet-edge crossings of
+# the second pass (0.56 / 0.68 before both; 20-seed Monte Carlo median 0.21 / 0.20 deg, all seeds <= 1 deg)
 def test_orsted_roll_pitch_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert np.all(rms[:2] <= 1.0), rms
@@ -304,8 +304,8 @@ def test_orsted_roll_pitch_within_orsted_requirement(orsted):
     assert np.all(rms[:2] <= 2.0), rms
 
 
-@_gap("yaw 2.27 deg (20-seed Monte Carlo median 1.41 deg, 14/20 seeds <= 2 deg; 2.95 / 1.94 before the "
-      "pointer's inertia state)", "<= 2 deg")
+# measured 1.65 deg with the pointer's inertia state and the sheet-edge crossings of the second pass
+# (2.27 with the state alone, 2.95 before both); 20-seed Monte Carlo median 1.25 deg, 17/20 seeds <= 2 deg
 def test_orsted_yaw_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert rms[2] <= 2.0, rms
@@ -319,7 +319,8 @@ def _forward_rms_after_deg(s: Scored, t_after_s: float) -> np.ndarray:
     return np.sqrt(np.mean(err[sel] ** 2, axis=0))
 
 
-# measured forward RMS from T/4 on: roll 0.61, pitch 0.64, yaw 3.45 deg (0.55, 0.62, 3.18 at 717a41f)
+# measured forward RMS from T/4 on (first estimate): roll 0.25, pitch 0.32, yaw 1.94 deg with the pointer's
+# inertia state and the sheet-edge crossings (0.61, 0.64, 3.45 before; 0.55, 0.62, 3.18 at 717a41f)
 def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
     """Converged within a quarter orbit: from T/4 to the end the forward filter's error RMS is
     inside the Orsted requirement (2 deg roll/pitch, 4 deg yaw) - with no prior attitude."""
@@ -337,23 +338,25 @@ def test_orsted_reported_convergence_within_quarter_orbit(orsted):
     assert tc is not None and tc <= _period_s(orsted.truth_json) / 4, tc
 
 
-# measured 95.3 % with the pointer's inertia state (random constant on the larger transverse moment:
-# it carries the error of I_yy - I_xx, the gravity-gradient torque about the boom); 94.5 % before it,
-# 92.1 % before the ring current entered the reference.  20-seed Monte Carlo 98.3 % pooled, 19/20 seeds
-# >= 95 % (97.4 %, 17/20 before)
+# measured 97.1 % with the pointer's inertia state (random constant on the larger transverse moment:
+# it carries the error of I_yy - I_xx, the gravity-gradient torque about the boom) and the sheet-edge
+# crossings (95.3 % with the state alone, 94.5 % before both, 92.1 % before the ring current entered the
+# reference).  20-seed Monte Carlo 99.3 % pooled, every seed >= 96.7 % (97.4 %, 17/20 >= 95 % before)
 def test_orsted_error_within_3_sigma(orsted):
     s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
     assert s["within_3sigma"] >= 0.95, s
 
 
 def test_orsted_detection_rate(orsted):
-    # measured 96.3 % (99.7 % before the capped second-order variance)
+    # measured 100 % with the sheet-edge crossings (96.5 % before; 20-seed Monte Carlo mean 98.1 %, worst
+    # 89.6 %, from 64.2 %)
     r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
     assert r["n_disturbed"] > 0
     assert r["detected"] >= 0.90, r
 
 
-# measured 0.58 % of quiet samples flagged (commit 717a41f)
+# measured 1.6 % of quiet samples flagged with the sheet-edge crossings (0.5 % before; 20-seed Monte Carlo
+# mean 1.0 %, worst 1.8 %)
 def test_orsted_false_alarms(orsted):
     r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
     assert r["false_alarm"] <= 0.02, r

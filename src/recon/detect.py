@@ -68,16 +68,31 @@ class DetectorOptions:
     anomaly_floor_nT: float = 30.0 # second pass: and above this many nT
     anomaly_window_s: float = 300.0  # second pass: high-pass window of the anomaly
     dilate_s: float = 5.0          # widen flagged stretches by this much on each side
+    step_edges: str = "auto"       # second pass: find whole current crossings by their sheet edges:
+                                   # "on" | "off" | "auto" (gravity-gradient pointers: a spinner's
+                                   # residual has structure at the spin period that reads as steps,
+                                   # freja 600 s false alarms 1.4 -> 11.5 %)
+    step_window_s: float = 10.0    # ... edges as steps of the perpendicular residual between the
+                                   # means of this many seconds before and after a sample, inside the
+                                   # auroral zone
+    step_threshold_nT: float = 25.0  # ... a step larger than this (and than 8 sigma of the step's noise)
+    step_group_gap_s: float = 120.0  # ... steps closer than this form one crossing, flagged from its
+                                     # first to its last step
 
     def __post_init__(self) -> None:
         for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit",
-                     "deweight_factor", "gap_reset_s"):
+                     "deweight_factor", "gap_reset_s", "step_threshold_nT"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("step_window_s", "step_group_gap_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.sigma1_nT <= self.sigma0_nT:
             raise ValueError(f"sigma1_nT ({self.sigma1_nT}) must exceed sigma0_nT ({self.sigma0_nT})")
         if self.deweight not in ("auto", "on", "off"):
             raise ValueError(f"deweight must be 'auto', 'on' or 'off', got {self.deweight!r}")
+        if self.step_edges not in ("auto", "on", "off"):
+            raise ValueError(f"step_edges must be 'auto', 'on' or 'off', got {self.step_edges!r}")
         if self.g_max_factor < 1.0:
             raise ValueError(f"g_max_factor must be >= 1, got {self.g_max_factor}")
 
@@ -257,3 +272,58 @@ def perpendicular_anomaly_nT(t_ns: np.ndarray, res_body_nT: np.ndarray, b_model_
         m, _ = _window_mean(t_s, np.where(ok, perp[:, i], 0.0), ok, window_s)
         hp[:, i] = perp[:, i] - m
     return np.linalg.norm(hp, axis=1)
+
+
+def step_statistic_nT(t_ns: np.ndarray, x_nT: np.ndarray, ok: np.ndarray, window_s: float,
+                      min_side: int = 3) -> np.ndarray:
+    """(N,) nT: the size of a step of ``x_nT (N,3)`` (e.g. the perpendicular residual) at each
+    sample, insensitive to a linear trend: ``|1.5 (m1 - m-1) - 0.5 (m2 - m-2)|`` with ``m+-j`` the
+    means over the used samples (``ok``) in the ``j``-th window of ``window_s`` seconds after /
+    before the sample (time based; the sample itself in none).  A step of size A reads A, a ramp
+    0.  NaN where a window has fewer than ``min_side`` samples.  A current sheet's edge (a tanh
+    in latitude 0.05-0.4 deg wide, 1-6 s at 7.5 km/s) is a step here; the attitude cannot move
+    the field that fast, and a slow reference or attitude error is a trend, not a step."""
+    x = np.asarray(x_nT, float)
+    ok = np.asarray(ok, bool) & np.all(np.isfinite(x), axis=1)
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    k = np.arange(t_s.size)
+    # window edges: [e0, e1) [e1, k) (k, e3] (e3, e4] as index ranges into the cumulative sums
+    e0 = np.searchsorted(t_s, t_s - 2.0 * window_s, side="left")
+    e1 = np.searchsorted(t_s, t_s - window_s, side="left")
+    e3 = np.searchsorted(t_s, t_s + window_s, side="right")
+    e4 = np.searchsorted(t_s, t_s + 2.0 * window_s, side="right")
+    cn = np.concatenate([[0], np.cumsum(ok)])
+    n = (cn[e1] - cn[e0], cn[k] - cn[e1], cn[e3] - cn[k + 1], cn[e4] - cn[e3])
+    d2 = np.zeros(t_s.size)
+    for i in range(x.shape[1]):
+        c = np.concatenate([[0.0], np.cumsum(np.where(ok, x[:, i], 0.0))])
+        s = (c[e1] - c[e0], c[k] - c[e1], c[e3] - c[k + 1], c[e4] - c[e3])
+        m = [si / np.maximum(ni, 1) for si, ni in zip(s, n)]
+        d = 1.5 * (m[2] - m[1]) - 0.5 * (m[3] - m[0])
+        d2 += d * d
+    good = np.all(np.stack(n) >= min_side, axis=0)
+    return np.where(good, np.sqrt(d2), np.nan)
+
+
+def step_crossings(t_ns: np.ndarray, step_nT: np.ndarray, zone: np.ndarray, threshold_nT: float,
+                   group_gap_s: float) -> np.ndarray:
+    """(N,) bool: inside each contiguous stretch of ``zone`` (e.g. the auroral zone), the samples
+    whose step statistic exceeds ``threshold_nT`` are grouped (consecutive ones less than
+    ``group_gap_s`` apart) and each group is flagged from its first to its last step: a
+    field-aligned-current crossing is a run of sheet edges with the perturbation on between them
+    (Luehr 1997; thesis figs. 7.4-7.7), which the attitude absorbs slowly but cannot follow at an
+    edge."""
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    z = np.asarray(zone, bool)
+    hit = z & (np.nan_to_num(np.asarray(step_nT, float)) > threshold_nT)
+    out = np.zeros(t_s.size, bool)
+    if not hit.any():
+        return out
+    zid = np.cumsum(np.concatenate([[1], (z[1:] != z[:-1]).astype(np.int64)]))  # stretch id per sample
+    ev = np.flatnonzero(hit)
+    new_group = np.concatenate([[True], (np.diff(t_s[ev]) > group_gap_s) | (zid[ev][1:] != zid[ev][:-1])])
+    starts = ev[new_group]
+    ends = ev[np.concatenate([new_group[1:], [True]])]
+    for a, b in zip(starts, ends):
+        out[a:b + 1] = True
+    return out

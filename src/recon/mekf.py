@@ -188,7 +188,10 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # over one orbit (orsted seed 3: 1.65 -> 2.67 deg), so 1e-4 stays
         kw["torque_noise_Nm_rtHz"] = 1e-4 if kind in ("spinner", "gravity_gradient") else 1e-5
     if options.outage_att_noise_rad_rtHz < 0:
-        kw["outage_att_noise_rad_rtHz"] = 0.0 if kind == "spinner" else 5e-3
+        # pointers 1e-3 since the second pass finds whole current crossings by their sheet edges
+        # (5e-3 before: with 600-800 s crossings excluded, 7 deg of attitude sigma at the resume let
+        # orsted seed 9 lose lock; 0 lost seed 1; 1e-3: 20 seeds, median yaw 1.41 -> 1.25 deg)
+        kw["outage_att_noise_rad_rtHz"] = 0.0 if kind == "spinner" else 1e-3
     if options.auroral_field_sigma_nT < 0:
         kw["auroral_field_sigma_nT"] = 100.0 if kind == "gravity_gradient" else 0.0
     if options.aero_torque_sigma_Nm < 0:
@@ -259,6 +262,11 @@ def _aero_psd(opts: EstimatorOptions, inertia: np.ndarray) -> np.ndarray:
     out = np.full(3, 2.0 * max(opts.aero_torque_sigma_Nm, 0.0) ** 2 * opts.aero_torque_corr_s)
     out[int(np.argmin(inertia))] = 0.0
     return out
+
+
+def _step_edges_on(det: DetectorOptions, kind: str) -> bool:
+    """Whether the second pass looks for current crossings by their sheet edges."""
+    return det.step_edges == "on" or (det.step_edges == "auto" and kind == "gravity_gradient")
 
 
 def _deweight_on(det: DetectorOptions, kind: str) -> bool:
@@ -1483,10 +1491,12 @@ def perpendicular_attitude_variance_nT2(P_att_rad2: np.ndarray, b_body_nT: np.nd
     return np.maximum(bn2 * np.trace(P, axis1=1, axis2=2) - np.einsum("ni,nij,nj->n", b, P, b), 0.0)
 
 
-def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector):
+def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None):
     """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
     extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
-    first pass that lost lock is no basis for excluding data)."""
+    first pass that lost lock is no basis for excluding data).  Then, inside ``zone (N,)`` (the
+    auroral zone), crossings found by their current-sheet edges (:func:`recon.detect.step_crossings`
+    on the perpendicular residual): bounded by the edges seen, they may be longer."""
     bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
     res = z - bmod
     an = _detect.perpendicular_anomaly_nT(t, np.where(use[:, None], res, np.nan), bmod, detector.anomaly_window_s)
@@ -1502,6 +1512,16 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector):
     for a, b in _detect.intervals(t, flagged):
         if (b - a) * 1e-9 > detector.max_outage_s:
             flagged[(t >= a) & (t <= b)] = False
+    if zone is not None and np.any(zone):
+        u = bmod / np.maximum(np.linalg.norm(bmod, axis=1, keepdims=True), 1e-9)
+        perp = res - np.sum(res * u, axis=1, keepdims=True) * u
+        step = _detect.step_statistic_nT(t, perp, use, detector.step_window_s)
+        # noise of the step: 1.5^2 x 2 + 0.5^2 x 2 = 5 means of n samples, two perpendicular components
+        dt = float(np.median(np.diff(t))) * 1e-9 if t.size > 1 else 1.0
+        n_side = max(detector.step_window_s / max(abs(dt), 1e-9), 1.0)
+        s_step = math.sqrt(10.0 * (noise_nT**2 + options.ref_white_nT**2) / n_side)
+        lim = max(detector.step_threshold_nT, 8.0 * s_step)
+        flagged |= _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s) & use
     return flagged
 
 
@@ -1680,6 +1700,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 + (", residual dipole" if lay.i_m >= 0 else ""))
     dip_in = None if dipole_Am2 is None else dip
     mlat = None if mag_lat_deg is None else np.asarray(mag_lat_deg, float)
+    # where the second pass looks for current-sheet edges (None: it does not)
+    zone_all = auroral_weight(bref, r, options, mlat) > 0 if _step_edges_on(detector, kind) else None
     ks = 0
     if q0 is not None and q0_index:
         ks = int(q0_index)  # a given state inside the pass (an earlier estimate's start)
@@ -1772,7 +1794,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         fw, sm = once(u0, None if flags is None else flags[idx])
         fl = np.zeros(idx.size, bool)
         if second and det.enabled and det.second_pass:
-            fl = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det)
+            fl = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
+                                    zone=None if zone_all is None else zone_all[idx])
             fw, sm = once(u0, fl)
         return fw, sm, fl
 
