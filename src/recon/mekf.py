@@ -191,7 +191,7 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # pointers 1e-3 since the second pass finds whole current crossings by their sheet edges
         # (5e-3 before: with 600-800 s crossings excluded, 7 deg of attitude sigma at the resume let
         # orsted seed 9 lose lock; 0 lost seed 1; 1e-3: 20 seeds, median yaw 1.41 -> 1.25 deg)
-        kw["outage_att_noise_rad_rtHz"] = 0.0 if kind == "spinner" else 1e-3
+        kw["outage_att_noise_rad_rtHz"] = {"spinner": 0.0, "gravity_gradient": 1e-3}.get(kind, 5e-3)
     if options.auroral_field_sigma_nT < 0:
         kw["auroral_field_sigma_nT"] = 100.0 if kind == "gravity_gradient" else 0.0
     if options.aero_torque_sigma_Nm < 0:
