@@ -556,3 +556,23 @@ def test_perpendicular_attitude_variance_matches_sampling():
         assert got == pytest.approx(ref, rel=0.02)
     u = np.array([0.0, 0.6, 0.8])
     assert mekf.perpendicular_attitude_variance_nT2((1e-4 * np.outer(u, u))[None], 40000.0 * u[None])[0] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_pointer_starts_where_the_field_is_off_the_vertical():
+    """``quiet_start_index`` with ``min_field_from_vertical_deg``: a pass that starts with the
+    field 10 deg from the radial direction (near the pole: the TRIAD yaw of a boom-up/down start is
+    ill-conditioned) starts at the first sample with the field >= 20 deg from it; a pass that starts
+    with the field 60 deg off starts at 0; without the option both start at 0 (no auroral zone)."""
+    t = T0_NS + np.arange(4000, dtype=np.int64) * 1_000_000_000
+    r = np.tile([7000.0, 0.0, 0.0], (t.size, 1))
+    ang = np.radians(np.linspace(10.0, 60.0, t.size))          # field angle from the radial direction
+    b = 40000.0 * np.stack([np.cos(ang), np.sin(ang), np.zeros(t.size)], axis=1)
+    mlat = np.zeros(t.size)                                      # outside the auroral zone throughout
+    use = np.ones(t.size, bool)
+    opts = mekf.EstimatorOptions(init_window_s=600.0)
+    k = mekf.quiet_start_index(t, b, r, use, opts, mlat, min_field_from_vertical_deg=20.0)
+    assert np.degrees(ang[k]) >= 20.0 and np.degrees(ang[k - 1]) < 20.0
+    assert mekf.quiet_start_index(t, b, r, use, opts, mlat) == 0
+    assert mekf.quiet_start_index(t, b[::-1].copy(), r, use, opts, mlat, min_field_from_vertical_deg=20.0) == 0
+    with pytest.raises(ValueError, match="pointer_start_field_deg"):
+        mekf.EstimatorOptions(pointer_start_field_deg=-1.0)

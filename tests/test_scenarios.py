@@ -36,7 +36,7 @@ from recon.validation import attitude_error_body_deg, detection_rates, score
 pytestmark = pytest.mark.slow
 
 MU_KM3_S2 = 398600.4418          # WGS84 / EGM96 GM, km^3/s^2 (Vallado 2013 table D-1)
-MEASURED_ON = "2026-12-21 (ring current in the reference, wide-start spinner hypotheses, pointer inertia state, sheet edges)"  # when the numbers quoted in the xfail reasons were taken
+MEASURED_ON = "2026-12-21 (ring current in the reference, wide-start spinner hypotheses, pointer inertia state, sheet edges, pointer start)"  # when the numbers quoted in the xfail reasons were taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -291,8 +291,9 @@ def _orsted_axis_rms(s: Scored) -> np.ndarray:
     return np.asarray(score(_q(s.att), _q(s.truth))["axis_rms_deg"])
 
 
-# measured roll 0.31 deg, pitch 0.19 deg with the pointer's inertia state and the sheet-edge crossings of
-# the second pass (0.56 / 0.68 before both; 20-seed Monte Carlo median 0.21 / 0.20 deg, all seeds <= 1 deg)
+# measured roll 0.28 deg, pitch 0.24 deg with the pointer's inertia state, the sheet-edge crossings of the
+# second pass and the start off the vertical (0.56 / 0.68 before them; 20-seed Monte Carlo median 0.19 /
+# 0.18 deg, all seeds <= 1 deg)
 def test_orsted_roll_pitch_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert np.all(rms[:2] <= 1.0), rms
@@ -304,8 +305,9 @@ def test_orsted_roll_pitch_within_orsted_requirement(orsted):
     assert np.all(rms[:2] <= 2.0), rms
 
 
-# measured 1.65 deg with the pointer's inertia state and the sheet-edge crossings of the second pass
-# (2.27 with the state alone, 2.95 before both); 20-seed Monte Carlo median 1.25 deg, 17/20 seeds <= 2 deg
+# measured 1.90 deg with the pointer's inertia state, the sheet-edge crossings of the second pass and the
+# start off the vertical (1.65 without that start, 2.27 with the state alone, 2.95 before them); 20-seed
+# Monte Carlo median 0.86 deg, 17/20 seeds <= 2 deg
 def test_orsted_yaw_rms(orsted):
     rms = _orsted_axis_rms(orsted)
     assert rms[2] <= 2.0, rms
@@ -319,8 +321,9 @@ def _forward_rms_after_deg(s: Scored, t_after_s: float) -> np.ndarray:
     return np.sqrt(np.mean(err[sel] ** 2, axis=0))
 
 
-# measured forward RMS from T/4 on (first estimate): roll 0.25, pitch 0.32, yaw 1.94 deg with the pointer's
-# inertia state and the sheet-edge crossings (0.61, 0.64, 3.45 before; 0.55, 0.62, 3.18 at 717a41f)
+# measured forward RMS from T/4 on (first estimate): roll 0.30, pitch 0.33, yaw 2.29 deg with the pointer's
+# inertia state, the sheet-edge crossings and the start off the vertical (0.61, 0.64, 3.45 before them;
+# 0.55, 0.62, 3.18 at 717a41f)
 def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
     """Converged within a quarter orbit: from T/4 to the end the forward filter's error RMS is
     inside the Orsted requirement (2 deg roll/pitch, 4 deg yaw) - with no prior attitude."""
@@ -328,8 +331,10 @@ def test_orsted_forward_filter_converges_within_quarter_orbit(orsted):
     assert np.all(rms <= np.array([2.0, 2.0, 4.0])), rms
 
 
-# measured 497 s (the filter starts at t0+496 s, leaving the auroral zone); 20-seed Monte Carlo: 20/20
-# report, 17/20 within a quarter orbit (seeds 12 and 18: 1631 and 1528 s).  20955 s before the
+# measured 740 s (the filter starts at t0+739 s, where the field is 20 deg off the vertical outside the
+# auroral zone; 497 s before that start); 20-seed Monte Carlo: 20/20 report, median 740 s, 15/20 within a
+# quarter orbit (the latest 2546 s).  Before that start: 17/20
+# within a quarter orbit (seeds 12 and 18: 1631 and 1528 s).  20955 s before the
 # report was judged on the forward run only and on 75 % of the later samples (yaw is unobservable
 # where the field lies along the boom, 20-30 % of each orbit)
 def test_orsted_reported_convergence_within_quarter_orbit(orsted):
@@ -338,25 +343,26 @@ def test_orsted_reported_convergence_within_quarter_orbit(orsted):
     assert tc is not None and tc <= _period_s(orsted.truth_json) / 4, tc
 
 
-# measured 97.1 % with the pointer's inertia state (random constant on the larger transverse moment:
-# it carries the error of I_yy - I_xx, the gravity-gradient torque about the boom) and the sheet-edge
-# crossings (95.3 % with the state alone, 94.5 % before both, 92.1 % before the ring current entered the
-# reference).  20-seed Monte Carlo 99.3 % pooled, every seed >= 96.7 % (97.4 %, 17/20 >= 95 % before)
+# measured 96.9 % with the pointer's inertia state (random constant on the larger transverse moment:
+# it carries the error of I_yy - I_xx, the gravity-gradient torque about the boom), the sheet-edge
+# crossings and the start off the vertical (95.3 % with the state alone, 94.5 % before them, 92.1 % before
+# the ring current entered the reference).  20-seed Monte Carlo 99.5 % pooled, 19/20 seeds >= 95 %
+# (seed 16: 93.6 %; 97.4 %, 17/20 before)
 def test_orsted_error_within_3_sigma(orsted):
     s = score(_q(orsted.att), _q(orsted.truth), _sigma(orsted.att))
     assert s["within_3sigma"] >= 0.95, s
 
 
 def test_orsted_detection_rate(orsted):
-    # measured 100 % with the sheet-edge crossings (96.5 % before; 20-seed Monte Carlo mean 98.1 %, worst
-    # 89.6 %, from 64.2 %)
+    # measured 100 % with the sheet-edge crossings (96.5 % before; 20-seed Monte Carlo mean 98.8 %, worst
+    # 95.4 %, from 64.2 %)
     r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
     assert r["n_disturbed"] > 0
     assert r["detected"] >= 0.90, r
 
 
-# measured 1.6 % of quiet samples flagged with the sheet-edge crossings (0.5 % before; 20-seed Monte Carlo
-# mean 1.0 %, worst 1.8 %)
+# measured 1.8 % of quiet samples flagged with the sheet-edge crossings (0.5 % before; 20-seed Monte Carlo
+# mean 1.4 %, seeds 7 and 11 at 2.6 and 2.1 %)
 def test_orsted_false_alarms(orsted):
     r = detection_rates(orsted.att["disturbed"], orsted.truth["fac_nT"])
     assert r["false_alarm"] <= 0.02, r

@@ -142,6 +142,9 @@ class EstimatorOptions:
     init_hypotheses: bool = True              # score initial hypotheses by innovation likelihood
     quiet_start: bool = True                  # a pass that starts in the auroral zone: start the filter where it
                                               # leaves the zone and run backward in time from there to the start
+    pointer_start_field_deg: float = 20.0     # gravity_gradient: ... and also where the field is at least this far
+                                              # from the vertical (the boom-up/down TRIAD yaw is ill-conditioned
+                                              # near the pole; orsted seed 25 started 60 deg off in yaw)
     hypothesis_corr_s: float = 60.0           # correlation time of the innovation errors (field-model error,
                                               # unflagged disturbances) that tempers the hypothesis likelihood:
                                               # the bank's weights count one independent innovation per axis
@@ -171,7 +174,7 @@ class EstimatorOptions:
         for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT", "initial_auroral_sigma_nT",
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
                      "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s",
-                     "linearisation_variance", "linearisation_cap_deg"):
+                     "linearisation_variance", "linearisation_cap_deg", "pointer_start_field_deg"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -1525,14 +1528,22 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
     return flagged
 
 
-def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOptions, mag_lat_deg=None) -> int:
+def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOptions, mag_lat_deg=None,
+                      min_field_from_vertical_deg: float = 0.0) -> int:
     """Index where the filter should start: 0, or, when the pass starts inside the auroral zone
-    (:func:`auroral_weight` >= 0.5), the first usable sample outside it -- if that leaves at least
+    (:func:`auroral_weight` >= 0.5) or with the model field within ``min_field_from_vertical_deg``
+    of the radial direction, the first usable sample outside both -- if that leaves at least
     ``init_window_s`` (or a quarter of the pass) of data after it."""
     w = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg)
-    if w.size == 0 or w[0] < 0.5:
+    b = np.asarray(b_ref_gcrs_nT, float)
+    r = np.asarray(r_gcrs_km, float)
+    steep = np.zeros(w.size, bool)
+    if min_field_from_vertical_deg > 0:
+        cosv = np.abs(np.sum(b * r, axis=1)) / np.maximum(np.linalg.norm(b, axis=1) * np.linalg.norm(r, axis=1), 1e-30)
+        steep = cosv > math.cos(math.radians(min_field_from_vertical_deg))
+    if w.size == 0 or (w[0] < 0.5 and not steep[0]):
         return 0
-    out = np.flatnonzero((w < 0.5) & np.asarray(usable, bool))
+    out = np.flatnonzero((w < 0.5) & ~steep & np.asarray(usable, bool))
     if out.size == 0:
         return 0
     k = int(out[0])
@@ -1710,7 +1721,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         if ks > 0:
             msgs.append(f"given state at t0+{(t[ks] - t[0]) * 1e-9:.0f} s: forward to the end, then backward in time")
     elif q0 is None and not (prior is not None and prior.has_attitude) and options.quiet_start:
-        ks = quiet_start_index(t, bref, r, use, options, mlat)
+        ks = quiet_start_index(t, bref, r, use, options, mlat, min_field_from_vertical_deg=(
+            options.pointer_start_field_deg if kind == "gravity_gradient" else 0.0))
         if ks > 0:
             msgs.append(f"pass starts in the auroral zone: the filter starts where it leaves it (t0+{(t[ks] - t[0]) * 1e-9:.0f} "
                         "s), runs forward to the end, and then backward in time to the start from the smoothed state there")
