@@ -124,7 +124,10 @@ class EstimatorOptions:
     field_error_sigma_nT: float = 30.0        # its steady-state sigma
     field_error_tau_s: float = 300.0          # its correlation time
     dipole_states: str = "auto"               # "auto" (gravity_gradient) | "on" | "off"
-    dipole_sigma_Am2: float = 0.5             # prior sigma of the residual dipole
+    dipole_sigma_Am2: float = 0.7             # prior sigma of the residual dipole (0.5 lost orsted seed 26's yaw
+                                              # to the dipole's spin-up of the boom axis after the start: 44 deg;
+                                              # 0.7: 0.86 deg, seeds 21-30 all <= 1.3 deg, 20-seed pooled
+                                              # 1.41 -> 1.38 deg, seed 1 yaw 1.90 -> 2.14)
     dipole_noise_Am2_rtHz: float = 0.0
     gravity_gradient: bool = True
     # initial uncertainty / eclipse resets
