@@ -410,10 +410,10 @@ def test_pointer_at_4hz_within_2_deg(tmp_path, seed):
     """orsted, 6000 s (one orbit) at 4 Hz, 3-axis RMS.  Seed 3, measured 2026-12-20 with the white
     reference error at the same per-sample level at any rate: 1.76 deg at 1 Hz, 5.17 deg (53 %
     within 3 sigma) at 4 Hz; with its PSD fixed above 1 Hz 1.59 deg (87 %).  2026-12-21 with the
-    pointer's inertia state, the sheet-edge crossings and the start off the vertical: seed 1
-    4.16 -> 0.98 deg (88 -> 100 % within 3 sigma), seed 3 1.16 deg (2.47 with the sheet edges
-    alone: its offset refinement was not taken and the first 1000 s were 1-3 deg off); seed 2,
-    not tested, 3.96 -> 2.34 deg."""
+    pointer's inertia state, the sheet-edge crossings, the start off the vertical and the 0.7 A m^2
+    dipole prior: seed 1 4.16 -> 1.13 deg (88 -> 100 % within 3 sigma), seed 3 1.15 deg (2.47 with
+    the sheet edges alone: its offset refinement was not taken and the first 1000 s were 1-3 deg
+    off); seed 2, not tested, 3.96 -> 2.36 deg."""
     from conftest import simulate_run_score
 
     rms, _ = simulate_run_score(tmp_path, "orsted", seed, 6000.0, 4.0)
