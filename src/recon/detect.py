@@ -254,6 +254,15 @@ def nis_divergence(t_ns: np.ndarray, nu: np.ndarray, used: np.ndarray,
     return (m > options.nis_limit) & (cnt >= 10)
 
 
+def perpendicular_part_nT(res_body_nT: np.ndarray, b_model_body_nT: np.ndarray) -> np.ndarray:
+    """(N,3) nT: the residual ``res_body_nT (N,3)`` minus its component along the model field
+    ``b_model_body_nT (N,3)`` (both body frame): what a field-aligned current changes."""
+    res = np.asarray(res_body_nT, float)
+    b = np.asarray(b_model_body_nT, float)
+    bh = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-9)
+    return res - np.sum(res * bh, axis=1, keepdims=True) * bh
+
+
 def perpendicular_anomaly_nT(t_ns: np.ndarray, res_body_nT: np.ndarray, b_model_body_nT: np.ndarray,
                              window_s: float) -> np.ndarray:
     """Magnitude (nT) of the high-passed field anomaly perpendicular to the model field.
@@ -261,10 +270,7 @@ def perpendicular_anomaly_nT(t_ns: np.ndarray, res_body_nT: np.ndarray, b_model_
     Field-aligned currents perturb the field perpendicular to B (thesis 7.4, Luehr 1997): the
     residual against the smoothed attitude minus its along-B part, minus its centred moving mean
     over ``window_s`` (which removes the slow reference-field error)."""
-    res = np.asarray(res_body_nT, float)
-    b = np.asarray(b_model_body_nT, float)
-    bh = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-9)
-    perp = res - np.sum(res * bh, axis=1, keepdims=True) * bh
+    perp = perpendicular_part_nT(res_body_nT, b_model_body_nT)
     t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
     ok = np.all(np.isfinite(perp), axis=1)
     hp = np.empty_like(perp)

@@ -1519,13 +1519,13 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         if (b - a) * 1e-9 > detector.max_outage_s:
             flagged[(t >= a) & (t <= b)] = False
     if zone is not None and np.any(zone):
-        u = bmod / np.maximum(np.linalg.norm(bmod, axis=1, keepdims=True), 1e-9)
-        perp = res - np.sum(res * u, axis=1, keepdims=True) * u
+        perp = _detect.perpendicular_part_nT(res, bmod)
         step = _detect.step_statistic_nT(t, perp, use, detector.step_window_s)
-        # noise of the step: 1.5^2 x 2 + 0.5^2 x 2 = 5 means of n samples, two perpendicular components
-        dt = float(np.median(np.diff(t))) * 1e-9 if t.size > 1 else 1.0
-        n_side = max(detector.step_window_s / max(abs(dt), 1e-9), 1.0)
-        s_step = math.sqrt(10.0 * (noise_nT**2 + options.ref_white_nT**2) / n_side)
+        # noise of the step: 1.5^2 x 2 + 0.5^2 x 2 = 5 means of n samples, two perpendicular
+        # components, each sample with the filter's white variance at this rate
+        dt = max(abs(float(np.median(np.diff(t))) * 1e-9), 1e-9) if t.size > 1 else 1.0
+        n_side = max(detector.step_window_s / dt, 1.0)
+        s_step = math.sqrt(10.0 * (noise_nT**2 + white_reference_variance_nT2(options, 1.0 / dt)) / n_side)
         lim = max(detector.step_threshold_nT, 8.0 * s_step)
         flagged |= _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s) & use
     return flagged
@@ -1538,10 +1538,10 @@ def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOpt
     of the radial direction, the first usable sample outside both -- if that leaves at least
     ``init_window_s`` (or a quarter of the pass) of data after it."""
     w = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg)
-    b = np.asarray(b_ref_gcrs_nT, float)
-    r = np.asarray(r_gcrs_km, float)
     steep = np.zeros(w.size, bool)
     if min_field_from_vertical_deg > 0:
+        b = np.asarray(b_ref_gcrs_nT, float)
+        r = np.asarray(r_gcrs_km, float)
         cosv = np.abs(np.sum(b * r, axis=1)) / np.maximum(np.linalg.norm(b, axis=1) * np.linalg.norm(r, axis=1), 1e-30)
         steep = cosv > math.cos(math.radians(min_field_from_vertical_deg))
     if w.size == 0 or (w[0] < 0.5 and not steep[0]):
