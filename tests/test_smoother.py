@@ -137,3 +137,57 @@ def test_forward_and_smoother_into_whole_pass_buffers_are_bit_identical(forward)
     for f in fields(smoother.Smoothed):
         np.testing.assert_array_equal(getattr(ka, f.name), getattr(kb, f.name), err_msg=f.name)
     assert ka.P is whole[3]
+
+
+def test_linear_cut_conditions_on_the_kept_components_only():
+    """At a cut step the recursion is the RTS step conditioned on the kept components of x_k+1
+    (the marginal regression, written out here in numpy), in both paths; dropping everything
+    keeps the filtered values; the smoothed covariance stays below the filtered one."""
+    kf, zs, F, Q = _linear_problem(seed=3)
+    xf, Pf, xp, Pp = kf.batch_filter(zs)
+    xf, xp = xf[:, :, 0], xp[:, :, 0]
+    phi = np.repeat(F[None], len(zs), axis=0)
+    lay = np.array([0, -1, -1, -1, 0], np.int64)
+    N, k = len(zs), 150
+    cut = np.zeros(N, bool)
+    cut[[40, k]] = True
+    drop = np.array([False, True, False, True])  # condition on position and acceleration only
+    xs, Ps, nbad = smoother._run_rts(xf, Pf, xp, Pp, phi, False, lay, cut=cut, drop=drop)
+    xr, Pr, _ = smoother._rts_reference(xf, Pf, xp, Pp, phi, False, lay, cut=cut, drop=drop)
+    assert nbad == 0
+    np.testing.assert_allclose(xs, xr, atol=1e-9)
+    np.testing.assert_allclose(Ps, Pr, atol=1e-9)
+    keep = ~drop
+    C = (Pf[k] @ F.T)[:, keep] @ np.linalg.inv(Pp[k + 1][np.ix_(keep, keep)])
+    np.testing.assert_allclose(xs[k], xf[k] + C @ (xs[k + 1] - xp[k + 1])[keep], atol=1e-9)
+    np.testing.assert_allclose(Ps[k], Pf[k] + C @ (Ps[k + 1] - Pp[k + 1])[np.ix_(keep, keep)] @ C.T, atol=1e-9)
+    for j in range(N):
+        assert np.linalg.eigvalsh(Pf[j] - Ps[j]).min() > -1e-9 * np.abs(Pf[j]).max()
+    # a full cut: the filtered values at k (filterpy's P is symmetric to rounding; the kernel's
+    # is mirrored), and the steps after k are those of the plain RTS
+    xa, Pa, _ = smoother._run_rts(xf, Pf, xp, Pp, phi, False, lay, cut=cut, drop=np.ones(4, bool))
+    np.testing.assert_array_equal(xa[k], xf[k])
+    np.testing.assert_allclose(Pa[k], Pf[k], rtol=1e-14, atol=0)  # mirrored upper triangle
+    x0, P0 = smoother.rts_linear(xf, Pf, xp, Pp, phi)
+    np.testing.assert_allclose(xa[k + 1:], x0[k + 1:], atol=1e-12)
+
+
+def test_h1_held_stretch_cut_in_both_paths(forward):
+    """A forward pass with an H1-held stretch: the cut sits at the sample before it and conditions
+    on the two tilt components; compiled and interpreted smoothers agree."""
+    from dataclasses import replace
+
+    _, fw = forward
+    held = np.zeros(fw.t_ns.size, bool)
+    held[200:260] = True
+    f2 = replace(fw, h1_held=held)
+    cut, drop = smoother.h1_cut_masks(f2)
+    assert np.flatnonzero(cut).tolist() == [199]
+    assert drop.tolist() == [False, False] + [True] * (fw.layout.n - 2)  # spin axis z: keep x, y tilt
+    a = smoother.rts(f2)
+    b = smoother.rts(f2, reference=True)
+    np.testing.assert_allclose(a.q_gcrs_from_body, b.q_gcrs_from_body, atol=1e-9)
+    np.testing.assert_allclose(a.P / np.abs(b.P).max(), b.P / np.abs(b.P).max(), atol=1e-9)
+    plain = smoother.rts(f2, h1_cut=False)
+    assert not np.allclose(a.q_gcrs_from_body[:200], plain.q_gcrs_from_body[:200], atol=1e-12)
+    np.testing.assert_array_equal(a.q_gcrs_from_body[200:], plain.q_gcrs_from_body[200:])

@@ -291,7 +291,9 @@ class ForwardPass:
     ``q_pred/q_filt (N,4)`` q_gcrs_from_body; ``h_pred/h_filt (N,3)`` N m s; ``par_pred/par_filt
     (N,7)`` = [J kg m^2, e_gcrs nT (3), m_body A m^2 (3)]; ``P_pred/P_filt (N,n,n)``;
     ``phi (N,n,n)`` with ``phi[k]`` the transition k -> k+1 (last one unused); ``innov_nT,
-    s_pred_nT2, cusum_g (N,3)``; ``used, tripped, gated, forced (N,)``.
+    s_pred_nT2, cusum_g (N,3)``; ``used, tripped, gated, forced (N,)``; ``h1_held (N,)`` the samples
+    a spinner's H1 update used with the spin axis and field error held (tripped, not used; see
+    :func:`recon.smoother.h1_cut_masks`), or None.
     """
 
     t_ns: np.ndarray
@@ -313,6 +315,7 @@ class ForwardPass:
     tripped: np.ndarray
     gated: np.ndarray
     forced: np.ndarray
+    h1_held: np.ndarray | None = None
 
     def inertia_series(self, which: str = "filt") -> np.ndarray:
         """(N,3) inertia with the spin-axis moment replaced by the estimate."""
@@ -1285,7 +1288,9 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
                        h_filt=hf, par_filt=pf, P_pred=Pp, P_filt=Pf, phi=phi, innov_nT=innov, s_pred_nT2=S,
-                       cusum_g=g, used=used, tripped=trip, gated=gate, forced=frc)
+                       cusum_g=g, used=used, tripped=trip, gated=gate, forced=frc,
+                       h1_held=(trip & ~used) if (_deweight_on(detector, kind) and detector.deweight_hold_axis
+                                                  and kind == "spinner") else np.zeros(t.size, bool))
 
 
 def run_forward_reference(*args, **kwargs) -> ForwardPass:
@@ -1628,7 +1633,8 @@ def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndar
                        phi=cat(fb.phi, ff.phi, "phi"), innov_nT=cat(fb.innov_nT, ff.innov_nT),
                        s_pred_nT2=cat(fb.s_pred_nT2, ff.s_pred_nT2), cusum_g=cat(fb.cusum_g, ff.cusum_g),
                        used=cat(fb.used, ff.used), tripped=cat(fb.tripped, ff.tripped),
-                       gated=cat(fb.gated, ff.gated), forced=cat(fb.forced, ff.forced))
+                       gated=cat(fb.gated, ff.gated), forced=cat(fb.forced, ff.forced),
+                       h1_held=None if fb.h1_held is None or ff.h1_held is None else cat(fb.h1_held, ff.h1_held))
 
 
 def _join_smoothed(sb, sf, T: np.ndarray, whole=None):

@@ -82,11 +82,13 @@ def _chol_into(A, L, Linv, jitter):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
+def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps, cut, drop):
     """Backward pass (eq. 7.4-7.5) into the preallocated ``xs`` (= ``xf`` on entry) and ``Ps``
     (its last matrix = ``Pf[-1]``).  ``xf, xp (N, d)``: for ``manifold`` the full state rows
     ``[q(4), h(3), par(7)]``, else the linear state.  Returns the number of steps whose ``P-``
-    was not positive definite (there ``C = 0``: the filtered values are kept).
+    was not positive definite (there ``C = 0``: the filtered values are kept).  ``cut (N,)``,
+    ``drop (n,)`` bool: at a cut step the recursion conditions only on the components of
+    ``x_k+1`` not dropped (:func:`h1_cut_masks`).
 
     Per step, without heap allocation: ``X = C^T = P-^-1 (Phi P)`` by one Cholesky factorisation
     and two triangular solves on the rows of ``Phi P`` (``P`` symmetric), then
@@ -99,6 +101,7 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
     Linv = np.empty(n)
     X = np.empty((n, n))
     W = np.empty((n, n))
+    Pw = np.empty((n, n))
     d = np.empty(n)
     dx = np.empty(n)
     acc = np.empty(n)
@@ -111,10 +114,20 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
         P = Pf[k]
         Pn = Pp[k + 1]
         Sn = Ps[k + 1]
-        good = _chol_into(Pn, L, Linv, 0.0)
+        Pc = Pn
+        if cut[k]:
+            # condition on the kept components of x_k+1 only (h1_cut_masks): their block of P-,
+            # identity elsewhere, and below the dropped rows of X = C^T zeroed
+            for r in range(n):
+                for c in range(n):
+                    Pw[r, c] = 0.0 if (drop[r] or drop[c]) else Pn[r, c]
+                if drop[r]:
+                    Pw[r, r] = 1.0
+            Pc = Pw
+        good = _chol_into(Pc, L, Linv, 0.0)
         if not good:
             # rounding made P- indefinite: retry with a relative jitter, else keep the filtered value
-            good = _chol_into(Pn, L, Linv, 1e-9)
+            good = _chol_into(Pc, L, Linv, 1e-9)
         if good:
             # X = Phi P (rows), skipping the zeros of Phi
             for r in range(n):
@@ -147,6 +160,11 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
             for r in range(n):
                 for c in range(n):
                     X[r, c] = 0.0
+        if cut[k]:
+            for r in range(n):
+                if drop[r]:
+                    for c in range(n):
+                        X[r, c] = 0.0
         if manifold:
             # attitude: rotvec(q_pred^-1 ⊗ q_s) (body); the rest additive
             px, py, pz, pw = -xp[k + 1, 0], -xp[k + 1, 1], -xp[k + 1, 2], xp[k + 1, 3]
@@ -230,7 +248,7 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps):
     return nbad
 
 
-def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout, out=None):
+def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout, out=None, cut=None, drop=None):
     """Allocate the outputs with numpy (huge-page backed: fewer page faults than numba's
     allocator for ``N x n x n``) and run the compiled kernel.  Returns ``(xs, Ps, nbad)``.
     ``out``: a C-contiguous float64 array shaped like ``Pf`` (e.g. a view of a whole-pass
@@ -248,11 +266,13 @@ def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout, out=None):
                              "not overlapping the filtered covariances")
     Ps[-1] = Pf[-1]
     nbad = _rts_kernel(xf, Pf, np.ascontiguousarray(xp, float), np.ascontiguousarray(Pp, float),
-                       np.ascontiguousarray(phi, float), manifold, np.asarray(layout, np.int64), xs, Ps)
+                       np.ascontiguousarray(phi, float), manifold, np.asarray(layout, np.int64), xs, Ps,
+                       np.zeros(len(xf), np.bool_) if cut is None else np.ascontiguousarray(cut, np.bool_),
+                       np.zeros(Pf.shape[1], np.bool_) if drop is None else np.ascontiguousarray(drop, np.bool_))
     return xs, Ps, nbad
 
 
-def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout):
+def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
     """Readable numpy form of :func:`_rts_kernel` (the compiled-vs-reference test): eq. 7.4
     with a Cholesky solve, the same jitter retry, eq. 7.5 in matrix form."""
     qmul, rotvec, expq = nb_quat_mul.py_func, nb_quat_rotvec.py_func, nb_rotvec_quat.py_func
@@ -264,8 +284,12 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout):
     for k in range(N - 2, -1, -1):
         B = Pf[k] @ phi[k].T
         C = None
+        Pk1 = Pp[k + 1]
+        if cut is not None and cut[k]:
+            keep = ~np.asarray(drop, bool)
+            Pk1 = np.where(keep[:, None] & keep[None, :], Pk1, 0.0) + np.diag((~keep).astype(float))
         for jit in (0.0, 1e-9):
-            A = Pp[k + 1] + np.diag(jit * np.abs(np.diag(Pp[k + 1])) + (1e-300 if jit > 0 else 0.0))
+            A = Pk1 + np.diag(jit * np.abs(np.diag(Pk1)) + (1e-300 if jit > 0 else 0.0))
             try:
                 Lc = np.linalg.cholesky(A)
             except np.linalg.LinAlgError:
@@ -275,6 +299,8 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout):
         if C is None:
             nbad += 1
             C = np.zeros((n, n))
+        if cut is not None and cut[k]:
+            C = C * keep[None, :]
         if manifold:
             d = np.zeros(n)
             qpc = xp[k + 1, 0:4] * np.array([-1.0, -1.0, -1.0, 1.0])
@@ -328,17 +354,47 @@ def _pack(q, h, par):
     return np.ascontiguousarray(np.concatenate([q, h, par], axis=1))
 
 
-def rts(forward, reference: bool = False, out=None) -> Smoothed:
+def h1_cut_masks(forward) -> tuple:
+    """Where the backward pass conditions on the spin-axis tilt of ``x_k+1`` only, and on what.
+
+    A spinner's filter updates phase, spin rate and inertia through a long disturbance with the
+    H1 variance and holds the spin-axis direction and the field-error states (a Schmidt update,
+    ``mekf`` H1 updates).  The RTS gain (eq. 7.4) assumes optimal updates: across such a stretch it
+    moves the field-error states by the currents' size (a 400 nT current read as ~200 nT of
+    reference error, with the phase turned 0.5 deg to match, over the quiet samples before it;
+    measured on freja seed 8, 600 s).  So at the last sample before a held stretch (in the
+    filter's direction of time) the smoother conditions on the tilt of the smoothed ``x_k+1``
+    only - the held, current-free part - with the gain of that marginal, ``C = (P Phi^T)[:, tilt]
+    (P-[tilt, tilt])^-1`` and ``P^s = P + C (P^s - P-)[tilt, tilt] C^T``: an RTS step that
+    conditions on less, so its covariance stays consistent; the phase, rates, inertia and field
+    error of the stretch are not carried back across it.  freja Monte Carlo (2026-12-21): 20 x
+    600 s median 0.203 -> 0.153 deg, 12 x 1800 s pooled 0.302 -> 0.155 deg, 100 % within 3 sigma.
+    Returns ``(cut (N,) bool, drop (n,) bool)`` (cut at k: condition on the components of x_k+1
+    not dropped), or ``(None, None)`` when nothing was held."""
+    hold = forward.h1_held
+    if hold is None or not hold.any():
+        return None, None
+    lay = forward.layout
+    cut = np.zeros(hold.size, bool)
+    cut[:-1] = ~hold[:-1] & hold[1:]
+    drop = np.ones(lay.n, bool)
+    drop[[a for a in range(3) if a != lay.spin_axis]] = False
+    return cut, drop
+
+
+def rts(forward, reference: bool = False, out=None, h1_cut: bool = True) -> Smoothed:
     """Smooth a :class:`recon.mekf.ForwardPass` (thesis 7.3.1).  ``reference=True`` runs the
     readable numpy recursion :func:`_rts_reference` for the compiled-vs-reference test.
     ``out``: preallocated ``(N, n, n)`` array the smoothed covariance is written into (compiled
-    path only; :func:`recon.mekf.estimate` passes a view of a whole-pass buffer)."""
+    path only; :func:`recon.mekf.estimate` passes a view of a whole-pass buffer).  ``h1_cut``:
+    condition on the tilt only across the start of each H1-held stretch (:func:`h1_cut_masks`)."""
     lay: Layout = forward.layout
     xf = _pack(forward.q_filt, forward.h_filt, forward.par_filt)
     xp = _pack(forward.q_pred, forward.h_pred, forward.par_pred)
     kern = _rts_reference if reference else _run_rts
-    xs, Ps, nbad = kern(xf, forward.P_filt, xp, forward.P_pred, forward.phi, True, lay.as_array(),
-                        **({} if out is None or reference else {"out": out}))
+    cut, drop = (None, None) if not h1_cut else h1_cut_masks(forward)
+    kw = {} if out is None or reference else {"out": out}
+    xs, Ps, nbad = kern(xf, forward.P_filt, xp, forward.P_pred, forward.phi, True, lay.as_array(), cut=cut, drop=drop, **kw)
     if nbad:
         # a bad sample becomes a flag, not a crash: those steps keep their filtered values
         log.warning("RTS smoother: %d predicted covariances not positive definite; filtered values kept there "
