@@ -183,9 +183,10 @@ def test_freja_product_is_on_the_truth_grid(freja):
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
 
 
-# measured 0.057 deg on 2026-12-21 (x, y, z 0.009, 0.009, 0.055 deg); 0.096 deg before the fitted ring
-# current entered the reference and the spin-axis fit's covariance entered a second start (0.082 deg
-# with the second start alone)
+# measured 0.049 deg on 2026-12-21 (x, y, z 0.009, 0.009, 0.047 deg; 0.057 before the smoother
+# conditioned on the tilt only across H1-held stretches); 0.096 deg before the fitted ring current
+# entered the reference and the spin-axis fit's covariance entered a second start (0.082 deg with
+# the second start alone)
 def test_freja_total_error_rms(freja):
     s = score(_q(freja.att), _q(freja.truth))
     assert s["total_rms_deg"] <= 0.08, s
@@ -426,9 +427,11 @@ def test_freja_pass_leaving_eclipse_is_honest(tmp_path):
     to 0.03 deg up to the exit; the smoother bends the rate by up to 80 urad/s before it and puts the
     phase 0.75 deg off at a 0.10 deg sigma (83 % within 3 sigma, measured 2026-12-21).  The
     smoothed-vs-filtered consistency test (``mekf.smoother_filter_split``) adds the difference to
-    the covariance there: measured 0.46 deg total RMS, 100 % within 3 sigma."""
+    the covariance there: measured 0.46 deg total RMS, 100 % within 3 sigma.  Since the smoother
+    conditions on the tilt only across H1-held stretches (``smoother.h1_cut_masks``): 0.131 deg,
+    100 % (2026-12-21)."""
     from conftest import simulate_run_score
 
     rms, within = simulate_run_score(tmp_path, "freja", 10, 1800.0, 8.0)
     assert within >= 0.95, (rms, within)
-    assert rms <= 1.0, rms  # deg
+    assert rms <= 0.3, rms  # deg (0.46 before the H1 cut)
