@@ -292,7 +292,7 @@ class ForwardPass:
     (N,7)`` = [J kg m^2, e_gcrs nT (3), m_body A m^2 (3)]; ``P_pred/P_filt (N,n,n)``;
     ``phi (N,n,n)`` with ``phi[k]`` the transition k -> k+1 (last one unused); ``innov_nT,
     s_pred_nT2, cusum_g (N,3)``; ``used, tripped, gated, forced (N,)``; ``h1_held (N,)`` the samples
-    a spinner's H1 update used with the spin axis and field error held (tripped, not used; see
+    whose H1-variance update held a spinner's spin axis and field error (a Schmidt update; see
     :func:`recon.smoother.h1_cut_masks`), or None.
     """
 
@@ -624,7 +624,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, in
     outs = (np.empty((N, 4)), np.empty((N, 3)), np.empty((N, 7)), np.empty((N, 4)), np.empty((N, 3)),
             np.empty((N, 7)), *out, np.empty((N, 3)),
             np.empty((N, 3)), np.empty((N, 3)), np.empty(N, np.bool_), np.empty(N, np.bool_),
-            np.empty(N, np.bool_), np.empty(N, np.bool_))
+            np.empty(N, np.bool_), np.empty(N, np.bool_), np.empty(N, np.bool_))
     _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
                   *outs)
     return outs
@@ -633,7 +633,7 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, in
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
                   q_pred, h_pred, par_pred, q_filt, h_filt, par_filt, P_pred, P_filt, phi, innov, s_pred, gout,
-                  used, tripped, gated, forced):
+                  used, tripped, gated, forced, held):
     """The loop of :func:`_forward_kernel`, in the internal error-state order of
     :func:`_kernel_order` (covariances stored in the original order), without heap allocation
     per sample.  The sequential scalar updates use the Joseph form rewritten as
@@ -763,6 +763,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, iner
         tripped[k] = False
         gated[k] = False
         forced[k] = False
+        held[k] = False
         for i in range(3):
             innov[k, i] = np.nan
             s_pred[k, i] = np.nan
@@ -905,6 +906,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, iner
                     for a in range(n):
                         K[a] = v[a] / s
                     if dewt and hold_axis:
+                        held[k] = True
                         # H1-variance update of a spinner: phase, spin rate and inertia only; the
                         # spin-axis direction (tilt, transverse momentum) and the field-error
                         # states are held (a Schmidt update, exact in the Joseph form below)
@@ -979,7 +981,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
     Rm = prm[6]
     qc = nb_process_noise_diag.py_func(layout, prm[0], prm[1], prm[2], prm[3], prm[4])
     out = {k: [] for k in ("qp", "hp", "pp", "qf", "hf", "pf", "Pp", "Pf", "innov", "S", "g",
-                           "used", "trip", "gate", "forced")}
+                           "used", "trip", "gate", "forced", "held")}
     phis = np.zeros((N, n, n))
     q, h, par, P = q0.copy(), h0.copy(), par0.copy(), P0.copy()
     g = np.zeros(3)
@@ -1030,7 +1032,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
         out["qp"].append(q.copy()); out["hp"].append(h.copy()); out["pp"].append(par.copy()); out["Pp"].append(P.copy())
         res = np.full(3, np.nan)
         S = np.full(3, np.nan)
-        used = trip = gate = frc = False
+        used = trip = gate = frc = held = False
         if usable[k]:
             A = nb_dcm.py_func(q)
             zhat = A.T @ (bref[k] + par[_PE:_PE + 3])
@@ -1087,6 +1089,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                     s = hv @ P @ hv + Rk[i]
                     K = P @ hv / s
                     if dewt and prm[31] > 0.5:  # spinner H1 update: hold the axis and the field error
+                        held = True
                         for a in range(3):
                             if a != layout[4]:
                                 K[a] = K[3 + a] = 0.0
@@ -1106,7 +1109,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                 if i_m >= 0:
                     par[_PM:_PM + 3] += dx[i_m:i_m + 3]
         for key, val in (("innov", res), ("S", S), ("g", g.copy()), ("used", used), ("trip", trip),
-                         ("gate", gate), ("forced", frc), ("qf", q.copy()), ("hf", h.copy()),
+                         ("gate", gate), ("forced", frc), ("held", held), ("qf", q.copy()), ("hf", h.copy()),
                          ("pf", par.copy()), ("Pf", P.copy())):
             out[key].append(val)
         if k > block_until and np.all(g == 0.0):
@@ -1114,7 +1117,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
         k += 1
     a = {k: np.array(v) for k, v in out.items()}
     return (a["qp"], a["hp"], a["pp"], a["qf"], a["hf"], a["pf"], a["Pp"], a["Pf"], phis, a["innov"], a["S"],
-            a["g"], a["used"], a["trip"], a["gate"], a["forced"])
+            a["g"], a["used"], a["trip"], a["gate"], a["forced"], a["held"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -1285,12 +1288,10 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
                 np.ascontiguousarray(dip), use_code, gap, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
                 np.ascontiguousarray(P0, dtype=float), prm, **({} if out is None or reference else {"out": out}))
-    (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc) = outs
+    (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc, held) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
                        h_filt=hf, par_filt=pf, P_pred=Pp, P_filt=Pf, phi=phi, innov_nT=innov, s_pred_nT2=S,
-                       cusum_g=g, used=used, tripped=trip, gated=gate, forced=frc,
-                       h1_held=(trip & ~used) if (_deweight_on(detector, kind) and detector.deweight_hold_axis
-                                                  and kind == "spinner") else np.zeros(t.size, bool))
+                       cusum_g=g, used=used, tripped=trip, gated=gate, forced=frc, h1_held=held)
 
 
 def run_forward_reference(*args, **kwargs) -> ForwardPass:
