@@ -30,6 +30,7 @@ from recon.calibrate import (
     correlation_inflation,
     magnetic_latitude_weights,
     physical_parameters,
+    spin_axis_correction,
     spin_plane_alignment,
 )
 from recon.config import Magnetometer
@@ -333,6 +334,32 @@ def test_spin_plane_alignment_finds_tilt_and_xy_angle():
     g = coil_gain([1.0, 1.0, 1.0], [0.2, 0.0, 0.0])
     sa2 = spin_plane_alignment((t * 1e9).astype(np.int64), b_spin @ np.linalg.inv(g).T)
     assert sa2.xy_angle_deg == pytest.approx(89.8, abs=0.02)
+
+
+@pytest.mark.parametrize("spin_axis", [2, 0])
+def test_spin_axis_correction_undoes_a_mounting_tilt(spin_axis):
+    """A magnetometer mounted 0.4 deg off nominal on a spinner: the correction puts the measured
+    spin axis back on the principal axis to within 0.01 deg (a rotation about the spin axis is
+    unobservable and stays); without a tilt the found one is within 3 sigma of zero."""
+    rng = np.random.default_rng(3)
+    n, dt = 6000, 0.05
+    t = np.arange(n) * dt
+    e = np.zeros(3)
+    e[spin_axis] = 1.0
+    b_in = np.array([12000.0, 3000.0, -25000.0])
+    rot = R.from_rotvec([0.4, -0.3, 0.1]) * R.from_rotvec(np.outer(t, e * 2 * np.pi / 6.1))
+    b_body = rot.inv().apply(b_in)                              # principal frame, spin about axis e
+    mount = R.from_rotvec(np.radians([0.3, -0.25, 0.1]))       # nominal -> true mounting error
+    t_ns = (t * 1e9).astype(np.int64)
+    meas = mount.apply(b_body) + rng.normal(size=(n, 3)) * 0.5  # what the nominal mounting gives
+    c = spin_axis_correction(t_ns, meas, spin_axis)
+    tilt_true = np.degrees(np.arccos(mount.apply(e) @ e))
+    assert c.tilt_deg == pytest.approx(tilt_true, abs=0.01)
+    assert np.degrees(np.arccos(R.from_quat(c.q_xyzw).apply(mount.apply(e)) @ e)) < 0.01
+    c0 = spin_axis_correction(t_ns, b_body + rng.normal(size=(n, 3)) * 0.5, spin_axis)
+    assert c0.tilt_deg < 3.0 * c0.alignment.axis_sigma_deg
+    with pytest.raises(InputError, match="spin_axis"):
+        spin_axis_correction(t_ns, meas, 3)
 
 
 def test_bad_inputs_raise():

@@ -435,3 +435,35 @@ def test_freja_pass_leaving_eclipse_is_honest(tmp_path):
     rms, within = simulate_run_score(tmp_path, "freja", 10, 1800.0, 8.0)
     assert within >= 0.95, (rms, within)
     assert rms <= 0.3, rms  # deg (0.46 before the H1 cut)
+
+
+def test_freja_with_a_mounting_tilt_is_corrected(tmp_path):
+    """freja seed 1, 1800 s at 8 Hz, magnetometer mounted 0.5 deg off its nominal orientation
+    (``MagSpec.misalignment_deg``). The spin axis the data show is then 0.4 deg from the principal
+    axis, which the rigid-body model cannot follow. Without the correction the estimate was lost
+    (47 deg, 92 % of quiet samples flagged; measured 2026-12-21); with it, 0.104 deg and 100 %
+    within 3 sigma. The mounting error about the spin axis is a constant phase nobody can see, so
+    only the tilt is asserted tightly."""
+    import dataclasses
+    import json
+
+    from conftest import score_product
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+
+    sc = get("freja")
+    sc = dataclasses.replace(sc, mag=dataclasses.replace(sc.mag, misalignment_deg=0.5))
+    write_simulation(simulate(sc, seed=1, duration_s=1800.0, rate_hz=8.0), tmp_path)
+    pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml", tmp_path / "out")
+    corr = json.loads((tmp_path / "out" / "calibration.json").read_text())["spin_axis_correction"]
+    q_true = np.array(json.loads((tmp_path / "truth.json").read_text())["sensor_to_body_quat_xyzw"])
+    from scipy.spatial.transform import Rotation
+
+    tilt_true = np.degrees(np.arccos(Rotation.from_quat(q_true).apply([0, 0, 1.0])[2]))
+    assert corr["applied"] and abs(corr["tilt_deg"] - tilt_true) < 0.02, (corr, tilt_true)
+    # recon estimate --calibration reads the correction back
+    assert pipeline.load_calibration(tmp_path / "out" / "calibration.json").extra["spin_axis_correction"]["applied"]
+    rms, within = score_product(tmp_path / "out", tmp_path)
+    assert rms <= 0.3, rms  # deg
+    assert within >= 0.95, within

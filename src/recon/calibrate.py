@@ -101,6 +101,8 @@ class CalibrationOptions:
     external_field_reference: bool = True  # add that fitted field, where the fit determines it (posterior
                                         # sigma < unobservable_ratio x prior), to the reference the estimator,
                                         # the refinement and the products use (docs/validation.md)
+    spin_axis_alignment: bool = True    # spinners: tilt the sensor-to-body mounting so that the measured
+                                        # spin axis is the principal axis (thesis 7.2.1; spin_axis_correction)
     high_mlat_deg: float = 60.0         # |magnetic latitude| above which samples are down-weighted
     high_mlat_weight: float = 0.1       # their prior weight (auroral zone)
     max_samples: int = 8000             # uniform decimation above this: the reference error is correlated over
@@ -895,11 +897,13 @@ class SpinAlignment:
     xy_angle_sigma_deg: float
     n_windows: int
     rotation: np.ndarray
+    axis_sigma_deg: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         return {"spin_period_s": self.spin_period_s, "spin_axis_sensor": self.spin_axis_sensor.tolist(),
                 "z_tilt_deg": self.z_tilt_deg, "xy_angle_deg": self.xy_angle_deg,
-                "xy_angle_sigma_deg": self.xy_angle_sigma_deg, "n_windows": self.n_windows}
+                "xy_angle_sigma_deg": self.xy_angle_sigma_deg, "n_windows": self.n_windows,
+                "axis_sigma_deg": self.axis_sigma_deg}
 
 
 def spin_plane_alignment(t_ns: np.ndarray, b_sensor_nT: np.ndarray, spins_per_window: float = 4.0,
@@ -959,6 +963,10 @@ def spin_plane_alignment(t_ns: np.ndarray, b_sensor_nT: np.ndarray, spins_per_wi
     ax = ax / np.linalg.norm(ax, axis=1, keepdims=True)
     s_axis = np.median(ax, axis=0)
     s_axis /= np.linalg.norm(s_axis)
+    # 1-sigma of that direction: the windows' scatter perpendicular to it (robust), per window over sqrt(n)
+    dev = ax - (ax @ s_axis)[:, None] * s_axis[None, :]
+    axis_sig = (math.degrees(1.2533 * 1.4826 * float(np.median(np.linalg.norm(dev, axis=1))) / math.sqrt(len(ax)))
+                if len(ax) > 1 else float("nan"))
     z_tilt = math.degrees(math.acos(np.clip(s_axis[2], -1, 1)))
     ez = s_axis
     ex = np.array([1.0, 0, 0]) - ez[0] * ez
@@ -968,11 +976,58 @@ def spin_plane_alignment(t_ns: np.ndarray, b_sensor_nT: np.ndarray, spins_per_wi
     xy_sig = float(1.2533 * 1.4826 * np.median(np.abs(lags - xy)) / math.sqrt(len(lags))) if len(lags) > 1 else float("nan")
     return SpinAlignment(spin_period_s=float(1.0 / abs(f_spin)), spin_axis_sensor=s_axis, z_tilt_deg=z_tilt,
                          xy_angle_deg=xy, xy_angle_sigma_deg=xy_sig, n_windows=len(lags),
-                         rotation=np.vstack([ex, ey, ez]))
+                         rotation=np.vstack([ex, ey, ez]), axis_sigma_deg=axis_sig)
+
+
+@dataclass(frozen=True)
+class SpinAxisCorrection:
+    """Small rotation of the body-frame field that puts the measured spin axis on the body's
+    principal spin axis.  ``q_xyzw (4,)`` the correction (scalar last; ``R(q) @ b_body_nominal``);
+    ``spin_axis_body (3,)`` the measured spin axis in the nominal body frame; ``tilt_deg`` its angle
+    from the principal axis; ``alignment`` the :class:`SpinAlignment` (in the body frame with its
+    axes ordered so the spin axis is the third)."""
+
+    q_xyzw: np.ndarray
+    spin_axis_body: np.ndarray
+    tilt_deg: float
+    alignment: SpinAlignment
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"q_xyzw": self.q_xyzw.tolist(), "spin_axis_body": self.spin_axis_body.tolist(),
+                "tilt_deg": self.tilt_deg, "n_windows": self.alignment.n_windows}
+
+
+def spin_axis_correction(t_ns: np.ndarray, b_body_nT: np.ndarray, spin_axis: int,
+                         usable: np.ndarray | None = None) -> SpinAxisCorrection:
+    """The mounting tilt a spinner's own data show (thesis 7.2.1), as a body-frame rotation.
+
+    ``b_body_nT (N, 3)`` calibrated field in the nominal body frame; ``spin_axis`` the index of the
+    principal spin axis (the largest moment).  The field measured on a spinner rotates about the
+    spin axis; its spin average lies along it (:func:`spin_plane_alignment`, run with the body axes
+    reordered so that ``spin_axis`` comes last).  A magnetometer mounted 0.5 deg off its nominal
+    orientation shows the spin axis 0.5 deg from the principal axis, which the rigid-body model
+    cannot follow (a coning at the spin rate: 260 nT of innovation at 30,000 nT).  The correction
+    is the smallest rotation taking the measured axis onto the principal one; the mounting error
+    about the spin axis stays unobservable (a constant phase)."""
+    if spin_axis not in (0, 1, 2):
+        raise InputError(f"spin_axis must be 0, 1 or 2, got {spin_axis!r}")
+    order = [(spin_axis + 1) % 3, (spin_axis + 2) % 3, spin_axis]
+    sa = spin_plane_alignment(t_ns, np.asarray(b_body_nT, float)[:, order], usable=usable)
+    s = np.empty(3)
+    s[order] = sa.spin_axis_sensor
+    e = np.zeros(3)
+    e[spin_axis] = 1.0
+    axis = np.cross(s, e)
+    sin_a, cos_a = float(np.linalg.norm(axis)), float(np.clip(s @ e, -1.0, 1.0))
+    ang = math.atan2(sin_a, cos_a)
+    q = np.array([0.0, 0.0, 0.0, 1.0]) if sin_a < 1e-15 else \
+        np.concatenate([axis / sin_a * math.sin(0.5 * ang), [math.cos(0.5 * ang)]])
+    return SpinAxisCorrection(q_xyzw=q, spin_axis_body=s, tilt_deg=math.degrees(ang), alignment=sa)
 
 
 __all__ = ["CalibrationOptions", "Calibration", "calibrate_scalar", "calibrate_vector", "apply_calibration",
            "physical_parameters", "magnetic_latitude_weights", "correlation_inflation", "spin_plane_alignment",
+           "spin_axis_correction", "SpinAxisCorrection",
            "SpinAlignment", "PARAM_NAMES"]
 
 

@@ -32,6 +32,7 @@ from .calibrate import (
     calibrate_scalar,
     calibrate_vector,
     magnetic_latitude_weights,
+    spin_axis_correction,
 )
 from .config import Mission, load_mission, options_from_mapping
 from .detect import DetectorOptions
@@ -45,7 +46,7 @@ from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
 from .mekf import Estimate, EstimatorOptions, estimate
 from .orbit import Ephemeris, orbit_gcrs
-from .rotations import quat_conj, quat_rotate, quat_to_dcm
+from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm
 from .sun import shadow, sun_gcrs_km
 from .time import EOP, load_eop
 
@@ -262,8 +263,19 @@ def calibrate_stage(inp: PassInputs) -> Calibration:
                            t_ns=t, temperature_C=temp, **ext)
     if inp.mission.kind == "spinner":
         try:
-            sa = spin_plane_alignment(t, apply_calibration(cal, tm.mag_raw[idx], temp), usable=w > 0)
+            b_s = apply_calibration(cal, tm.mag_raw[idx], temp)
+            sa = spin_plane_alignment(t, b_s, usable=w > 0)
             cal.extra["spin_plane_alignment"] = sa.to_dict()
+            if opt.spin_axis_alignment:
+                sc = spin_axis_correction(t, quat_rotate(inp.mission.magnetometer.sensor_to_body, b_s),
+                                          int(np.argmax(inp.mission.inertia)), usable=w > 0)
+                # only a tilt the data show (> 3 sigma): the nominal passes' 0.002-0.004 deg are noise
+                sig = sc.alignment.axis_sigma_deg
+                applied = bool(np.isfinite(sig) and sc.tilt_deg > 3.0 * sig)
+                cal.extra["spin_axis_correction"] = {**sc.to_dict(), "axis_sigma_deg": sig, "applied": applied}
+                log.info("calibration: the measured spin axis lies %.3f +- %.3f deg from the principal axis in the "
+                         "nominal sensor-to-body mounting; %s (thesis 7.2.1)", sc.tilt_deg, sig,
+                         "the mounting is tilted by that much" if applied else "not significant, mounting kept")
         except InputError as e:
             cal = dataclasses.replace(cal, warnings=cal.warnings + (f"spin-plane alignment not possible: {e}",))
     for m in cal.warnings:
@@ -299,10 +311,23 @@ def calibration_document(inp: PassInputs, cal: Calibration, hashes: Mapping[str,
     return out
 
 
+def sensor_to_body(inp: PassInputs, cal: Calibration) -> np.ndarray:
+    """(4,) xyzw mounting the later stages use: the mission's ``sensor_to_body``, tilted by the
+    calibration's spin-axis correction when it applied one (``extra["spin_axis_correction"]``, a
+    spinner whose measured spin axis is > 3 sigma off the principal axis;
+    :func:`recon.calibrate.spin_axis_correction`)."""
+    q = np.asarray(inp.mission.magnetometer.sensor_to_body, float)
+    corr = cal.extra.get("spin_axis_correction")
+    if corr and corr.get("applied"):
+        q = quat_multiply(np.asarray(corr["q_xyzw"], float), q)
+    return q
+
+
 def body_field(inp: PassInputs, cal: Calibration) -> np.ndarray:
-    """Calibrated field in the body frame, (N, 3) nT: ``R(q_sensor_to_body) @ G @ (raw - o)``."""
+    """Calibrated field in the body frame, (N, 3) nT: ``R(q_sensor_to_body) @ G @ (raw - o)`` with
+    the mounting of :func:`sensor_to_body`."""
     b_sensor = apply_calibration(cal, inp.telemetry.mag_raw, inp.telemetry.mag_temp_C)
-    return quat_rotate(inp.mission.magnetometer.sensor_to_body, b_sensor)
+    return quat_rotate(sensor_to_body(inp, cal), b_sensor)
 
 
 def offset_cov_body_nT2(inp: PassInputs, cal: Calibration) -> np.ndarray:
@@ -316,7 +341,7 @@ def offset_cov_body_nT2(inp: PassInputs, cal: Calibration) -> np.ndarray:
         c_o = np.asarray(cal.covariance, float)[np.ix_(ix, ix)]
     else:
         c_o = np.diag(np.asarray(cal.offset_sigma, float) ** 2)
-    m = quat_to_dcm(inp.mission.magnetometer.sensor_to_body) @ np.asarray(cal.gain, float)
+    m = quat_to_dcm(sensor_to_body(inp, cal)) @ np.asarray(cal.gain, float)
     return m @ c_o @ m.T
 
 
@@ -506,6 +531,7 @@ def refine_stage(inp: PassInputs, est: Estimate, scalar: Calibration) -> Calibra
     w = np.where(use, 1.0, 0.0)
     prior = dataclasses.replace(
         inp.mission.magnetometer,
+        sensor_to_body_quat_xyzw=tuple(float(x) for x in sensor_to_body(inp, scalar)),
         gain_nT_per_unit=tuple(tuple(float(x) for x in r) for r in scalar.gain),
         offset_units=tuple(float(x) for x in scalar.offset),
     )
@@ -802,7 +828,8 @@ def load_calibration(path: str | Path) -> Calibration:
         else np.asarray(d["offset_temp_coeff_sigma_units_per_C"], float),
         temp_ref_C=d.get("temp_ref_C"),
         extra={"loaded_from": str(p),
-               **{k: dict(d[k]) for k in ("external_field_nT", "external_field_sigma_nT", "external_field_observable")
+               **{k: dict(d[k]) for k in ("external_field_nT", "external_field_sigma_nT", "external_field_observable",
+                                          "spin_axis_correction")
                   if d.get(k)}},
     )
 
