@@ -578,3 +578,22 @@ def test_pointer_starts_where_the_field_is_off_the_vertical():
     assert mekf.quiet_start_index(t, b[::-1].copy(), r, use, opts, mlat, min_field_from_vertical_deg=20.0) == 0
     with pytest.raises(ValueError, match="pointer_start_field_deg"):
         mekf.EstimatorOptions(pointer_start_field_deg=-1.0)
+
+
+@pytest.mark.parametrize("kind", ["spinner", "free"])
+def test_mounting_sigma_enters_the_reported_covariance(kind):
+    """``[estimator] mounting_sigma_deg``: its variance is added to the reported attitude covariance,
+    about a spinner's spin axis only (its tilt is measured) and on every axis otherwise; the
+    attitude itself does not move."""
+    d = synth_spinner(duration_s=60.0, rate_hz=4.0, seed=3)
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0])
+    a = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, kind, 1.5, **kw)
+    b = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, kind, 1.5,
+                      options=mekf.EstimatorOptions(mounting_sigma_deg=0.5), **kw)
+    np.testing.assert_array_equal(a.q_gcrs_from_body, b.q_gcrs_from_body)
+    v = np.radians(0.5) ** 2  # rad^2
+    add = np.diag([0.0, 0.0, v]) if kind == "spinner" else np.eye(3) * v  # INERTIA's largest moment is z
+    np.testing.assert_allclose(b.attitude_cov_rad2 - a.attitude_cov_rad2, np.broadcast_to(add, a.attitude_cov_rad2.shape),
+                               rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="mounting_sigma_deg"):
+        mekf.EstimatorOptions(mounting_sigma_deg=-1.0)

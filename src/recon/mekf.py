@@ -160,6 +160,11 @@ class EstimatorOptions:
     consider_bias_min_nT: float = 3.0         # calibration offset directions with a 1-sigma above this (field
                                               # equivalent) are propagated into the attitude covariance
                                               # (consider analysis by central differences)
+    mounting_sigma_deg: float = 0.0           # 1-sigma per axis of the magnetometer mounting (the mission's
+                                              # sensor_to_body) the user knows: a constant rotation of the body
+                                              # frame no magnetometer-only estimate sees, added to the reported
+                                              # covariance (a spinner: about the spin axis only, its tilt is
+                                              # measured by the calibration's spin-axis correction)
 
     def __post_init__(self) -> None:
         if self.inertia_state not in ("auto", "on", "off"):
@@ -177,7 +182,8 @@ class EstimatorOptions:
         for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT", "initial_auroral_sigma_nT",
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
                      "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s",
-                     "linearisation_variance", "linearisation_cap_deg", "pointer_start_field_deg"):
+                     "linearisation_variance", "linearisation_cap_deg", "pointer_start_field_deg",
+                     "mounting_sigma_deg"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -1942,6 +1948,16 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 notes.append(f"undetected field-aligned currents ({options.auroral_consider_nT:.0f} nT perpendicular to B "
                             f"in the auroral zone) move the attitude by {', '.join(moved)} deg RMS: added to the "
                             "reported covariance")
+        if options.mounting_sigma_deg > 0:
+            v = math.radians(options.mounting_sigma_deg) ** 2
+            m = np.eye(3) * v
+            if kind == "spinner":
+                m = np.zeros((3, 3))
+                m[lay.spin_axis, lay.spin_axis] = v
+            extra += m[None, :, :]
+            notes.append(f"magnetometer mounting known to {options.mounting_sigma_deg:g} deg ("
+                         + ("about the spin axis; its tilt is measured" if kind == "spinner" else "every axis")
+                         + "): added to the reported covariance")
         if field_bias_cov_body_nT2 is not None:
             cb = np.asarray(field_bias_cov_body_nT2, float)
             lam, vec = np.linalg.eigh(0.5 * (cb + cb.T))
