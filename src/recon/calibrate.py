@@ -994,7 +994,8 @@ class SpinAxisCorrection:
 
     def to_dict(self) -> dict[str, Any]:
         return {"q_xyzw": self.q_xyzw.tolist(), "spin_axis_body": self.spin_axis_body.tolist(),
-                "tilt_deg": self.tilt_deg, "n_windows": self.alignment.n_windows}
+                "tilt_deg": self.tilt_deg, "axis_sigma_deg": self.alignment.axis_sigma_deg,
+                "n_windows": self.alignment.n_windows}
 
 
 def spin_axis_correction(t_ns: np.ndarray, b_body_nT: np.ndarray, spin_axis: int,

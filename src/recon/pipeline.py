@@ -272,7 +272,7 @@ def calibrate_stage(inp: PassInputs) -> Calibration:
                 # only a tilt the data show (> 3 sigma): the nominal passes' 0.002-0.004 deg are noise
                 sig = sc.alignment.axis_sigma_deg
                 applied = bool(np.isfinite(sig) and sc.tilt_deg > 3.0 * sig)
-                cal.extra["spin_axis_correction"] = {**sc.to_dict(), "axis_sigma_deg": sig, "applied": applied}
+                cal.extra["spin_axis_correction"] = {**sc.to_dict(), "applied": applied}
                 log.info("calibration: the measured spin axis lies %.3f +- %.3f deg from the principal axis in the "
                          "nominal sensor-to-body mounting; %s (thesis 7.2.1)", sc.tilt_deg, sig,
                          "the mounting is tilted by that much" if applied else "not significant, mounting kept")
