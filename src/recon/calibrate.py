@@ -98,6 +98,7 @@ class CalibrationOptions:
     poor_offset_sigma_nT: float = 3.0   # ... and above this field-equivalent 1-sigma
     prior_external_sigma_nT: float = 50.0  # prior 1-sigma of each external-field (nuisance) coefficient
     external_field: bool = True         # fit a uniform field along the dipole axis (ring current), CLI
+    hold_unobservable_external: bool = True  # refit with an unobservable external-field term held at 0 nT
     external_field_reference: bool = True  # add that fitted field, where the fit determines it (posterior
                                         # sigma < unobservable_ratio x prior), to the reference the estimator,
                                         # the refinement and the products use (docs/validation.md)
@@ -669,6 +670,7 @@ def calibrate_scalar(
                                "field and the prior gain/offset in mission.toml")
     used = wt > 0
     n_used = int(used.sum())
+    info_j = info
     info_data, em = info["info"], info["em"]
     f_infl = em["f"]
     cov = np.linalg.inv(info_data + np.diag(1.0 / prior_sig ** 2))
@@ -678,6 +680,28 @@ def calibrate_scalar(
     psig_res = np.sqrt(np.diag(np.linalg.inv(info["info_residual_model"] + np.diag(1.0 / prior_sig ** 2))))
     ratio = psig / prior_sig
     observable = tuple(bool(x) for x in ratio < opt.unobservable_ratio)
+    # An external-field term the data leave unobservable is held at its prior mean by a refit.  The
+    # steps weigh the data with the residual-based error model, under which a short pass's
+    # structured reference error pulls the ring current along its near-degeneracy with the common
+    # scale, far beyond its prior (freja 600 s seed 1: -158 nT and +0.82 % x/y gains at a 0.24 %
+    # sigma; with the spin axis 40-60 deg from the Sun, seed 2: -410 nT, +0.68 % at 0.11 %).  The
+    # joint fit's covariance is kept: it carries that term's prior uncertainty into the gains.
+    held = [model.k0 + i for i in range(nk) if not observable[model.k0 + i]]
+    if held and opt.hold_unobservable_external:
+        sig_h = prior_sig.copy()
+        sig_h[held] *= 1e-6
+        x_h = p.copy()
+        x_h[held] = p0[held]
+        p_j = p
+        p, info = _gn_irls(model, p0, sig_h, w_u, t_u, opt, x0=x_h)
+        if not np.all(np.isfinite(p)):
+            p, info = p_j, info_j
+        r, wt, sigma = info["r"], info["wt"], info["sigma"]
+        used = wt > 0
+        n_used = int(used.sum())
+        warnings.append("external field " + ", ".join(f"{names[i]} ({p_j[i]:+.0f} nT in the joint fit)" for i in held)
+                        + " not observable on this pass: held at its prior mean, its prior sigma kept in the "
+                        "gain and offset uncertainty")
     for nm, rr, ob in zip(names, ratio, observable):
         if not ob:
             warnings.append(f"{nm} is not observable from the field magnitude with this geometry "
