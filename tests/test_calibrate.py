@@ -362,6 +362,29 @@ def test_spin_axis_correction_undoes_a_mounting_tilt(spin_axis):
         spin_axis_correction(t_ns, meas, 3)
 
 
+@pytest.mark.parametrize("seed", [0, 3])
+def test_unobservable_ring_current_is_held_at_its_prior_mean(seed):
+    """A 10-minute spinner pass cannot tell a uniform external field along the dipole axis from a
+    common scale: the term is reported unobservable, refitted at its prior mean (0 nT) - the
+    gains and offsets then equal a fit without that regressor - and the joint fit's covariance
+    (which carries the term's 50 nT prior into the scales) is what is reported."""
+    d = synthetic_pass("spinner", n=600, dt=1.0, seed=seed, aurora=False)
+    b_in = d["rot"].apply(d["b_model_sensor"])
+    proj = (b_in @ np.array([0.0, 0.0, -1.0])) / np.linalg.norm(b_in, axis=1)
+    kw = dict(t_ns=d["t_ns"], nuisance=proj[:, None], nuisance_names=("ring_current_nT",))
+    held = calibrate_scalar(d["raw"], d["bref"], None, PRIOR, **kw)
+    joint = calibrate_scalar(d["raw"], d["bref"], None, PRIOR, options=CalibrationOptions(hold_unobservable_external=False), **kw)
+    without = calibrate_scalar(d["raw"], d["bref"], None, PRIOR, t_ns=d["t_ns"])
+    assert held.extra["external_field_observable"] == {"ring_current_nT": False}
+    assert abs(held.extra["external_field_nT"]["ring_current_nT"]) < 1e-6           # nT
+    assert abs(joint.extra["external_field_nT"]["ring_current_nT"]) > 1.0           # the joint fit moved it
+    assert any("held at its prior mean" in w for w in held.warnings)
+    assert np.allclose(held.scale_sigma, joint.scale_sigma, rtol=1e-3)   # the same covariance (Jacobian at the new gain)
+    assert np.all(held.scale_sigma[:2] > 1.2 * without.scale_sigma[:2])  # spin-plane scales: the common-scale degeneracy
+    e = errors(held, d)
+    assert np.all(np.abs(e["scale_rel"]) < N_SIGMA * e["scale_sig_rel"]), e
+
+
 def test_bad_inputs_raise():
     d = synthetic_pass("tumble", n=200, seed=0)
     with pytest.raises(InputError, match=r"mag_raw must have shape \(N, 3\)"):
