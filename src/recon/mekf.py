@@ -407,21 +407,21 @@ def linearisation_variance_nT2(zhat, P, out):
     fraction of a degree (0.5 nT at 0.3 deg in a 40000 nT field), it keeps a filter that starts
     degrees off from collapsing its covariance on linearised updates that are wrong by more
     than the noise (150 nT at 5 deg)."""
-    MP = np.empty((3, 3))
+    # M_i P = 0.5 (e_i u^T + zhat P[i, :]) - zhat_i P with u = P zhat (P symmetric): element by
+    # element, without a work array (this runs at every sample)
+    u0 = zhat[0] * P[0, 0] + zhat[1] * P[1, 0] + zhat[2] * P[2, 0]
+    u1 = zhat[0] * P[0, 1] + zhat[1] * P[1, 1] + zhat[2] * P[2, 1]
+    u2 = zhat[0] * P[0, 2] + zhat[1] * P[1, 2] + zhat[2] * P[2, 2]
     for i in range(3):
-        for a in range(3):
-            for b in range(3):
-                acc = 0.0
-                for c in range(3):
-                    m = 0.5 * ((zhat[c] if a == i else 0.0) + (zhat[a] if c == i else 0.0))
-                    if a == c:
-                        m -= zhat[i]
-                    acc += m * P[c, b]
-                MP[a, b] = acc
+        zi = zhat[i]
         tr = 0.0
         for a in range(3):
             for b in range(3):
-                tr += MP[a, b] * MP[b, a]
+                ub = u0 if b == 0 else (u1 if b == 1 else u2)
+                ua = u0 if a == 0 else (u1 if a == 1 else u2)
+                mab = 0.5 * ((ub if a == i else 0.0) + zhat[a] * P[i, b]) - zi * P[a, b]
+                mba = 0.5 * ((ua if b == i else 0.0) + zhat[b] * P[i, a]) - zi * P[b, a]
+                tr += mab * mba
         out[i] = 0.5 * tr
 
 
