@@ -156,7 +156,9 @@ def test_discretisation_against_van_loan():
 def test_process_noise_layout():
     lay = make_layout(True, True, True, spin_axis=2)
     qd = nb_process_noise_diag(lay.as_array(), 1.0, 2.0, 3.0, 4.0, 5.0)
-    assert qd.tolist() == [1, 1, 1, 2, 2, 2, 3, 4, 4, 4, 5, 5, 5]
+    # [attitude, momentum, inertia, dipole, field error]: the compiled filter's internal order
+    assert (lay.i_j, lay.i_m, lay.i_e, lay.n) == (6, 7, 10, 13)
+    assert qd.tolist() == [1, 1, 1, 2, 2, 2, 3, 5, 5, 5, 4, 4, 4]
 
 
 def test_inertia_torque_psd_matches_monte_carlo_of_inertia_errors():
