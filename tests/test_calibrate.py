@@ -365,9 +365,9 @@ def test_spin_axis_correction_undoes_a_mounting_tilt(spin_axis):
 @pytest.mark.parametrize("seed", [0, 3])
 def test_unobservable_ring_current_is_held_at_its_prior_mean(seed):
     """A 10-minute spinner pass cannot tell a uniform external field along the dipole axis from a
-    common scale: the term is reported unobservable, refitted at its prior mean (0 nT) - the
-    gains and offsets then equal a fit without that regressor - and the joint fit's covariance
-    (which carries the term's 50 nT prior into the scales) is what is reported."""
+    common scale: the term is reported unobservable and refitted at its prior mean (0 nT), and
+    the joint fit's covariance (which carries the term's 50 nT prior into the scales, so they are
+    less certain than in a fit without the regressor) is what is reported."""
     d = synthetic_pass("spinner", n=600, dt=1.0, seed=seed, aurora=False)
     b_in = d["rot"].apply(d["b_model_sensor"])
     proj = (b_in @ np.array([0.0, 0.0, -1.0])) / np.linalg.norm(b_in, axis=1)

@@ -95,7 +95,7 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps, cut, drop):
     ``P^s = P + X^T ((P^s_k+1 - P-_k+1) X)`` on the upper triangle (mirrored, so exactly
     symmetric).  The three ``n^3`` products go to BLAS (``np.dot`` into preallocated outputs):
     at ``n = 10-13`` dgemm is ~3x the hand-written loops, whose short rows do not vectorise
-    (bench_filter 2026-12-21: smoother 2.8 -> 1.9 us/step at n = 10)."""
+    (kernel A/B 2026-12-21: 2.8 -> 1.9 us/step at n = 10)."""
     N = xf.shape[0]
     n = Pf.shape[1]
     L = np.zeros((n, n))
