@@ -700,10 +700,10 @@ def calibrate_scalar(
         used = wt > 0
         n_used = int(used.sum())
         warnings.append("external field " + ", ".join(f"{names[i]} ({p_j[i]:+.0f} nT in the joint fit)" for i in held)
-                        + " not observable on this pass: held at its prior mean, its prior sigma kept in the "
-                        "gain and offset uncertainty")
-    for nm, rr, ob in zip(names, ratio, observable):
-        if not ob:
+                        + f" not observable on this pass (posterior sigma {', '.join(f'{ratio[i]:.0%}' for i in held)} of "
+                        "the prior): held at its prior mean, its prior sigma kept in the gain and offset uncertainty")
+    for i, (nm, rr, ob) in enumerate(zip(names, ratio, observable)):
+        if not ob and not (held and opt.hold_unobservable_external and i in held):  # those: the message above
             warnings.append(f"{nm} is not observable from the field magnitude with this geometry "
                             f"(posterior sigma {rr:.0%} of the prior): held near its prior value")
     dsc = prior_sig[:, None] * info_data * prior_sig[None, :]
