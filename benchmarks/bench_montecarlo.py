@@ -66,21 +66,21 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     t0 = time.perf_counter()
     write_simulation(simulate(scenario, seed=seed, duration_s=duration_s, rate_hz=rate_hz), d)
     captured = []
-    real = pipeline.estimate
+    real = pipeline.estimate_stage
 
     def spy(*a, **k):
         est = real(*a, **k)
         captured.append(est)
         return est
 
-    pipeline.estimate = spy
+    pipeline.estimate_stage = spy
     t1 = time.perf_counter()
     try:
         res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
     except Exception as e:  # noqa: BLE001 - a failed seed is a result to count, not a crash
         return {"scenario": scenario, "seed": seed, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
     finally:
-        pipeline.estimate = real
+        pipeline.estimate_stage = real
     t2 = time.perf_counter()
     a = pq.read_table(res.attitude_path).to_pydict()
     tr = pq.read_table(d / "truth.parquet")

@@ -1,7 +1,7 @@
 """``recon run`` on one day of 1 Hz telemetry, stage by stage (issue 5 target: < 5 s in total).
 
 Run: ``.venv/bin/python benchmarks/bench_run_day.py [--scenario orsted] [--duration-s 86400]
-[--rate-hz 1] [--seed 1] [--repeat 2] [--no-process]``.
+[--rate-hz 1] [--seed 1] [--repeat 2] [--no-process] [--block-max-s 4]``.
 
 1. Simulates the pass (``recon.sim``; not timed against the target) and writes the contract files.
 2. Warms up (numba compilation / cache load) on the first 10 minutes of the same pass, so the
@@ -117,6 +117,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=2, help="in-process runs (best is reported)")
     ap.add_argument("--no-process", action="store_true", help="skip the `recon run` subprocess timing")
     ap.add_argument("--keep", type=Path, default=None, help="keep the simulated pass and products here")
+    ap.add_argument("--block-max-s", type=float, default=None,
+                    help="set [estimator] block_max_s in the mission (the quick-look block means, recon.blocks)")
     args = ap.parse_args(argv)
 
     import logging
@@ -126,6 +128,10 @@ def main(argv=None) -> int:
     root = args.keep or Path(tmp.name)
     d = root / "pass"
     sim_s = _simulate(args.scenario, args.seed, args.duration_s, args.rate_hz, d)
+    if args.block_max_s is not None:
+        mission = d / "mission.toml"
+        mission.write_text(mission.read_text() + f"\n[estimator]\nblock_max_s = {args.block_max_s!r}\n")
+        print(f"[estimator] block_max_s = {args.block_max_s:g} (block means; recon.blocks)")
     import pyarrow.parquet as pq
 
     n = pq.read_metadata(d / "telemetry.parquet").num_rows

@@ -69,7 +69,7 @@ def _run_scenario(root: Path, scenario: str, seed: int, **kw) -> Scored:
     d = root / f"{scenario}-{seed}"
     write_simulation(simulate(scenario, seed=seed, **kw), d)
     captured = []
-    real = pipeline.estimate
+    real = pipeline.estimate_stage
 
     def spy(*a, **k):
         est = real(*a, **k)
@@ -77,7 +77,7 @@ def _run_scenario(root: Path, scenario: str, seed: int, **kw) -> Scored:
         return est
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline, "estimate", spy)
+        mp.setattr(pipeline, "estimate_stage", spy)
         res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
     return Scored(dir=d, att=_columns(res.attitude_path), truth=_columns(d / "truth.parquet"),
                   truth_json=json.loads((d / "truth.json").read_text()),

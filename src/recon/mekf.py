@@ -165,6 +165,12 @@ class EstimatorOptions:
                                               # frame no magnetometer-only estimate sees, added to the reported
                                               # covariance (a spinner: about the spin axis only, its tilt is
                                               # measured by the calibration's spin-axis correction)
+    block_max_s: float = 0.0                  # > 0, a quick look: a slowly turning body's filter runs on means of
+                                              # consecutive samples up to this long (recon.blocks). Off by default:
+                                              # orsted, 30 seeds at 1 Hz, 4 s means: a day 1.8x faster, median
+                                              # 0.85 -> 0.89 deg, one seed lost (honest sigma); the field-error
+                                              # states' ~1 s time constant is shorter than a mean
+    block_tol_nT: float = 0.5                 # ... as long as a mean's second-order error stays below this
 
     def __post_init__(self) -> None:
         if self.inertia_state not in ("auto", "on", "off"):
@@ -183,7 +189,7 @@ class EstimatorOptions:
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
                      "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s",
                      "linearisation_variance", "linearisation_cap_deg", "pointer_start_field_deg",
-                     "mounting_sigma_deg"):
+                     "mounting_sigma_deg", "block_max_s", "block_tol_nT"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -611,8 +617,8 @@ def _store_perm(dst, src, ip, ident):
                 dst[i, j] = src[a, ip[j]]
 
 
-def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
-                    out=None):
+def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0,
+                    prm, out=None):
     """Compiled forward pass (same algorithm as :func:`_reference_kernel`).  The per-sample
     outputs are allocated here with numpy, which backs large arrays with huge pages (half the
     page-fault cost of numba's allocator at ``N ~ 1e5``), then filled by :func:`_forward_loop`.
@@ -631,13 +637,13 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, in
             np.empty((N, 7)), *out, np.empty((N, 3)),
             np.empty((N, 3)), np.empty((N, 3)), np.empty(N, np.bool_), np.empty(N, np.bool_),
             np.empty(N, np.bool_), np.empty(N, np.bool_), np.empty(N, np.bool_))
-    _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+    _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0, prm,
                   *outs)
     return outs
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm,
+def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0, prm,
                   q_pred, h_pred, par_pred, q_filt, h_filt, par_filt, P_pred, P_filt, phi, innov, s_pred, gout,
                   used, tripped, gated, forced, held):
     """The loop of :func:`_forward_kernel`, in the internal error-state order of
@@ -799,7 +805,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, iner
                     Rnl[i] = min(Rnl[i], prm[33] * (zz + 3.0 * zhat[i] * zhat[i]) / 4.0)
             for i in range(3):
                 res[i] = z[k, i] - zhat[i]
-                Rk[i] = Rm + prm[32] * Rnl[i]
+                Rk[i] = (Rm + prm[32] * Rnl[i]) * rs[k]
                 acc = 0.0
                 for aa in range(nh):
                     a = hc[aa]
@@ -820,19 +826,19 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, iner
                 if prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]:
                     dewt = True
                     for i in range(3):
-                        Rk[i] = Rm + prm[32] * Rnl[i] + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
+                        Rk[i] = (Rm + prm[32] * Rnl[i]) * rs[k] + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
             elif det_on and t_s[k] - t_det0 >= prm[12]:
                 trip = False
                 gate = False
                 for i in range(3):
                     # the test asks whether this one innovation is consistent: its scatter, i.e.
                     # R with the per-sample white level, not the rate-scaled one of the update
-                    s0 = max(S[i] - prm[34], prm[14])
+                    s0 = max(S[i] - prm[34] * rs[k], prm[14])
                     llr = llr0 + 0.5 * res[i] * res[i] * (1.0 / s0 - 1.0 / (s0 * prm[15]))
                     g[i] = min(max(0.0, g[i] + llr), prm[17])
                     if g[i] > prm[16]:
                         trip = True
-                    if abs(res[i]) > prm[13] * np.sqrt(S[i] - prm[34]):
+                    if abs(res[i]) > prm[13] * np.sqrt(S[i] - prm[34] * rs[k]):
                         gate = True
                 if trip and not prev_trip and t_s[k] - (t_s[0] if snap_k < 0 else t_s[snap_k]) <= prm[20]:
                     # alarm onset: the samples since the change point were already absorbed;
@@ -867,7 +873,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, iner
                     dewt = True
                     last_used_t = t_s[k]
                     for i in range(3):
-                        Rk[i] = Rm + prm[32] * Rnl[i] + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
+                        Rk[i] = (Rm + prm[32] * Rnl[i]) * rs[k] + prm[27] * max(max(S[i], prm[14]) * prm[15], res[i] * res[i])
                 if not use and not dewt and t_s[k] - last_used_t > prm[18]:
                     # persistent rejection: the filter, not the field, is wrong; resume
                     use = True
@@ -973,7 +979,7 @@ def _linearisation_variance_reference(zhat, Pa):
     return out
 
 
-def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, inertia0, layout, q0, h0, par0, P0, prm):
+def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0, prm):
     """Readable numpy version of :func:`_forward_kernel`; physics from the dynamics kernels'
     interpreted ``py_func``."""
     jac = nb_error_jacobian.py_func
@@ -1047,8 +1053,8 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             if i_e >= 0:
                 H[:, i_e:i_e + 3] = A.T
             res = z[k] - zhat
-            Rk = Rm + prm[32] * np.minimum(_linearisation_variance_reference(zhat, P[0:3, 0:3]),
-                                           prm[33] * (zhat @ zhat + 3.0 * zhat**2) / 4.0)
+            Rk = (Rm + prm[32] * np.minimum(_linearisation_variance_reference(zhat, P[0:3, 0:3]),
+                                            prm[33] * (zhat @ zhat + 3.0 * zhat**2) / 4.0)) * rs[k]
             S = np.einsum("ia,ab,ib->i", H, P, H) + Rk
             dewt = False
             use = True
@@ -1063,11 +1069,11 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                 if long_trip:
                     dewt, Rk = True, h1_variance()
             elif prm[11] > 0.5 and t_s[k] - t_det0 >= prm[12]:
-                s0 = np.maximum(S - prm[34], prm[14])
+                s0 = np.maximum(S - prm[34] * rs[k], prm[14])
                 s1 = s0 * prm[15]
                 g = np.minimum(np.maximum(0.0, g + np.log(np.sqrt(s0 / s1)) + res**2 / (2 * s0) - res**2 / (2 * s1)), prm[17])
                 trip = bool(np.any(g > prm[16]))
-                gate = bool(np.any(np.abs(res) > prm[13] * np.sqrt(S - prm[34])))
+                gate = bool(np.any(np.abs(res) > prm[13] * np.sqrt(S - prm[34] * rs[k])))
                 t_snap = t_s[0] if snap[0] < 0 else t_s[snap[0]]
                 if trip and not prev_trip and t_s[k] - t_snap <= prm[20]:
                     prev_trip = True
@@ -1236,7 +1242,8 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
                 layout: Layout | None = None, kind: str = "free", noise_nT: float = 1.0,
                 options: EstimatorOptions = EstimatorOptions(), detector: DetectorOptions = DetectorOptions(),
                 dipole_Am2=None, par0=None, reference: bool = False, field_var_extra_nT2=None,
-                inertia_walk=None, mag_lat_deg=None, flagged=None, out=None) -> ForwardPass:
+                inertia_walk=None, mag_lat_deg=None, flagged=None, out=None, r_scale=None,
+                rate_hz: float | None = None) -> ForwardPass:
     """Forward MEKF pass over ``N`` samples.
 
     Inputs: ``t_ns (N,)`` int64 UTC ns; ``b_body_meas_nT (N,3)`` calibrated field, body;
@@ -1252,6 +1259,10 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     used; with ``deweight`` an H1-variance update, for a spinner on phase and rate only).
     ``out``: ``(P_pred, P_filt, phi)`` preallocated ``(N, n, n)`` arrays the pass writes into
     (compiled path only; :func:`estimate` passes views of whole-pass buffers).
+    ``r_scale (N,)`` multiplies each step's measurement variance (sensor noise, white reference
+    error and the linearisation term, each modelled independent from sample to sample): ``1/n``
+    for a step that is the mean of ``n`` samples (:mod:`recon.blocks`);
+    ``rate_hz`` the sample rate that variance belongs to (default: the rate of ``t_ns``).
     """
     t, z, bref, r, ecl, use, inr, dip = _check_inputs(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km,
                                                       eclipse, usable, inertia_kgm2, dipole_Am2)
@@ -1279,7 +1290,14 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     ve = field_error_variance_nT2(bref, r, options, mag_lat_deg)
     if field_var_extra_nT2 is not None:
         ve = ve + np.asarray(field_var_extra_nT2, float)
-    rate_hz = 1.0 / max(float(np.median(np.diff(t_s))), 1e-9) if t_s.size > 1 else 1.0
+    if rate_hz is None:
+        rate_hz = 1.0 / max(float(np.median(np.diff(t_s))), 1e-9) if t_s.size > 1 else 1.0
+    if r_scale is None:
+        rs = np.ones(t.size)
+    else:
+        rs = np.ascontiguousarray(r_scale, dtype=float)
+        if rs.shape != (t.size,) or not np.all(rs > 0):
+            raise InputError(f"r_scale must be ({t.size},) positive numbers (1/samples averaged per step)")
     prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind, rate_hz)
     kern = _reference_kernel if reference else _forward_kernel
     use_code = use.astype(np.int8)  # 0 unusable, 1 usable, 2 usable but flagged disturbed
@@ -1292,7 +1310,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     gap = np.zeros(t.size, np.int8)  # 1: the sample ends a data gap longer than detector.gap_reset_s
     gap[1:] = np.diff(t_s) > detector.gap_reset_s
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
-                np.ascontiguousarray(dip), use_code, gap, transition, jq, ve, inr.copy(), lay.as_array(), q0, h0, par0,
+                np.ascontiguousarray(dip), use_code, gap, transition, jq, ve, rs, inr.copy(), lay.as_array(), q0, h0, par0,
                 np.ascontiguousarray(P0, dtype=float), prm, **({} if out is None or reference else {"out": out}))
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc, held) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
@@ -1379,7 +1397,7 @@ class Estimate:
             return self, None
         bufs = (fw.P_pred, fw.P_filt, fw.phi, sm.P)
         try:
-            bufs = _check_buffers(bufs, self.t_ns.size, fw.layout.n)
+            bufs = _check_buffers(bufs, fw.t_ns.size, fw.layout.n)  # the filter's steps (block means: fewer)
         except ValueError:
             bufs = None
         if bufs is not None and len({a.ctypes.data for a in bufs}) < 4:
@@ -1509,12 +1527,14 @@ def perpendicular_attitude_variance_nT2(P_att_rad2: np.ndarray, b_body_nT: np.nd
     return np.maximum(bn2 * np.trace(P, axis1=1, axis2=2) - np.einsum("ni,nij,nj->n", b, P, b), 0.0)
 
 
-def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None):
+def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None, r_scale=None, rate_hz=None):
     """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
     extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
     first pass that lost lock is no basis for excluding data).  Then, inside ``zone (N,)`` (the
     auroral zone), crossings found by their current-sheet edges (:func:`recon.detect.step_crossings`
-    on the perpendicular residual): bounded by the edges seen, they may be longer."""
+    on the perpendicular residual): bounded by the edges seen, they may be longer.
+    ``r_scale (N,)``/``rate_hz``: as in :func:`run_forward` (steps that are means of samples)."""
+    rs = np.ones(t.size) if r_scale is None else np.asarray(r_scale, float)
     bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
     res = z - bmod
     an = _detect.perpendicular_anomaly_nT(t, np.where(use[:, None], res, np.nan), bmod, detector.anomaly_window_s)
@@ -1522,7 +1542,7 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
     # (two perpendicular components) and the smoothed attitude error's part perpendicular to the
     # field, var(dtheta x b) summed over both = |b|^2 (tr P - u^T P u), u = b/|b|: a rotation about
     # the field moves nothing (a pointer's yaw sigma is degrees where the field lies along the boom)
-    sig = np.sqrt(2.0 * (noise_nT**2 + options.ref_white_nT**2)
+    sig = np.sqrt(2.0 * (noise_nT**2 + options.ref_white_nT**2) * rs
                   + perpendicular_attitude_variance_nT2(sm.P[:, 0:3, 0:3], bmod))
     lim = np.maximum(detector.anomaly_floor_nT, detector.anomaly_sigma * sig)
     cus = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
@@ -1532,12 +1552,16 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
             flagged[(t >= a) & (t <= b)] = False
     if zone is not None and np.any(zone):
         perp = _detect.perpendicular_part_nT(res, bmod)
-        step = _detect.step_statistic_nT(t, perp, use, detector.step_window_s)
+        dt = max(abs(float(np.median(np.diff(t))) * 1e-9), 1e-9) if t.size > 1 else 1.0
+        # at least 3 samples a side at 1 Hz; 2 when a window holds only 2-3 steps (block means)
+        step = _detect.step_statistic_nT(t, perp, use, detector.step_window_s,
+                                         min_side=min(3, max(2, int(0.3 * detector.step_window_s / dt))))
         # noise of the step: 1.5^2 x 2 + 0.5^2 x 2 = 5 means of n samples, two perpendicular
         # components, each sample with the filter's white variance at this rate
-        dt = max(abs(float(np.median(np.diff(t))) * 1e-9), 1e-9) if t.size > 1 else 1.0
         n_side = max(detector.step_window_s / dt, 1.0)
-        s_step = math.sqrt(10.0 * (noise_nT**2 + white_reference_variance_nT2(options, 1.0 / dt)) / n_side)
+        rate = 1.0 / dt if rate_hz is None else rate_hz
+        s_step = math.sqrt(10.0 * (noise_nT**2 + white_reference_variance_nT2(options, rate)) * float(np.median(rs))
+                           / n_side)
         lim = max(detector.step_threshold_nT, 8.0 * s_step)
         flagged |= _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s) & use
     return flagged
@@ -1690,7 +1714,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
-             buffers=None) -> Estimate:
+             buffers=None, averaged=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1710,6 +1734,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ``(P_pred, P_filt, phi, P_smoothed)`` whole-pass arrays of an earlier estimate of the same pass
     that may be overwritten (:meth:`Estimate.release_covariances`; a re-estimate then touches no
     new memory: first touch of ~0.5 GB per day of 1 Hz pointer data is a large part of the run).
+    ``averaged``: ``(n (N,), rate_hz)`` when each input sample is the mean of ``n`` samples taken at
+    ``rate_hz`` (:mod:`recon.blocks`): the white measurement variance of a step is ``1/n`` of
+    the per-sample one at that rate.
     """
     from . import init as _init
     from .smoother import rts
@@ -1748,7 +1775,16 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         if vx[0] > 0:
             msgs.append(f"pass starts in the auroral zone and stays in it: field-error sigma +{options.initial_auroral_sigma_nT:.0f} nT "
                         f"for the first {(t[np.flatnonzero(vx > 0)[-1]] - t[0]) * 1e-9:.0f} s")
-    common = dict(layout=lay, kind=kind, noise_nT=noise_nT, options=options)
+    rs_all = np.ones(t.size)
+    rate_in = None
+    if averaged is not None:
+        n_avg, rate_in = averaged
+        n_avg = np.asarray(n_avg, float)
+        if n_avg.shape != (t.size,) or not np.all(n_avg >= 1):
+            raise InputError(f"averaged: the sample counts must be ({t.size},) numbers >= 1")
+        rs_all = 1.0 / n_avg
+        rate_in = float(rate_in)
+    common = dict(layout=lay, kind=kind, noise_nT=noise_nT, options=options, rate_hz=rate_in)
     fs = slice(ks, None)
     trans_all, jq_all = inertia_walk_psd(t, ecl, options)
     trans_cum = np.cumsum(trans_all)
@@ -1779,7 +1815,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                              detector=replace(detector, enabled=False), field_var_extra_nT2=vx[fs][win],
                              dipole_Am2=None if dip_in is None else dip_in[fs][win],
                              inertia_walk=(trans_all[fs][win], jq_all[fs][win]),
-                             mag_lat_deg=None if mlat is None else mlat[fs][win], **common)
+                             mag_lat_deg=None if mlat is None else mlat[fs][win], r_scale=rs_all[fs][win], **common)
             scores.append(_score(fw))
         if not np.any(np.isfinite(scores)):
             raise ConvergenceError("cannot initialise the attitude: every initial hypothesis ("
@@ -1815,7 +1851,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
                              field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
                              mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl,
-                             out=None if out is None else out[:3], **common)
+                             out=None if out is None else out[:3], r_scale=rs_all[idx], **common)
             return fw, rts(fw, out=None if out is None else out[3])
 
         u0 = use_mask[idx]
@@ -1823,7 +1859,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         fl = np.zeros(idx.size, bool)
         if second and det.enabled and det.second_pass:
             fl = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
-                                    zone=None if zone_all is None else zone_all[idx])
+                                    zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
+                                    rate_hz=rate_in)
             fw, sm = once(u0, fl)
         return fw, sm, fl
 

@@ -46,7 +46,9 @@ from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
 from .mekf import Estimate, EstimatorOptions, estimate
 from .orbit import Ephemeris, orbit_gcrs
+from . import blocks as _blocks
 from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm
+from .rotations import rotvec_to_quat as _rotvec_to_quat
 from .sun import shadow, sun_gcrs_km
 from .time import EOP, load_eop
 
@@ -419,6 +421,12 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
         raise InputError(f"{inp.paths.get('telemetry')}: only {int(use.sum())} usable samples; "
                          "see the ingest log for why samples were flagged")
     noise = math.hypot(m.magnetometer.noise_nT, 0.0)
+    plan = block_plan(inp, est_opt, use)
+    if plan is not None:
+        return _estimate_on_blocks(inp, plan, z, use, est_opt, det_opt, prior, noise,
+                                   bias_cov=offset_cov_body_nT2(inp, cal), q0=q0, w0_body_rad_s=w0_body_rad_s,
+                                   exclude=exclude, covariance_terms=covariance_terms, q0_index=q0_index,
+                                   buffers=buffers)
     rows = _own_time_rows(inp)
     sel = slice(None) if rows is None else rows.sel
 
@@ -435,6 +443,97 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     if rows is not None:
         est = _expand_rows(est, rows, tm.t_ns)
     return est
+
+
+def block_plan(inp: PassInputs, opt: EstimatorOptions, use: np.ndarray) -> _blocks.BlockPlan | None:
+    """The block means the filter runs on (:mod:`recon.blocks`) when ``[estimator] block_max_s > 0``
+    (a quick-look option, off by default: see docs/validation.md), None when every sample is a step.
+    The block length comes from calibration-independent data (the raw readings' turn rate, the
+    reference field's magnitude), so a re-estimate after the calibration refinement gets the same
+    plan; samples that repeat a time tag are in no block."""
+    if opt.block_max_s <= 0 or inp.mission.kind == "spinner":
+        return None
+    t = inp.t_ns
+    dup = (np.asarray(inp.quality, np.uint32) & np.uint32(int(Flag.DUPLICATE))) != 0
+    own = use & ~dup
+    k = _blocks.block_length(t, inp.telemetry.mag_raw, own, opt.block_max_s, opt.block_tol_nT,
+                             b_mag_nT=np.linalg.norm(inp.b_ref_gcrs_nT, axis=1))
+    if k < 2:
+        return None
+    return _blocks.plan_blocks(t, own, k)
+
+
+def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, noise, *, bias_cov, q0, w0_body_rad_s,
+                        exclude, covariance_terms, q0_index, buffers) -> Estimate:
+    """:func:`recon.mekf.estimate` on the block means of ``plan``, expanded to every sample."""
+    m = inp.mission
+    tm = inp.telemetry
+    B = _blocks
+    zz = np.where(use[:, None], z, 0.0)
+    dip = None if tm.dipole_Am2 is None else B.block_mean(tm.dipole_Am2, plan)
+    ecl = None if inp.eclipse is None else B.block_mean(inp.eclipse.astype(float), plan) >= 0.5
+    k0 = 0
+    if q0 is not None and q0_index:
+        bi = plan.block[q0_index:]
+        bi = bi[bi >= 0]
+        k0 = int(bi[0]) if bi.size else plan.size - 1
+        # the given state belongs to sample q0_index: carry it to its block's time on the given rate
+        if w0_body_rad_s is not None:
+            dt = (plan.t_ns[k0] - inp.t_ns[q0_index]) * 1e-9
+            q0 = quat_multiply(np.asarray(q0, float), _rotvec_to_quat(np.asarray(w0_body_rad_s, float) * dt))
+    msg = (f"the filter runs on means of {plan.k} samples ({plan.size} steps for {int((plan.block >= 0).sum())} "
+           "samples; [estimator] block_max_s, recon.blocks)")
+    log.info(msg)
+    est = estimate(plan.t_ns, B.block_mean(zz, plan), B.block_mean(inp.b_ref_gcrs_nT, plan),
+                   B.block_mean(inp.ephemeris.r_gcrs_km, plan), ecl, np.ones(plan.size, bool), m.inertia, m.kind, noise,
+                   options=est_opt, detector=det_opt, dipole_Am2=dip, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
+                   field_bias_cov_body_nT2=bias_cov,
+                   mag_lat_deg=B.block_mean(geomagnetic_latitude_deg(inp), plan),
+                   exclude=None if exclude is None else B.block_any(exclude, plan),
+                   covariance_terms=covariance_terms, q0_index=k0, buffers=buffers,
+                   averaged=(plan.count, plan.rate_hz))
+    return expand_blocks(est, plan, inp.t_ns, z, inp.b_ref_gcrs_nT, use, note=msg)
+
+
+def expand_blocks(est: Estimate, plan, t_ns: np.ndarray, z: np.ndarray, b_ref_gcrs_nT: np.ndarray,
+                  use: np.ndarray, note: str | None = None) -> Estimate:
+    """An :class:`Estimate` on block means at every sample: attitude spherical-linear between block
+    times, rates / covariances / field error / dipole / inertia linearly, flags and innovations of
+    a block on its samples (samples in no block: not used, not disturbed, no innovation), residuals
+    recomputed per sample with the interpolated attitude; ``note`` goes first in the log."""
+    B = _blocks
+    tb = plan.t_ns
+    t = np.asarray(t_ns, np.int64)
+    member = plan.block >= 0
+    q = B.interp_attitude(tb, est.q_gcrs_from_body, est.w_body_rad_s, t)
+    kw: dict[str, Any] = dict(t_ns=t, q_gcrs_from_body=q, w_body_rad_s=B.interp_linear(tb, est.w_body_rad_s, t))
+    if est.attitude_cov_rad2 is not None:
+        cov = B.interp_linear(tb, est.attitude_cov_rad2, t)
+        kw["attitude_cov_rad2"] = cov
+        kw["sigma_body_deg"] = np.degrees(np.sqrt(np.maximum(np.stack([cov[:, i, i] for i in range(3)], 1), 0.0)))
+    else:
+        kw["sigma_body_deg"] = B.interp_linear(tb, est.sigma_body_deg, t)
+    for name in ("spin_inertia_kgm2", "spin_inertia_sigma_kgm2", "field_error_gcrs_nT", "dipole_body_Am2",
+                 "w_filt", "sigma_filt_deg"):
+        v = getattr(est, name)
+        kw[name] = None if v is None else B.interp_linear(tb, v, t)
+    kw["q_filt"] = B.interp_attitude(tb, est.q_filt, est.w_filt, t)
+    res = np.asarray(z, float) - quat_rotate(quat_conj(q), b_ref_gcrs_nT)
+    res[~member | ~np.all(np.isfinite(z), axis=1)] = np.nan
+    kw["residual_body_nT"] = res
+    kw["disturbed"] = B.members_value(est.disturbed, plan, False).astype(bool)
+    kw["used"] = B.members_value(est.used, plan, False).astype(bool) & use
+    kw["innov_nT"] = B.members_value(est.innov_nT, plan)
+    kw["nu"] = B.members_value(est.nu, plan)
+    last = np.clip(np.searchsorted(tb, t, side="right") - 1, 0, tb.size - 1)  # the latest step at or before
+    kw["cusum"] = np.asarray(est.cusum)[last]
+    kw["start_index"] = int(plan.first[est.start_index])
+    if est.finish is not None:
+        fin = est.finish
+        kw["finish"] = lambda: expand_blocks(fin(), plan, t, z, b_ref_gcrs_nT, use, note)
+    if note is not None:
+        kw["log"] = (note,) + tuple(est.log)
+    return dataclasses.replace(est, **kw)
 
 
 @dataclass(frozen=True)
