@@ -3,7 +3,6 @@ every sample, and the whole pipeline on block means against the same pipeline on
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
