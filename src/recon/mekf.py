@@ -165,6 +165,13 @@ class EstimatorOptions:
                                               # frame no magnetometer-only estimate sees, added to the reported
                                               # covariance (a spinner: about the spin axis only, its tilt is
                                               # measured by the calibration's spin-axis correction)
+    field_error_adapt: float = -1.0           # > 0: a pass whose residuals outside the auroral zone have an RMS
+                                              # per axis r with this * r > field_error_adapt_margin *
+                                              # field_error_sigma_nT is re-estimated with field_error_sigma_nT =
+                                              # this * r (adapt_field_error_sigma); < 0 auto: spinners 0 (off),
+                                              # others 2
+    field_error_adapt_margin: float = 1.5     # ... a safety net for a reference far worse than configured
+    field_error_sigma_max_nT: float = 300.0   # ... at most this
     block_max_s: float = 0.0                  # > 0, a quick look: a slowly turning body's filter runs on means of
                                               # consecutive samples up to this long (recon.blocks). Off by default:
                                               # orsted, 30 seeds at 1 Hz, 4 s means: a day 1.8x faster, median
@@ -189,7 +196,8 @@ class EstimatorOptions:
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
                      "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s",
                      "linearisation_variance", "linearisation_cap_deg", "pointer_start_field_deg",
-                     "mounting_sigma_deg", "block_max_s", "block_tol_nT"):
+                     "mounting_sigma_deg", "block_max_s", "block_tol_nT", "field_error_sigma_max_nT",
+                     "field_error_adapt_margin"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -219,6 +227,10 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # current samples are flagged; the missed ones pull the axis, seeds 2, 13, 14, 20); 300 nT
         # gives 100 %, more than the missed currents need
         kw["auroral_consider_nT"] = {"gravity_gradient": 300.0, "spinner": 100.0}.get(kind, 0.0)
+    if options.field_error_adapt < 0:
+        # spinners off: their residuals carry the spin phase's error, not the reference's (freja
+        # 600 s seed 6: 36 nT outside the zone; 72 nT made it 0.155 -> 0.29 deg, detection 59 -> 8 %)
+        kw["field_error_adapt"] = 0.0 if kind == "spinner" else 2.0
     if options.inertia_state == "auto" and kind == "gravity_gradient":
         # a random-constant moment about the larger transverse axis (no eclipse resets: nothing
         # on a pointer changes its inertia at a transition): it carries the error of I_yy - I_xx,
@@ -240,6 +252,27 @@ def auroral_weight(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, opts: Estim
     lo, hi = opts.auroral_maglat_deg
     lat = np.abs(np.asarray(mag_lat_deg, float) if mag_lat_deg is not None else dip_latitude_deg(b_ref_gcrs_nT, r_gcrs_km))
     return np.clip((lat - lo) / 5.0 + 0.5, 0, 1) * np.clip((hi - lat) / 5.0 + 0.5, 0, 1)
+
+
+def adapt_field_error_sigma(residual_body_nT: np.ndarray, quiet: np.ndarray, opts: EstimatorOptions,
+                            min_samples: int = 100) -> tuple[float | None, float]:
+    """``(sigma, r)``: the field-error sigma (nT) a pass's residuals call for, or None when the
+    configured ``field_error_sigma_nT`` covers them.  ``r`` is the RMS per axis of the residuals
+    ``(N,3)`` nT (measured minus reference, smoothed attitude) over the ``quiet (N,)`` samples (used,
+    not disturbed, outside the auroral zone: what is left there is reference-field error and the
+    attitude error it caused); ``sigma = field_error_adapt * r`` when that exceeds
+    ``field_error_adapt_margin`` times the configured value, capped at ``field_error_sigma_max_nT``.
+    ``opts`` resolved (:func:`resolve_options`).  The factor covers the part of the reference
+    error the attitude absorbs.  Measured 2026-12-21 on the simulator: nominal passes r = 5-13 nT
+    (orsted, 20 seeds); orsted seed 1 with a 60 nT model error r = 39 nT, re-estimated with 77 nT:
+    85.9 -> 97.4 % within 3 sigma, 4.8 -> 2.5 deg; with a 30 nT model error r = 20 nT, where 41 nT
+    made seeds 1 and 2 0.3 deg worse (hence the margin)."""
+    q = np.asarray(quiet, bool) & np.all(np.isfinite(residual_body_nT), axis=1)
+    if opts.field_error_adapt <= 0 or q.sum() < min_samples:
+        return None, float("nan")
+    r = float(np.sqrt(np.mean(np.sum(np.asarray(residual_body_nT, float)[q] ** 2, axis=1)) / 3.0))
+    want = min(opts.field_error_adapt * r, opts.field_error_sigma_max_nT)
+    return (want if want > opts.field_error_adapt_margin * opts.field_error_sigma_nT else None), r
 
 
 def field_error_variance_nT2(b_ref_gcrs_nT: np.ndarray, r_gcrs_km: np.ndarray, opts: EstimatorOptions,

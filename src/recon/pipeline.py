@@ -44,7 +44,7 @@ from .init import PriorOptions
 from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
-from .mekf import Estimate, EstimatorOptions, estimate
+from .mekf import Estimate, EstimatorOptions, adapt_field_error_sigma, estimate, resolve_options
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
 from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm
@@ -403,13 +403,16 @@ def _expand_rows(obj, rows: _OwnTimeRows, t_full: np.ndarray):
 
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
                    w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
-                   buffers=None) -> Estimate:
+                   buffers=None, field_error_sigma_nT: float | None = None) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
     ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
     ``covariance_terms=False`` defers the consider/mixture covariance terms
-    (:meth:`recon.mekf.Estimate.with_covariance_terms`); ``buffers`` see :func:`recon.mekf.estimate`."""
+    (:meth:`recon.mekf.Estimate.with_covariance_terms`); ``buffers`` see :func:`recon.mekf.estimate`;
+    ``field_error_sigma_nT`` replaces the mission's (see :func:`field_error_check`)."""
     m = inp.mission
     est_opt = _options(EstimatorOptions, m, "estimator")
+    if field_error_sigma_nT is not None:
+        est_opt = dataclasses.replace(est_opt, field_error_sigma_nT=float(field_error_sigma_nT))
     det_opt = _options(DetectorOptions, m, "detector")
     if not detect:
         det_opt = dataclasses.replace(det_opt, enabled=False)
@@ -443,6 +446,23 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     if rows is not None:
         est = _expand_rows(est, rows, tm.t_ns)
     return est
+
+
+def field_error_check(inp: PassInputs, est: Estimate) -> float | None:
+    """The field-error sigma (nT) to re-estimate the pass with when its residuals outside the
+    auroral zone are larger than the configured ``[estimator] field_error_sigma_nT`` covers
+    (:func:`recon.mekf.adapt_field_error_sigma`; logged), else None.  "Outside": geomagnetic
+    latitude 5 deg below the zone's lower edge, so field-aligned currents the detector missed do
+    not count as reference-field error."""
+    opt = resolve_options(_options(EstimatorOptions, inp.mission, "estimator"), inp.mission.kind)
+    quiet = est.used & ~est.disturbed & (np.abs(geomagnetic_latitude_deg(inp)) < opt.auroral_maglat_deg[0] - 5.0)
+    sigma, r = adapt_field_error_sigma(est.residual_body_nT, quiet, opt)
+    if sigma is not None:
+        log.warning("the residuals outside the auroral zone are %.1f nT RMS per axis over %d samples: the reference "
+                    "field is worse than [estimator] field_error_sigma_nT = %g nT covers; re-estimating with %.0f nT "
+                    "(field_error_adapt = %g; 0 turns this off)", r, int(quiet.sum()), opt.field_error_sigma_nT, sigma,
+                    opt.field_error_adapt)
+    return sigma
 
 
 def block_plan(inp: PassInputs, opt: EstimatorOptions, use: np.ndarray) -> _blocks.BlockPlan | None:
@@ -704,12 +724,18 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
     inp = with_external_field(inp, scalar)
     tick(2, "estimation")
     cal = scalar
+    sigma_e = None  # a field-error sigma the residuals called for (field_error_check)
     if wants_gyro_path(inp):
         est = gyro_estimate_stage(inp, scalar)
         stages = tuple(s for s in stages if s != "refine_calibration")
     else:
         # covariance terms once, on the estimate that is kept (a refinement may re-estimate)
         est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False)
+        sigma_e = field_error_check(inp, est)
+        if sigma_e is not None:
+            est, bufs = est.release_covariances()
+            est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False, buffers=bufs,
+                                 field_error_sigma_nT=sigma_e)
     if "refine_calibration" in stages:
         tick(3, "calibration refinement")
         if est.converged_ns is None:
@@ -730,7 +756,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                 est, bufs = est.release_covariances()
                 est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
                                       w0_body_rad_s=est.w_body_rad_s[k0], exclude=est.disturbed,
-                                      covariance_terms=False, q0_index=k0, buffers=bufs)
+                                      covariance_terms=False, q0_index=k0, buffers=bufs,
+                                      field_error_sigma_nT=sigma_e)
                 both = est.used & est2.used
                 r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
                 if est2.converged_ns is not None and r2 <= r1:

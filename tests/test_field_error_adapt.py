@@ -1,0 +1,70 @@
+"""A reference field far worse than the filter's field-error model: the residual check
+(recon.mekf.adapt_field_error_sigma, recon.pipeline.field_error_check) re-estimates the pass with a
+field-error sigma its residuals call for, so the uncertainty stays honest."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from recon.mekf import EstimatorOptions, adapt_field_error_sigma, resolve_options
+
+
+def _residuals(sigma_nT: float, n: int = 2000, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(0.0, sigma_nT, (n, 3))
+
+
+def test_adaptation_only_beyond_the_margin():
+    opts = resolve_options(EstimatorOptions(), "gravity_gradient")  # auto: factor 2, margin 1.5, 30 nT
+    quiet = np.ones(2000, bool)
+    # 15 nT per axis: 2 x 15 = 30 nT is what the model already has -> no change
+    sigma, r = adapt_field_error_sigma(_residuals(15.0), quiet, opts)
+    assert sigma is None and abs(r - 15.0) < 0.5
+    # 40 nT per axis: 80 nT > 1.5 x 30 nT -> re-estimate with 2 r
+    sigma, r = adapt_field_error_sigma(_residuals(40.0), quiet, opts)
+    assert abs(r - 40.0) < 1.5 and sigma == pytest.approx(2.0 * r)
+    # capped
+    sigma, _ = adapt_field_error_sigma(_residuals(400.0), quiet, opts)
+    assert sigma == opts.field_error_sigma_max_nT
+    # too few quiet samples, or the check off (spinners by default)
+    few = np.zeros(2000, bool)
+    few[:50] = True
+    assert adapt_field_error_sigma(_residuals(40.0), few, opts)[0] is None
+    assert adapt_field_error_sigma(_residuals(40.0), quiet, resolve_options(EstimatorOptions(), "spinner"))[0] is None
+    # non-finite residuals (unusable samples) do not count
+    res = _residuals(40.0)
+    res[::2] = np.nan
+    assert adapt_field_error_sigma(res, quiet, opts)[1] == pytest.approx(40.0, abs=2.0)
+
+
+@pytest.mark.slow
+def test_large_reference_error_is_covered(tmp_path):
+    """orsted seed 3, 2 orbits, with a 60 nT reference-field model error (the scenario has 3 nT).
+    Measured 2026-12-21: with the check off 0.81 / 1.08 / 4.05 deg and 61.6 % within 3 sigma; with
+    it (residuals 43.5 nT -> 87 nT field-error sigma) 0.39 / 0.43 / 1.57 deg and 100 %."""
+    import pyarrow.parquet as pq
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+    from recon.validation import attitude_error_body_deg
+
+    sc = dataclasses.replace(get("orsted"), model_error_sigma_nT=60.0)
+    d = tmp_path / "orsted"
+    write_simulation(simulate(sc, seed=3, duration_s=11900.0), d)
+    (d / "mission_off.toml").write_text((d / "mission.toml").read_text() + "\n[estimator]\nfield_error_adapt = 0.0\n")
+    truth = pq.read_table(d / "truth.parquet").to_pandas()
+    out = {}
+    for label, mission in (("on", "mission.toml"), ("off", "mission_off.toml")):
+        res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / mission, d / f"out_{label}")
+        a = pq.read_table(res.attitude_path).to_pandas()
+        e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), truth[["qx", "qy", "qz", "qw"]].to_numpy())
+        sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
+        out[label] = (np.sqrt(np.mean(e**2, 0)), np.mean(np.all(np.abs(e) < 3 * sig, 1)))
+    rms_on, within_on = out["on"]
+    rms_off, _ = out["off"]
+    assert within_on >= 0.95
+    assert np.all(rms_on[:2] < 0.6) and rms_on[2] < 2.5  # deg: roll, pitch; yaw
+    assert np.linalg.norm(rms_on) < np.linalg.norm(rms_off)
