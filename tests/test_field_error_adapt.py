@@ -68,3 +68,38 @@ def test_large_reference_error_is_covered(tmp_path):
     assert within_on >= 0.95
     assert np.all(rms_on[:2] < 0.6) and rms_on[2] < 2.5  # deg: roll, pitch; yaw
     assert np.linalg.norm(rms_on) < np.linalg.norm(rms_off)
+
+
+@pytest.mark.slow
+def test_reference_time_shift_matches_the_element_set_error(tmp_path):
+    """orsted seed 1, 4 orbits, the user's element set ~10 km off along track: the scalar
+    calibration's time shift of the reference agrees with the along-track offset between the true
+    and the given element sets (both propagated with SGP4 here; truth.json's ``truth_tle``)."""
+    import json
+
+    from recon import pipeline
+    from recon.io.tle import read_elements
+    from recon.orbit import orbit_gcrs
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+
+    sc = get("orsted")
+    sc = dataclasses.replace(sc, orbit=dataclasses.replace(sc.orbit, tle_along_track_km=10.0, tle_cross_track_km=5.0))
+    d = tmp_path / "orsted"
+    write_simulation(simulate(sc, seed=1), d)
+    mission = d / "mission.toml"
+    mission.write_text(mission.read_text() + "\n[calibration]\nreference_time_shift = true\n")
+    inp = pipeline.prepare(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml")
+    cal = pipeline.calibrate_stage(inp)
+    shift = cal.extra["external_field_nT"][pipeline.TIME_SHIFT]
+    sigma = cal.extra["external_field_sigma_nT"][pipeline.TIME_SHIFT]
+    true_sets = read_elements(json.loads((d / "truth.json").read_text())["truth_tle"])
+    t = inp.t_ns[::60]
+    given = orbit_gcrs(inp.elements, t)
+    true = orbit_gcrs(true_sets, t)
+    v = given.v_gcrs_km_s
+    # the given track reaches the true position dt later: dt = (r_true - r_given) . v / |v|^2
+    dt_true = float(np.mean(np.einsum("ij,ij->i", true.r_gcrs_km - given.r_gcrs_km, v) / np.einsum("ij,ij->i", v, v)))
+    assert abs(dt_true) > 0.5  # s: the case is what it claims (~10 km)
+    assert sigma < 0.15
+    assert abs(shift - dt_true) < 3 * sigma + 0.1, (shift, sigma, dt_true)  # s; 0.1 s for the cross-track part

@@ -97,6 +97,13 @@ class CalibrationOptions:
     poor_ratio: float = 5.0             # an offset sigma this many times the best axis' is "poorly observable"
     poor_offset_sigma_nT: float = 3.0   # ... and above this field-equivalent 1-sigma
     prior_external_sigma_nT: float = 50.0  # prior 1-sigma of each external-field (nuisance) coefficient
+    reference_time_shift: bool = False  # also fit a time shift of the reference along the orbit (an element
+                                        # set's along-track error, a time-tag offset): |B| changes 10-40 nT/s.
+                                        # Off by default: on orsted seed 1 it left the z offset 2.1 nT off at a
+                                        # 1.0 nT sigma and the reported convergence at 1968 s (docs/validation.md)
+    prior_time_shift_s: float = 2.0     # its prior 1-sigma (s; 2 s ~ 15 km along track)
+    time_shift_max_sigma_s: float = 0.15  # ... kept only where the pass determines it this well (~1 km: orsted's
+                                        # 4 orbits 0.13 s; cubesat 1 h 0.20 s, 0.098 -> 0.104 deg with it)
     external_field: bool = True         # fit a uniform field along the dipole axis (ring current), CLI
     hold_unobservable_external: bool = True  # refit with an unobservable external-field term held at 0 nT
     external_field_reference: bool = True  # add that fitted field, where the fit determines it (posterior
@@ -585,6 +592,7 @@ def calibrate_scalar(
     temperature_C: np.ndarray | None = None,
     nuisance: np.ndarray | None = None,
     nuisance_names: tuple[str, ...] = (),
+    nuisance_prior_sigma: np.ndarray | None = None,
 ) -> Calibration:
     """Attitude-independent robust calibration against the reference magnitude.
 
@@ -596,8 +604,9 @@ def calibrate_scalar(
     ``nuisance`` (N, k) optional regressors of the reference error, fitted jointly as
     ``B_ref + nuisance @ c`` with prior sigma ``prior_external_sigma_nT`` (e.g. the projection
     ``B_hat . m_hat`` of a uniform ring-current field along the dipole axis ``m_hat``, which an
-    Earth-pointing spacecraft would otherwise absorb into its horizontal/vertical scale factors).
-    See the module docstring for the model, the parametrisation and the uncertainty.  Raises :class:`InputError` when
+    Earth-pointing spacecraft would otherwise absorb into its horizontal/vertical scale factors);
+    ``nuisance_prior_sigma (k,)`` per-term prior sigmas in each coefficient's unit (default
+    ``prior_external_sigma_nT`` for all).  See the module docstring for the model, the parametrisation and the uncertainty.  Raises :class:`InputError` when
     fewer than ``options.min_samples`` samples are usable.
     """
     opt = options or CalibrationOptions()
@@ -642,7 +651,8 @@ def calibrate_scalar(
              for i, j in _TRI]
     prior_sig = np.concatenate([opt.prior_offset_sigma_nT / col0, sig_l]
                                + ([opt.prior_temp_coeff_sigma_nT_per_C / col0] if use_temp else [])
-                               + [np.full(nk, opt.prior_external_sigma_nT)])
+                               + [np.full(nk, opt.prior_external_sigma_nT) if nuisance_prior_sigma is None
+                                  else np.asarray(nuisance_prior_sigma, float).reshape(nk)])
     nn = tuple(nuisance_names) + tuple(f"nuisance_{i}" for i in range(len(nuisance_names), nk))
     names = PARAM_NAMES + (("tempco_x", "tempco_y", "tempco_z") if use_temp else ()) + nn
 
@@ -699,7 +709,7 @@ def calibrate_scalar(
         r, wt, sigma = info["r"], info["wt"], info["sigma"]
         used = wt > 0
         n_used = int(used.sum())
-        warnings.append("external field " + ", ".join(f"{names[i]} ({p_j[i]:+.0f} nT in the joint fit)" for i in held)
+        warnings.append("external field " + ", ".join(f"{names[i]} ({p_j[i]:+.3g} in the joint fit)" for i in held)
                         + f" not observable on this pass (posterior sigma {', '.join(f'{ratio[i]:.0%}' for i in held)} of "
                         "the prior): held at its prior mean, its prior sigma kept in the gain and offset uncertainty")
     for i, (nm, rr, ob) in enumerate(zip(names, ratio, observable)):

@@ -186,20 +186,41 @@ def _ring_current_basis(t_ns: np.ndarray, t_first_ns: int, t_last_ns: int) -> tu
     return m_hat, np.column_stack(cols), tuple(names)
 
 
-def external_field_regressors(t_ns: np.ndarray, b_ref_nT: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
+TIME_SHIFT = "reference_time_shift_s"  # the calibration's name of the reference's time shift (s)
+
+
+def external_field_regressors(t_ns: np.ndarray, b_ref_nT: np.ndarray,
+                              dbdt_nT_s: np.ndarray | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
     """Regressors of the reference-field error for the scalar calibration, ``(N, k)`` and names.
 
     A uniform external field along the IGRF dipole axis (the ring current, tens of nT, slowly
     varying) changes |B| by ``B_hat . m_hat`` per nT (to first order); a pass longer than two
     hours also gets a linear drift of it (:func:`_ring_current_basis`). Frame-independent (the
-    dipole axis and ``b_ref`` are both ITRS). ``t_ns`` sorted.
+    dipole axis and ``b_ref`` are both ITRS). ``t_ns`` sorted.  With ``dbdt_nT_s (N,)``, the rate
+    of change of ``|b_ref|`` along the orbit, a last column for a time shift ``dt`` of the reference
+    (``|B(t + dt)| = |B| + dt d|B|/dt``; coefficient in s): an element set's along-track error
+    moves the spacecraft along its track, 1 s per ~7.5 km.
     """
     if t_ns.size == 0:
         return np.zeros((0, 1)), ("ring_current_nT",)
     m_hat, f, names = _ring_current_basis(t_ns, int(t_ns[0]), int(t_ns[-1]))
     with np.errstate(invalid="ignore", divide="ignore"):
         proj = (b_ref_nT @ m_hat) / np.linalg.norm(b_ref_nT, axis=1)
-    return proj[:, None] * f, names
+    cols = proj[:, None] * f
+    if dbdt_nT_s is not None:
+        return np.column_stack([cols, np.asarray(dbdt_nT_s, float)]), names + (TIME_SHIFT,)
+    return cols, names
+
+
+def _rate_along_orbit(t_ns: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``d x / dt`` per second of ``x (N, ...)`` at the samples ``t_ns (N,)`` (central differences on the
+    actual times, one-sided at the ends; repeated time tags get the rate of their neighbours)."""
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    keep = np.concatenate([[True], np.diff(t_s) > 0])
+    if keep.sum() < 2:
+        return np.zeros_like(np.asarray(x, float))
+    d = np.gradient(np.asarray(x, float)[keep], t_s[keep], axis=0)
+    return d[np.cumsum(keep) - 1]
 
 
 def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
@@ -223,14 +244,19 @@ def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
     t = inp.t_ns
     t_ok = t[ok]
     m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
+    shift_s = float(coef.pop(TIME_SHIFT, 0.0))
     if not set(coef) <= set(names):
         raise InputError(f"calibration external-field terms {sorted(coef)} do not match this pass's ring-current "
                          f"model {list(names)} (a calibration.json from a pass of another length?)")
     d_nT = f @ np.array([float(coef.get(n, 0.0)) for n in names])
     b_ext_itrs = d_nT[:, None] * m_hat[None, :]
+    if shift_s:
+        # the field where the spacecraft is dt later along the same track (first order)
+        b_ext_itrs = b_ext_itrs + shift_s * _rate_along_orbit(t, inp.b_ref_itrs_nT)
     b_ext_gcrs = apply(itrs_to_gcrs_matrix(t, eop=inp.eop), b_ext_itrs)
-    log.info("reference field: + ring current %s nT along the dipole axis (from the scalar calibration)",
-             ", ".join(f"{n} {coef[n]:+.1f}" for n in names if n in coef))
+    log.info("reference field: %s (from the scalar calibration)", "; ".join(
+        ([f"+ ring current {', '.join(f'{n} {coef[n]:+.1f}' for n in names if n in coef)} nT along the dipole axis"]
+         if coef else []) + ([f"shifted {shift_s:+.3f} s along the orbit"] if shift_s else [])))
     return dataclasses.replace(inp, b_ref_itrs_nT=inp.b_ref_itrs_nT + b_ext_itrs,
                                b_ref_gcrs_nT=inp.b_ref_gcrs_nT + b_ext_gcrs)
 
@@ -259,10 +285,31 @@ def calibrate_stage(inp: PassInputs) -> Calibration:
     temp = tm.mag_temp_C[idx] if tm.mag_temp_C is not None else None
     ext = {}
     if opt.external_field:
-        nuis, names = external_field_regressors(t, b)
-        ext = dict(nuisance=nuis, nuisance_names=names)
+        dbdt = None
+        if opt.reference_time_shift:
+            dbdt = _rate_along_orbit(tm.t_ns, np.linalg.norm(inp.b_ref_itrs_nT, axis=1))[idx]
+        nuis, names = external_field_regressors(t, b, dbdt)
+        sig = np.full(len(names), opt.prior_external_sigma_nT)
+        if dbdt is not None:
+            sig[-1] = opt.prior_time_shift_s
+        ext = dict(nuisance=nuis, nuisance_names=names, nuisance_prior_sigma=sig)
     cal = calibrate_scalar(tm.mag_raw[idx], np.linalg.norm(b, axis=1), w, inp.mission.magnetometer, opt,
                            t_ns=t, temperature_C=temp, **ext)
+    if ext and TIME_SHIFT in ext["nuisance_names"] and (
+            not cal.extra["external_field_observable"][TIME_SHIFT]
+            or cal.extra["external_field_sigma_nT"][TIME_SHIFT] > opt.time_shift_max_sigma_s):
+        # a short arc does not determine the shift: fit without it rather than hold it (held, its
+        # 2 s prior would widen the gain and offset sigmas by tens of nT-equivalent; applied at a
+        # 0.8 s sigma it took up the ring current: freja 1800 s seed 2, +1.3 s for a 1.7 km
+        # element-set error, spin axis 0.023 -> 0.18 deg)
+        log.info("calibration: the reference's time shift is not determined on this pass (%+.2f +- %.2f s, above "
+                 "[calibration] time_shift_max_sigma_s = %g s); fitted without it",
+                 cal.extra["external_field_nT"][TIME_SHIFT], cal.extra["external_field_sigma_nT"][TIME_SHIFT],
+                 opt.time_shift_max_sigma_s)
+        ext = dict(nuisance=ext["nuisance"][:, :-1], nuisance_names=ext["nuisance_names"][:-1],
+                   nuisance_prior_sigma=ext["nuisance_prior_sigma"][:-1])
+        cal = calibrate_scalar(tm.mag_raw[idx], np.linalg.norm(b, axis=1), w, inp.mission.magnetometer, opt,
+                               t_ns=t, temperature_C=temp, **ext)
     if inp.mission.kind == "spinner":
         try:
             b_s = apply_calibration(cal, tm.mag_raw[idx], temp)
