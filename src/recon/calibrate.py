@@ -97,10 +97,8 @@ class CalibrationOptions:
     poor_ratio: float = 5.0             # an offset sigma this many times the best axis' is "poorly observable"
     poor_offset_sigma_nT: float = 3.0   # ... and above this field-equivalent 1-sigma
     prior_external_sigma_nT: float = 50.0  # prior 1-sigma of each external-field (nuisance) coefficient
-    reference_time_shift: bool = False  # also fit a time shift of the reference along the orbit (an element
-                                        # set's along-track error, a time-tag offset): |B| changes 10-40 nT/s.
-                                        # Off by default: on orsted seed 1 it left the z offset 2.1 nT off at a
-                                        # 1.0 nT sigma and the reported convergence at 1968 s (docs/validation.md)
+    reference_time_shift: bool = True   # also fit a time shift of the reference along the orbit (an element
+                                        # set's along-track error, a time-tag offset): |B| changes 10-40 nT/s
     prior_time_shift_s: float = 2.0     # its prior 1-sigma (s; 2 s ~ 15 km along track)
     time_shift_max_sigma_s: float = 0.15  # ... kept only where the pass determines it this well (~1 km: orsted's
                                         # 4 orbits 0.13 s; cubesat 1 h 0.20 s, 0.098 -> 0.104 deg with it)

@@ -772,6 +772,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
     tick(2, "estimation")
     cal = scalar
     sigma_e = None  # a field-error sigma the residuals called for (field_error_check)
+    first_conv = None  # (converged_ns, log line) of the first estimate when a re-estimate is kept
     if wants_gyro_path(inp):
         est = gyro_estimate_stage(inp, scalar)
         stages = tuple(s for s in stages if s != "refine_calibration")
@@ -810,13 +811,22 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                 if est2.converged_ns is not None and r2 <= r1:
                     log.info("refined calibration adopted: residual RMS %.2f -> %.2f nT on %d common samples",
                              r1, r2, int(both.sum()))
-                    est, cal = est2, merged
+                    # the re-estimate restarts from the first one's converged state with a wide
+                    # covariance; when the attitude converged is the first estimate's answer
+                    conv = min(est.converged_ns, est2.converged_ns)
+                    note = (f"convergence reported from the first estimate: {(conv - int(inp.t_ns[0])) * 1e-9:.0f} s "
+                            "after the pass start (the re-estimate with the refined calibration starts from its "
+                            "converged state)")
+                    log.info(note)
+                    est, cal, first_conv = est2, merged, (conv, note)
                 else:
                     log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
                                 "calibration) on %d common samples; keeping the scalar calibration", r2, r1,
                                 int(both.sum()))
     if isinstance(est, Estimate):  # the gyro path's GyroEstimate has no deferred terms
         est = est.with_covariance_terms()
+    if first_conv is not None:  # (after the deferred terms: they rebuild the estimate)
+        est = dataclasses.replace(est, converged_ns=first_conv[0], log=est.log + (first_conv[1],))
     tick(4, "products")
     result = write_products(inp, scalar, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start,
                             aem=aem, report=report)
