@@ -100,6 +100,9 @@ class CalibrationOptions:
     reference_time_shift: bool = True   # also fit a time shift of the reference along the orbit (an element
                                         # set's along-track error, a time-tag offset): |B| changes 10-40 nT/s
     prior_time_shift_s: float = 2.0     # its prior 1-sigma (s; 2 s ~ 15 km along track)
+    time_shift_min_orbits: float = 1.0  # ... fitted on passes spanning at least this many orbits (shorter ones
+                                        # never determined it to 0.15 s: freja 30 min 0.6-0.8 s, cubesat 1 h
+                                        # 0.20 s; the extra fit cost freja 1800 s at 16 Hz 1.5 s)
     time_shift_max_sigma_s: float = 0.15  # ... kept only where the pass determines it this well (~1 km: orsted's
                                         # 4 orbits 0.13 s; cubesat 1 h 0.20 s, 0.098 -> 0.104 deg with it)
     external_field: bool = True         # fit a uniform field along the dipole axis (ring current), CLI

@@ -212,6 +212,13 @@ def external_field_regressors(t_ns: np.ndarray, b_ref_nT: np.ndarray,
     return cols, names
 
 
+def _orbits_spanned(inp: PassInputs, t_ns: np.ndarray) -> float:
+    """How many orbits (the element set's mean motion) the samples ``t_ns`` span."""
+    k = int(inp.ephemeris.set_index[0]) if inp.ephemeris.set_index[0] >= 0 else 0
+    n_rev_day = float(inp.elements[k].mean_motion_rev_per_day)
+    return (int(t_ns[-1]) - int(t_ns[0])) * 1e-9 * n_rev_day / 86400.0 if t_ns.size else 0.0
+
+
 def _rate_along_orbit(t_ns: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``d x / dt`` per second of ``x (N, ...)`` at the samples ``t_ns (N,)`` (central differences on the
     actual times, one-sided at the ends; repeated time tags get the rate of their neighbours)."""
@@ -286,7 +293,7 @@ def calibrate_stage(inp: PassInputs) -> Calibration:
     ext = {}
     if opt.external_field:
         dbdt = None
-        if opt.reference_time_shift:
+        if opt.reference_time_shift and _orbits_spanned(inp, t) >= opt.time_shift_min_orbits:
             dbdt = _rate_along_orbit(tm.t_ns, np.linalg.norm(inp.b_ref_itrs_nT, axis=1))[idx]
         nuis, names = external_field_regressors(t, b, dbdt)
         sig = np.full(len(names), opt.prior_external_sigma_nT)
