@@ -1489,11 +1489,14 @@ def smoother_filter_split(q_filt: np.ndarray, P_filt_att: np.ndarray, q_smooth: 
     smoothed one, as for the hypothesis mixture).  ``q_* (N,4)``, ``P_*_att (N,3,3)`` rad^2.
     Returns ``(covariance (N,3,3), number of samples changed)``."""
     d = quat_to_rotvec(quat_multiply(quat_conj(np.asarray(q_filt, float)), np.asarray(q_smooth, float)))
-    P = np.asarray(P_filt_att, float)
-    ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
-    m2 = np.full(d.shape[0], np.nan)
-    if ok.any():
-        m2[ok] = _mahalanobis3(0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2)), d[ok])
+    P = np.ascontiguousarray(P_filt_att, float)  # once: it is usually a strided view of (N, n, n)
+    ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(P.reshape(-1, 9)), axis=1)
+    if ok.all():
+        m2 = _mahalanobis3(0.5 * (P + np.swapaxes(P, 1, 2)), d)
+    else:
+        m2 = np.full(d.shape[0], np.nan)
+        if ok.any():
+            m2[ok] = _mahalanobis3(0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2)), d[ok])
     bad = ok & (m2 > SPLIT_CHI2)
     if not bad.any():
         return P_smooth_att, 0
@@ -1897,11 +1900,21 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             fw, sm = once(u0, fl)
         return fw, sm, fl
 
-    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1, joined=True):
+    scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
+
+    def scratch(key, part, size):
+        b = scratch_bufs.get((key, part))
+        if b is None or b[0].shape[0] != size:
+            b = scratch_bufs[(key, part)] = _pass_buffers(size, lay.n)
+        return b
+
+    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1, joined=True, reuse=None):
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
         when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start.
         ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too.
-        ``joined=False`` (consider runs): ``(None, smoothed q (N,4), None, kept)`` only.
+        ``joined=False`` (consider runs): ``(None, smoothed q (N,4), None, kept)`` only; their
+        covariances go to scratch buffers kept under the key ``reuse`` (one per concurrent run),
+        so that later consider runs touch no new memory.
         The forward segment runs into the end of whole-pass buffers, so a join writes only the
         backward part in front of it (no copy of the pass's covariances)."""
         a0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hyp.att_sigma_rad
@@ -1915,7 +1928,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             spare[0] = None
         fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
                              _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags,
-                             out=None if whole is None else tuple(a[nb:] for a in whole))
+                             out=tuple(a[nb:] for a in whole) if whole is not None
+                             else (None if reuse is None else scratch(reuse, "f", i_f.size)))
         if ks == 0:
             return (fw, sm, fl, i_f) if joined else (None, sm.q_gcrs_from_body, None, i_f)
         T = np.ones(lay.n)
@@ -1923,7 +1937,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         P_b = sm.P[0] * T[:, None] * T[None, :]
         fb, sb, flb = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
                               -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags,
-                              out=_pass_buffers(i_b.size, lay.n) if joined else None)
+                              out=_pass_buffers(i_b.size, lay.n) if joined
+                              else (None if reuse is None else scratch(reuse, "b", i_b.size)))
         kept = np.concatenate([i_b[1:][::-1], i_f])
         if not joined:
             return None, np.concatenate([sb.q_gcrs_from_body[1:][::-1], sm.q_gcrs_from_body]), None, kept
@@ -1942,7 +1957,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         """Attitude change (N,3) rad, body, per unit of the constant-or-slow measurement perturbation
         ``dz (N,3)`` nT: central difference of two consider runs, interpolated to every sample."""
         (_, qp, _, kept), (_, qn, _, _) = thread_map(
-            lambda sgn: solve(hy, fw.used, z + sgn * dz, nodet, second=False, step=c_step, joined=False), (1.0, -1.0))
+            lambda sgn: solve(hy, fw.used, z + sgn * dz, nodet, second=False, step=c_step, joined=False, reuse=sgn),
+            (1.0, -1.0))
         d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(qn), qp))
         if kept.size == t.size:
             return d
@@ -2046,6 +2062,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 notes.append(f"calibration offset direction {np.array2string(vec[:, i], precision=2)} (body, 1-sigma "
                             f"{sd:.1f} nT) moves the attitude by {_rms_deg(d):.3f} "
                             "deg RMS: added to the reported covariance")
+        scratch_bufs.clear()  # the Estimate's deferred terms would otherwise hold them
         return extra, notes
 
     disturbed = (use & ~fw.used) | flagged

@@ -81,3 +81,34 @@ def main() -> None:
     scalar-last (scipy), body orientation in GCRS. See docs/conventions.md.
     """
 
+
+
+def entry() -> None:
+    """The ``recon`` console script: :func:`main`, then the process ends without the interpreter's
+    teardown once the exit handlers have run and the output streams are flushed.
+
+    Finalising the imported modules (numpy, scipy, numba, pyarrow, pandas) took 0.35-0.55 s after
+    a day's ``recon run`` on the 2-core bench machine (strace: about 0.25 s of object deallocation,
+    then the joins of library threads), against 0.02 s for a bare interpreter.  Every product is
+    written, closed and renamed into place before the command returns, and the ``atexit``
+    handlers (the log's shutdown among them) still run.  An uncaught exception ends the process
+    the usual way, with its traceback."""
+    import atexit
+
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        print(code, file=sys.stderr)
+        code = 1
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (recon ... | head): nothing left to write to
+            pass
+    os._exit(code)
