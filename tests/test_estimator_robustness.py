@@ -323,6 +323,50 @@ def test_hypothesis_weights_basic_properties():
     np.testing.assert_allclose(mekf.hypothesis_weights([np.nan, np.nan], 300.0, 60.0), 0.5)
 
 
+def test_hypothesis_weights_add_the_prior():
+    """Equal scores: the weights are the normalised prior probabilities exp(log_prior)."""
+    lp = np.array([0.0, -0.5, -2.0, -np.inf])
+    w = mekf.hypothesis_weights([3.0] * 4, 300.0, 60.0, lp)
+    np.testing.assert_allclose(w, np.exp(lp) / np.exp(lp).sum(), rtol=1e-12, atol=0)
+    # a likelihood difference and a prior difference of the same size cancel
+    n_eff = 3.0 * 300.0 / 60.0
+    w = mekf.hypothesis_weights([3.0, 3.0 - 2.0 / n_eff], 300.0, 60.0, [0.0, -1.0])
+    assert w[0] == pytest.approx(w[1], rel=1e-12)
+
+
+@pytest.mark.parametrize("theta_deg", [20.0, 45.0, 90.0])
+def test_pointer_yaw_bank_and_its_prior(theta_deg):
+    """A pointer's bank: each boom sign's TRIAD state turned about the boom to 8 yaws, the boom's
+    direction kept, and the yaw prior ``-psi^2 / (2 sigma^2)`` with ``sigma = atan(tan(10 deg) /
+    sin(theta))`` for a field ``theta`` from the vertical (20 deg -> 27.3 deg, 90 deg -> 10 deg)."""
+    n = 50
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000_000
+    ang = 1.1e-3 * np.arange(n)
+    r = 7000.0 * np.stack([np.cos(ang), np.sin(ang), np.zeros(n)], axis=1)  # km, GCRS, circular
+    th = math.radians(theta_deg)
+    up = np.array([1.0, 0.0, 0.0])
+    b_ref = 40000.0 * (math.cos(th) * up + math.sin(th) * np.array([0.0, 0.0, 1.0]))  # nT, at t0
+    b_ref = np.broadcast_to(b_ref, (n, 3)).copy()
+    b_body = np.broadcast_to([0.0, 40000.0 * math.sin(th), 40000.0 * math.cos(th)], (n, 3)).copy()  # boom = z
+    inr = np.array([181.0, 182.0, 1.3])
+    hyps, msgs = init.hypotheses(t_ns, b_body, b_ref, r, np.ones(n, bool), inr, "gravity_gradient",
+                                 pointer_yaws=8, pointer_tilt_sigma_deg=10.0)
+    assert len(hyps) == 16 and any("pointer yaw bank" in m for m in msgs)
+    sig = math.atan(math.tan(math.radians(10.0)) / math.sin(th))
+    for sign, group in ((1.0, hyps[:8]), (-1.0, hyps[8:])):
+        for j, h in enumerate(group):
+            boom_gcrs = Rotation.from_quat(h.q_gcrs_from_body).apply([0.0, 0.0, 1.0])
+            np.testing.assert_allclose(boom_gcrs, sign * up, atol=1e-12)  # the boom stays on +-zenith
+            psi = math.remainder(2 * math.pi * j / 8, 2 * math.pi)
+            assert h.log_prior == pytest.approx(-0.5 * (psi / sig) ** 2, rel=1e-12, abs=1e-15)
+        # neighbours 45 deg apart about the boom
+        d = quat_to_rotvec(quat_multiply(quat_conj(group[0].q_gcrs_from_body), group[1].q_gcrs_from_body))
+        assert math.degrees(np.linalg.norm(d)) == pytest.approx(45.0, abs=1e-9)
+    single, _ = init.hypotheses(t_ns, b_body, b_ref, r, np.ones(n, bool), inr, "gravity_gradient")
+    assert [h.label for h in single] == ["boom up", "boom down"] and all(h.log_prior == 0.0 for h in single)
+    np.testing.assert_allclose(single[0].q_gcrs_from_body, hyps[0].q_gcrs_from_body, atol=1e-15)
+
+
 @pytest.mark.parametrize("span_s, corr_s", [(300.0, 60.0), (300.0, 7.5), (20.0, 60.0)])
 def test_hypothesis_weight_ratio_is_tempered_likelihood(span_s, corr_s):
     """``w_i / w_j = exp(-0.5 (s_i - s_j) n_eff)`` with ``n_eff = 3 max(1, span / corr)``

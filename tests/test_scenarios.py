@@ -401,6 +401,30 @@ def test_orsted_calibration_offsets(orsted):
 
 
 # ----------------------------------------------------------------------------------------------
+# a pointer librating 10 deg: the boom-up TRIAD yaw is far off where the filter starts
+# ----------------------------------------------------------------------------------------------
+def test_librating_pointer_found_by_the_yaw_bank(tmp_path):
+    """orsted seed 1 librating 10 deg per axis (the scenario has 3), two orbits at 1 Hz.  The
+    filter starts where the field is 20 deg from the vertical, so the boom's 12 deg tilt puts the
+    boom-up TRIAD yaw about 55 deg off, and the filter settles on a wrong attitude with small
+    sigmas: with the TRIAD yaw alone the pass was 25.9 deg RMS at 62.2 % within 3 sigma (measured
+    2026-12-21).  The yaw bank, weighed on the whole pass with the TRIAD yaw's prior, finds it:
+    measured 4.1 deg, 100 % within 3 sigma."""
+    from dataclasses import replace
+
+    from conftest import score_product
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+
+    write_simulation(simulate(replace(get("orsted"), libration_deg=10.0), seed=1, duration_s=11900.0), tmp_path)
+    pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml", tmp_path / "out")
+    rms_deg, within = score_product(tmp_path / "out", tmp_path)
+    assert within >= 0.95, (rms_deg, within)
+    assert rms_deg <= 8.0, (rms_deg, within)  # 25.9 deg with the TRIAD yaw alone
+
+
+# ----------------------------------------------------------------------------------------------
 # a start where the field lies near the spin axis (a weakly determined spin-axis fit)
 # ----------------------------------------------------------------------------------------------
 def test_freja_start_with_weak_axis_fit_is_honest(tmp_path):

@@ -81,6 +81,7 @@ class Hypothesis:
     label: str
     att_cov_extra_rad2: np.ndarray | None = None  # (3,3) body-frame attitude covariance added to the
     # isotropic att_sigma_rad^2 (e.g. a spin-axis fit's uncertainty along its weak direction)
+    log_prior: float = 0.0  # prior log-probability relative to the bank's others (0: all equal)
 
 
 @dataclass(frozen=True)
@@ -496,11 +497,19 @@ def _propagate_back(q, w, dt_s):
 
 
 def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, kind: str,
-               window_s: float = 600.0, prior: PriorOptions | None = None) -> tuple[list[Hypothesis], list[str]]:
+               window_s: float = 600.0, prior: PriorOptions | None = None, pointer_yaws: int = 1,
+               pointer_tilt_sigma_deg: float = 10.0) -> tuple[list[Hypothesis], list[str]]:
     """Candidate initial states at ``t_ns[0]`` and log messages (see module doc).
 
     ``b_body_nT (N,3)`` calibrated field, body; ``b_ref_gcrs_nT, r_gcrs_km (N,3)`` GCRS;
-    ``usable (N,)``; ``inertia_kgm2 (3,)``; ``kind`` the mission's spacecraft kind."""
+    ``usable (N,)``; ``inertia_kgm2 (3,)``; ``kind`` the mission's spacecraft kind.
+    ``pointer_yaws``: a gravity-gradient pointer's boom-up and boom-down TRIAD states are each
+    turned about the boom to this many equally spaced yaws.  The TRIAD yaw assumes the boom
+    along the zenith; a boom tilted by ``delta`` turns it by about ``delta / sin(theta)``, with
+    ``theta`` the field's angle from the vertical, which is small near the poles.  So each yaw
+    offset ``psi`` gets the prior ``log p = -psi^2 / (2 sigma_psi^2)``, ``sigma_psi =
+    atan(tan(pointer_tilt_sigma_deg) / sin(theta))``: the data choose where they can, the TRIAD
+    yaw where they cannot."""
     msgs: list[str] = []
     t = np.asarray(t_ns, np.int64)
     b = np.asarray(b_body_nT, float)
@@ -559,11 +568,23 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
         e[a] = 1.0
         v = np.gradient(r, t * 1e-9, axis=0)
         worb = np.cross(r[k0], v[k0]) / np.dot(r[k0], r[k0])
+        n_yaw = max(1, int(pointer_yaws))
+        sin_th = float(np.linalg.norm(np.cross(_unit(br[k0]), _unit(r[k0]))))
+        sig_psi = math.atan2(math.tan(math.radians(pointer_tilt_sigma_deg)), max(sin_th, 1e-6))
         for lab, sign in (("boom up", 1.0), ("boom down", -1.0)):
             R = triad_dcm(e, sign * _unit(r[k0]), b[k0], br[k0])
-            q = dcm_to_quat(R)
-            w = R.T @ worb
-            out.append(Hypothesis(_propagate_back(q, w, dt0), w, math.radians(20.0), 2e-3, lab))
+            for j in range(n_yaw):
+                psi = 2.0 * math.pi * j / n_yaw
+                psi_w = math.remainder(psi, 2.0 * math.pi)
+                Rj = R @ _rotation_about(e, psi)
+                w = Rj.T @ worb
+                out.append(Hypothesis(_propagate_back(dcm_to_quat(Rj), w, dt0), w, math.radians(20.0), 2e-3,
+                                      lab if n_yaw == 1 else f"{lab} yaw {math.degrees(psi):+.0f}",
+                                      log_prior=-0.5 * (psi_w / sig_psi) ** 2))
+        if n_yaw > 1:
+            msgs.append(f"pointer yaw bank: {n_yaw} yaws per boom sign, TRIAD yaw prior sigma "
+                        f"{math.degrees(sig_psi):.0f} deg (field {math.degrees(math.asin(min(1.0, sin_th))):.0f} deg "
+                        f"from the vertical, boom tilt sigma {pointer_tilt_sigma_deg:g} deg)")
     if kind == "free":
         # field-aligned bank: rotate about the measured field line every 30 degrees
         R0 = triad_dcm(b[k0], br[k0], np.array([1.0, 0, 0]) if abs(_unit(b[k0])[0]) < 0.9 else np.array([0, 1.0, 0]),

@@ -148,6 +148,10 @@ class EstimatorOptions:
     pointer_start_field_deg: float = 20.0     # gravity_gradient: ... and also where the field is at least this far
                                               # from the vertical (the boom-up/down TRIAD yaw is ill-conditioned
                                               # near the pole; orsted seed 25 started 60 deg off in yaw)
+    pointer_yaw_hypotheses: int = 8           # gravity_gradient: yaws per boom sign in the initial bank
+                                              # (recon.init.hypotheses), 1 = the TRIAD yaw only
+    pointer_tilt_sigma_deg: float = 10.0      # ... the boom tilt (libration) that sets their prior about the
+                                              # TRIAD yaw
     hypothesis_corr_s: float = 60.0           # correlation time of the innovation errors (field-model error,
                                               # unflagged disturbances) that tempers the hypothesis likelihood:
                                               # the bank's weights count one independent innovation per axis
@@ -1532,15 +1536,18 @@ def _scored_span_s(t_ns) -> float:
     return 0.5 * (int(t_ns[-1]) - int(t_ns[0])) * 1e-9
 
 
-def hypothesis_weights(scores, span_s: float, corr_s: float) -> np.ndarray:
+def hypothesis_weights(scores, span_s: float, corr_s: float, log_prior=None) -> np.ndarray:
     """Posterior weights of initial hypotheses from their mean NLL per innovation ``scores``
     (:func:`_score`), tempered for correlated innovations: the log-likelihood of a hypothesis is
     ``-0.5 * score * n_eff`` with ``n_eff = 3 max(1, span_s / corr_s)`` independent innovations
     (three axes, one per correlation time), not one per sample -- counting every sample would
-    make a 1e-3 nT-level preference look like certainty.  NaN scores (diverged runs) get 0."""
+    make a 1e-3 nT-level preference look like certainty.  NaN scores (diverged runs) get 0.
+    ``log_prior``: the hypotheses' prior log-probabilities (``Hypothesis.log_prior``), added."""
     sc = np.asarray(scores, float)
     n_eff = 3.0 * max(1.0, span_s / corr_s)
     ll = np.where(np.isfinite(sc), -0.5 * sc * n_eff, -np.inf)
+    if log_prior is not None:
+        ll = ll + np.asarray(log_prior, float)
     if not np.any(np.isfinite(ll)):
         return np.full(sc.size, 1.0 / sc.size)
     w = np.exp(ll - np.max(ll))
@@ -1834,7 +1841,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             msgs.append(sf.message)
         hyps = [_init.Hypothesis(np.asarray(q0, float), w, math.radians(5.0), 1e-3, "given")]
     else:
-        hyps, m = _init.hypotheses(t[fs], z[fs], bref[fs], r[fs], use[fs], inr, kind, options.init_window_s, prior)
+        hyps, m = _init.hypotheses(t[fs], z[fs], bref[fs], r[fs], use[fs], inr, kind, options.init_window_s, prior,
+                                   pointer_yaws=options.pointer_yaw_hypotheses,
+                                   pointer_tilt_sigma_deg=options.pointer_tilt_sigma_deg)
         msgs.extend(m)
     weights = np.ones(1)
     alts: list = []
@@ -1858,8 +1867,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                    + ", ".join(h.label for h in hyps) + ") diverged in the filter over the first "
                                    f"{options.init_window_s:.0f} s; check [spacecraft] kind and inertia_kgm2 and the "
                                    "calibration, or give [prior] q_gcrs_from_body_xyzw")
-        best = int(np.nanargmin(scores))
-        weights = hypothesis_weights(scores, _scored_span_s(tf[win]), options.hypothesis_corr_s)
+        weights = hypothesis_weights(scores, _scored_span_s(tf[win]), options.hypothesis_corr_s,
+                                     [h.log_prior for h in hyps])
+        best = int(np.argmax(weights))  # the posterior's mode (the best score when the priors are equal)
         msgs.append("hypothesis scores (mean NLL per innovation, lower is better): "
                     + ", ".join(f"{h.label}={s:.3f} (weight {w:.3f})" for h, s, w in zip(hyps, scores, weights))
                     + f"; chose '{hyps[best].label}'")
@@ -1912,7 +1922,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
         when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start.
         ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too.
-        ``joined=False`` (consider runs): ``(None, smoothed q (N,4), None, kept)`` only; their
+        ``joined=False`` (consider runs): ``(forward pass from ks, smoothed q (N,4), None, kept)`` only; their
         covariances go to scratch buffers kept under the key ``reuse`` (one per concurrent run),
         so that later consider runs touch no new memory.
         The forward segment runs into the end of whole-pass buffers, so a join writes only the
@@ -1931,7 +1941,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                              out=tuple(a[nb:] for a in whole) if whole is not None
                              else (None if reuse is None else scratch(reuse, "f", i_f.size)))
         if ks == 0:
-            return (fw, sm, fl, i_f) if joined else (None, sm.q_gcrs_from_body, None, i_f)
+            return (fw, sm, fl, i_f) if joined else (fw, sm.q_gcrs_from_body, None, i_f)
         T = np.ones(lay.n)
         T[3:6] = -1.0  # momentum error changes sign with time
         P_b = sm.P[0] * T[:, None] * T[None, :]
@@ -1941,7 +1951,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                               else (None if reuse is None else scratch(reuse, "b", i_b.size)))
         kept = np.concatenate([i_b[1:][::-1], i_f])
         if not joined:
-            return None, np.concatenate([sb.q_gcrs_from_body[1:][::-1], sm.q_gcrs_from_body]), None, kept
+            return fw, np.concatenate([sb.q_gcrs_from_body[1:][::-1], sm.q_gcrs_from_body]), None, kept
         return (_join_forward(fb, fw, T, t[kept], whole), _join_smoothed(sb, sm, T, whole),
                 np.concatenate([flb[1:][::-1], fl]), kept)
 
@@ -1976,18 +1986,54 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                         "run); re-running without them")
         return fw, sm, flagged
 
-    fw, sm, flagged = detect_and_rerun(hy)
     # the alternatives the initialisation window could not rule out are run over the whole pass
     # and weighed on all of it (a robust NLL over every usable sample: a run that rejects data is
     # not rewarded); the best one is kept, the others' spread goes into the covariance
-    mix: list = []
-    if alts:
+    mix: list = []  # (hypothesis, weight, attitude difference (N,3) rad body from the chosen one)
+    span = (int(t[-1]) - int(t[0])) * 1e-9
+    # over a whole pass the slow reference-field error (correlation field_error_tau_s) is what
+    # limits how many innovations are independent
+    corr_full = max(options.hypothesis_corr_s, options.field_error_tau_s)
+    if alts and c_step > 1:
+        # a slowly turning body (a pointer's yaw bank): the alternatives are weighed on whole-pass
+        # runs at one sample per c_step without detection, as the consider runs are (the robust
+        # NLL caps what a current adds), and only the one kept runs in full
+        nodet = replace(detector, enabled=False)
+        cands = [hy] + [hyp for hyp, _ in alts]
+        i_sc = np.arange(ks, t.size, c_step)
+        scouts, scores_full = [], []
+        for h in cands:
+            f_s, q_s_, _, kept_s = solve(h, use, z, nodet, second=False, step=c_step, joined=False, reuse="scout")
+            scouts.append((q_s_, kept_s))
+            scores_full.append(_robust_score(f_s, use[i_sc]))
+        w_full = hypothesis_weights(scores_full, span, corr_full, [h.log_prior for h in cands])
+        b = int(np.argmax(w_full))
+        msgs.append("whole-pass weights of the initial hypotheses (one sample per "
+                    f"{c_step}): " + ", ".join(f"{h.label}={w:.3f}" for h, w in zip(cands, w_full)))
+        if b > 0:
+            msgs.append(f"hypothesis '{cands[b].label}' fits the whole pass better than '{hy.label}' "
+                        f"(weights {w_full[b]:.3f} vs {w_full[0]:.3f}): kept instead")
+            hy = cands[b]
+        fw, sm, flagged = detect_and_rerun(hy)  # the one kept, in full
+        tf_all = t.astype(float)
+        for i, h in enumerate(cands):
+            if i == b:
+                continue
+            q_a, kept_a = scouts[i]
+            ok = bool(np.all(np.isfinite(q_a)))
+            if w_full[i] < options.hypothesis_min_weight or not ok:
+                msgs.append(f"initial hypothesis '{h.label}': weight {w_full[i]:.3f} over the whole pass"
+                            + ("" if ok else " (diverged)") + "; not in the covariance")
+                continue
+            d_k = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body[kept_a]), q_a))
+            d = np.stack([np.interp(tf_all, tf_all[kept_a], d_k[:, j]) for j in range(3)], axis=1)
+            mix.append((h, float(w_full[i]), d))
+    else:
+        fw, sm, flagged = detect_and_rerun(hy)
+    if alts and c_step == 1:
         runs = [(hy, (fw, sm, flagged))] + [(hyp, detect_and_rerun(hyp)) for hyp, _ in alts]
-        span = (int(t[-1]) - int(t[0])) * 1e-9
-        # over a whole pass the slow reference-field error (correlation field_error_tau_s) is what
-        # limits how many innovations are independent
-        w_full = hypothesis_weights([_robust_score(r_[0], use) for _, r_ in runs], span,
-                                    max(options.hypothesis_corr_s, options.field_error_tau_s))
+        w_full = hypothesis_weights([_robust_score(r_[0], use) for _, r_ in runs], span, corr_full,
+                                    [h_.log_prior for h_, _ in runs])
         b = int(np.argmax(w_full))
         if b > 0:
             msgs.append(f"hypothesis '{runs[b][0].label}' fits the whole pass better than '{hy.label}' "
@@ -2001,15 +2047,16 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 msgs.append(f"initial hypothesis '{hyp.label}': weight {w_full[i]:.3f} over the whole pass"
                             + ("" if ok else " (diverged)") + "; not in the covariance")
             else:
-                mix.append((hyp, float(w_full[i]), sm_a))
+                mix.append((hyp, float(w_full[i]),
+                            quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))))
+
     def covariance_extra():
         """(N,3,3) rad^2 added to the smoothed attitude covariance, and log lines."""
         # covariance terms the filter does not carry: the spread of initial hypotheses the data cannot
         # tell apart, and the calibration offsets the field magnitude did not determine
         extra = np.zeros((t.size, 3, 3))
         notes: list[str] = []
-        for hyp, w, sm_a in mix:
-            d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))
+        for hyp, w, d in mix:
             extra += w * d[:, :, None] * d[:, None, :]
             notes.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w:.2f} over the "
                          f"whole pass) ends {_rms_deg(d):.1f} deg RMS "
