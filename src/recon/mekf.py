@@ -1879,11 +1879,13 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     else:
         hy = hyps[0]
 
-    def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None, out=None):
+    def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None, out=None,
+                smooth=True):
         """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
         increasing time, or decreasing: then time runs backward and the rates change sign).
         ``out``: ``(P_pred, P_filt, phi, P_smoothed)`` (idx.size, n, n) arrays the runs write
-        into (the second pass overwrites the first's)."""
+        into (the second pass overwrites the first's).  ``smooth=False``: the forward filter
+        only (smoothed None, no second pass)."""
         tt = t[idx] if idx[-1] >= idx[0] else 2 * t[idx[0]] - t[idx]
         arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
         dseg = None if dip_in is None else dip_in[idx]
@@ -1898,12 +1900,12 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                              field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
                              mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl,
                              out=None if out is None else out[:3], r_scale=rs_all[idx], **common)
-            return fw, rts(fw, out=None if out is None else out[3])
+            return fw, (rts(fw, out=None if out is None else out[3]) if smooth else None)
 
         u0 = use_mask[idx]
         fw, sm = once(u0, None if flags is None else flags[idx])
         fl = np.zeros(idx.size, bool)
-        if second and det.enabled and det.second_pass:
+        if smooth and second and det.enabled and det.second_pass:
             fl = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
                                     zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
                                     rate_hz=rate_in)
@@ -1918,13 +1920,15 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             b = scratch_bufs[(key, part)] = _pass_buffers(size, lay.n)
         return b
 
-    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1, joined=True, reuse=None):
+    def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1, joined=True, reuse=None,
+              score_only=False):
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
         when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start.
         ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too.
         ``joined=False`` (consider runs): ``(forward pass from ks, smoothed q (N,4), None, kept)`` only; their
         covariances go to scratch buffers kept under the key ``reuse`` (one per concurrent run),
-        so that later consider runs touch no new memory.
+        so that later consider runs touch no new memory.  ``score_only`` (with ``joined=False``):
+        ``(forward pass from ks, None, None, its indices)``, the filter alone (for its score).
         The forward segment runs into the end of whole-pass buffers, so a join writes only the
         backward part in front of it (no copy of the pass's covariances)."""
         a0 = math.radians(options.att_sigma0_deg) if options.att_sigma0_deg > 0 else hyp.att_sigma_rad
@@ -1939,7 +1943,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
                              _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags,
                              out=tuple(a[nb:] for a in whole) if whole is not None
-                             else (None if reuse is None else scratch(reuse, "f", i_f.size)))
+                             else (None if reuse is None else scratch(reuse, "f", i_f.size)),
+                             smooth=joined or not score_only)
+        if score_only and not joined:
+            return fw, None, None, i_f
         if ks == 0:
             return (fw, sm, fl, i_f) if joined else (fw, sm.q_gcrs_from_body, None, i_f)
         T = np.ones(lay.n)
@@ -2001,11 +2008,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         nodet = replace(detector, enabled=False)
         cands = [hy] + [hyp for hyp, _ in alts]
         i_sc = np.arange(ks, t.size, c_step)
-        scouts, scores_full = [], []
-        for h in cands:
-            f_s, q_s_, _, kept_s = solve(h, use, z, nodet, second=False, step=c_step, joined=False, reuse="scout")
-            scouts.append((q_s_, kept_s))
-            scores_full.append(_robust_score(f_s, use[i_sc]))
+        scores_full = [_robust_score(solve(h, use, z, nodet, second=False, step=c_step, joined=False, reuse="scout",
+                                           score_only=True)[0], use[i_sc]) for h in cands]
         w_full = hypothesis_weights(scores_full, span, corr_full, [h.log_prior for h in cands])
         b = int(np.argmax(w_full))
         msgs.append("whole-pass weights of the initial hypotheses (one sample per "
@@ -2019,11 +2023,16 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         for i, h in enumerate(cands):
             if i == b:
                 continue
-            q_a, kept_a = scouts[i]
+            if w_full[i] < options.hypothesis_min_weight:
+                msgs.append(f"initial hypothesis '{h.label}': weight {w_full[i]:.3f} over the whole pass; "
+                            "not in the covariance")
+                continue
+            # its smoothed attitude at the same decimation, for the spread
+            _, q_a, _, kept_a = solve(h, use, z, nodet, second=False, step=c_step, joined=False, reuse="scout")
             ok = bool(np.all(np.isfinite(q_a)))
-            if w_full[i] < options.hypothesis_min_weight or not ok:
-                msgs.append(f"initial hypothesis '{h.label}': weight {w_full[i]:.3f} over the whole pass"
-                            + ("" if ok else " (diverged)") + "; not in the covariance")
+            if not ok:
+                msgs.append(f"initial hypothesis '{h.label}': weight {w_full[i]:.3f} over the whole pass "
+                            "(diverged); not in the covariance")
                 continue
             d_k = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body[kept_a]), q_a))
             d = np.stack([np.interp(tf_all, tf_all[kept_a], d_k[:, j]) for j in range(3)], axis=1)
