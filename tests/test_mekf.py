@@ -234,6 +234,10 @@ def test_options_from_mission_section():
         options_from_mapping(mekf.EstimatorOptions, {"inertia_state": "maybe"}, "estimator")
     with pytest.raises(ConfigError, match="unknown"):
         options_from_mapping(mekf.EstimatorOptions, {"no_such_key": 1}, "estimator")
+    assert options_from_mapping(mekf.EstimatorOptions, {"pointer_yaw_hypotheses": 4}, "estimator").pointer_yaw_hypotheses == 4
+    for bad in ({"pointer_yaw_hypotheses": 0}, {"pointer_yaw_hypotheses": 2.5}, {"pointer_tilt_sigma_deg": 90.0}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            options_from_mapping(mekf.EstimatorOptions, bad, "estimator")
 
 
 def test_initial_covariance_knows_only_the_spin_rate_not_h_and_j_separately():

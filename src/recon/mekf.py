@@ -194,6 +194,10 @@ class EstimatorOptions:
         for name in ("aero_torque_corr_s", "hypothesis_corr_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not (float(self.pointer_yaw_hypotheses) == int(self.pointer_yaw_hypotheses) >= 1):
+            raise ValueError(f"pointer_yaw_hypotheses must be a whole number >= 1, got {self.pointer_yaw_hypotheses!r}")
+        if not 0.0 <= self.pointer_tilt_sigma_deg < 90.0:
+            raise ValueError(f"pointer_tilt_sigma_deg must be in [0, 90) deg, got {self.pointer_tilt_sigma_deg}")
         if not self.ref_white_rate_hz > 0:
             raise ValueError(f"ref_white_rate_hz must be > 0 Hz, got {self.ref_white_rate_hz}")
         for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT", "initial_auroral_sigma_nT",
