@@ -424,6 +424,28 @@ def test_librating_pointer_found_by_the_yaw_bank(tmp_path):
     assert rms_deg <= 8.0, (rms_deg, within)  # 25.9 deg with the TRIAD yaw alone
 
 
+@pytest.mark.parametrize("duration_s, decimated", [(120.0, False), (400.0, True)])
+def test_short_pointer_pass_weighs_its_yaw_bank_and_stays_honest(tmp_path, caplog, duration_s, decimated):
+    """orsted seed 3, 2-7 minutes at 1 Hz: the yaw bank's alternatives are weighed on decimated
+    whole-pass runs (one sample per 10 s) only when those keep at least 20 samples; a shorter pass
+    runs each in full.  Either way the spread the data cannot resolve goes into the covariance
+    (measured 2026-12-21: 8.5 deg at 100 % within 3 sigma over 120 s)."""
+    import logging
+
+    from conftest import score_product
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+
+    write_simulation(simulate("orsted", seed=3, duration_s=duration_s), tmp_path)
+    with caplog.at_level(logging.INFO, logger="recon.mekf"):
+        pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                          tmp_path / "out")
+    assert any("pointer yaw bank" in r.getMessage() for r in caplog.records)
+    assert any("whole-pass weights" in r.getMessage() for r in caplog.records) == decimated
+    rms_deg, within = score_product(tmp_path / "out", tmp_path)
+    assert within >= 0.95, (rms_deg, within)
+
+
 # ----------------------------------------------------------------------------------------------
 # a start where the field lies near the spin axis (a weakly determined spin-axis fit)
 # ----------------------------------------------------------------------------------------------

@@ -2005,10 +2005,12 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     # over a whole pass the slow reference-field error (correlation field_error_tau_s) is what
     # limits how many innovations are independent
     corr_full = max(options.hypothesis_corr_s, options.field_error_tau_s)
-    if alts and c_step > 1:
-        # a slowly turning body (a pointer's yaw bank): the alternatives are weighed on whole-pass
-        # runs at one sample per c_step without detection, as the consider runs are (the robust
-        # NLL caps what a current adds), and only the one kept runs in full
+    # a slowly turning body (a pointer's yaw bank): the alternatives are weighed on whole-pass
+    # runs at one sample per c_step without detection, as the consider runs are (the robust NLL
+    # caps what a current adds), and only the one kept runs in full; a pass too short for 20
+    # decimated samples runs each alternative in full instead (that is cheap there)
+    scout = bool(alts) and c_step > 1 and (t.size - ks) >= 20 * c_step
+    if scout:
         nodet = replace(detector, enabled=False)
         cands = [hy] + [hyp for hyp, _ in alts]
         i_sc = np.arange(ks, t.size, c_step)
@@ -2043,7 +2045,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             mix.append((h, float(w_full[i]), d))
     else:
         fw, sm, flagged = detect_and_rerun(hy)
-    if alts and c_step == 1:
+    if alts and not scout:
         runs = [(hy, (fw, sm, flagged))] + [(hyp, detect_and_rerun(hyp)) for hyp, _ in alts]
         w_full = hypothesis_weights([_robust_score(r_[0], use) for _, r_ in runs], span, corr_full,
                                     [h_.log_prior for h_, _ in runs])
