@@ -2010,6 +2010,15 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     # caps what a current adds), and only the one kept runs in full; a pass too short for 20
     # decimated samples runs each alternative in full instead (that is cheap there)
     scout = bool(alts) and c_step > 1 and (t.size - ks) >= 20 * c_step
+
+    def kept_instead(h_new, w_new, w_old):
+        msgs.append(f"hypothesis '{h_new.label}' fits the whole pass better than '{hy.label}' "
+                    f"(weights {w_new:.3f} vs {w_old:.3f}): kept instead")
+
+    def left_out(h, w, diverged):
+        msgs.append(f"initial hypothesis '{h.label}': weight {w:.3f} over the whole pass"
+                    + (" (diverged)" if diverged else "") + "; not in the covariance")
+
     if scout:
         nodet = replace(detector, enabled=False)
         cands = [hy] + [hyp for hyp, _ in alts]
@@ -2021,8 +2030,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         msgs.append("whole-pass weights of the initial hypotheses (one sample per "
                     f"{c_step}): " + ", ".join(f"{h.label}={w:.3f}" for h, w in zip(cands, w_full)))
         if b > 0:
-            msgs.append(f"hypothesis '{cands[b].label}' fits the whole pass better than '{hy.label}' "
-                        f"(weights {w_full[b]:.3f} vs {w_full[0]:.3f}): kept instead")
+            kept_instead(cands[b], w_full[b], w_full[0])
             hy = cands[b]
         fw, sm, flagged = detect_and_rerun(hy)  # the one kept, in full
         tf_all = t.astype(float)
@@ -2030,15 +2038,12 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             if i == b:
                 continue
             if w_full[i] < options.hypothesis_min_weight:
-                msgs.append(f"initial hypothesis '{h.label}': weight {w_full[i]:.3f} over the whole pass; "
-                            "not in the covariance")
+                left_out(h, w_full[i], False)
                 continue
             # its smoothed attitude at the same decimation, for the spread
             _, q_a, _, kept_a = solve(h, use, z, nodet, second=False, step=c_step, joined=False, reuse="scout")
-            ok = bool(np.all(np.isfinite(q_a)))
-            if not ok:
-                msgs.append(f"initial hypothesis '{h.label}': weight {w_full[i]:.3f} over the whole pass "
-                            "(diverged); not in the covariance")
+            if not np.all(np.isfinite(q_a)):
+                left_out(h, w_full[i], True)
                 continue
             d_k = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body[kept_a]), q_a))
             d = np.stack([np.interp(tf_all, tf_all[kept_a], d_k[:, j]) for j in range(3)], axis=1)
@@ -2051,16 +2056,14 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                     [h_.log_prior for h_, _ in runs])
         b = int(np.argmax(w_full))
         if b > 0:
-            msgs.append(f"hypothesis '{runs[b][0].label}' fits the whole pass better than '{hy.label}' "
-                        f"(weights {w_full[b]:.3f} vs {w_full[0]:.3f}): kept instead")
+            kept_instead(runs[b][0], w_full[b], w_full[0])
             hy, (fw, sm, flagged) = runs[b]
         for i, (hyp, (_, sm_a, _)) in enumerate(runs):
             if i == b:
                 continue
             ok = bool(np.all(np.isfinite(sm_a.q_gcrs_from_body)))
             if w_full[i] < options.hypothesis_min_weight or not ok:
-                msgs.append(f"initial hypothesis '{hyp.label}': weight {w_full[i]:.3f} over the whole pass"
-                            + ("" if ok else " (diverged)") + "; not in the covariance")
+                left_out(hyp, w_full[i], not ok)
             else:
                 mix.append((hyp, float(w_full[i]),
                             quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))))
