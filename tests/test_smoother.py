@@ -191,3 +191,35 @@ def test_h1_held_stretch_cut_in_both_paths(forward):
     plain = smoother.rts(f2, h1_cut=False)
     assert not np.allclose(a.q_gcrs_from_body[:200], plain.q_gcrs_from_body[:200], atol=1e-12)
     np.testing.assert_array_equal(a.q_gcrs_from_body[200:], plain.q_gcrs_from_body[200:])
+
+
+def test_chunked_and_two_thread_backward_pass_are_bit_identical(forward):
+    """The gains of the next chunk computed on the helper thread while this one runs the
+    recursion (:func:`recon.smoother._rts_backward`) give the same bits as one chunk, serially,
+    with a cut step and an indefinite prediction inside chunks, and count the bad step once."""
+    _, fw = forward
+    xf = smoother._pack(fw.q_filt, fw.h_filt, fw.par_filt)
+    xp = smoother._pack(fw.q_pred, fw.h_pred, fw.par_pred)
+    N, n = fw.P_filt.shape[0], fw.layout.n
+    Pp = fw.P_pred.copy()
+    Pp[N // 3] = -np.eye(n)
+    cut = np.zeros(N, bool)
+    cut[[17, N // 2 + 3]] = True
+    drop = np.ones(n, bool)
+    drop[[0, 1]] = False
+    lay = fw.layout.as_array()
+    runs = []
+    for chunk, parallel in ((N, False), (37, False), (37, True), (50, True)):
+        xs, Ps = xf.copy(), np.empty_like(fw.P_filt)
+        Ps[-1] = fw.P_filt[-1]
+        nbad = smoother._rts_backward(xf, fw.P_filt, xp, Pp, fw.phi, True, lay, xs, Ps, cut, drop,
+                                      chunk=chunk, parallel=parallel)
+        runs.append((xs, Ps, nbad))
+    assert N > 3 * 50  # several chunks, so the two-thread path runs
+    for xs, Ps, nbad in runs[1:]:
+        np.testing.assert_array_equal(xs, runs[0][0])
+        np.testing.assert_array_equal(Ps, runs[0][1])
+        assert nbad == runs[0][2] == 1
+    xr, Pr, nr = smoother._rts_reference(xf, fw.P_filt, xp, Pp, fw.phi, True, lay, cut=cut, drop=drop)
+    assert nr == 1
+    np.testing.assert_allclose(runs[2][1] / np.abs(Pr).max(), Pr / np.abs(Pr).max(), atol=1e-9)

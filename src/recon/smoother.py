@@ -10,14 +10,16 @@ Backward recursion, with the forward pass's stored ``x_k|k, P_k|k, x_k+1|k, P_k+
 
 so the smoothed corrections are applied multiplicatively; ``P^s <= P_k|k`` because
 ``P^s_k+1 <= P_k+1|k``.  The same kernel with ``manifold=False`` is the textbook linear RTS
-(tested against filterpy's ``rts_smoother``).  :func:`_rts_kernel` is compiled with numba and
-allocation-free per step; :func:`_rts_reference` is the same recursion in readable numpy
+(tested against filterpy's ``rts_smoother``).  :func:`_rts_gains` and :func:`_rts_recursion` are compiled with numba
+and allocation-free per step; :func:`_rts_reference` is the same recursion in readable numpy
 (``rts(..., reference=True)``; the tests compare them).
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numba
@@ -82,40 +84,29 @@ def _chol_into(A, L, Linv, jitter):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps, cut, drop):
-    """Backward pass (eq. 7.4-7.5) into the preallocated ``xs`` (= ``xf`` on entry) and ``Ps``
-    (its last matrix = ``Pf[-1]``).  ``xf, xp (N, d)``: for ``manifold`` the full state rows
-    ``[q(4), h(3), par(7)]``, else the linear state.  Returns the number of steps whose ``P-``
-    was not positive definite (there ``C = 0``: the filtered values are kept).  ``cut (N,)``,
-    ``drop (n,)`` bool: at a cut step the recursion conditions only on the components of
-    ``x_k+1`` not dropped (:func:`h1_cut_masks`).
+def _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, Xb):
+    """The transposed RTS gains ``X_k = C_k^T = P-_k+1^-1 (Phi_k P_k|k)`` (eq. 7.4) for ``k`` in
+    ``[k0, k1)`` into ``Xb[k - k0]`` (``Xb (>= k1 - k0, n, n)``).  They do not depend on the
+    backward recursion, so :func:`_rts_backward` computes the next chunk's gains on a second
+    core while :func:`_rts_recursion` runs.  Returns the number of steps whose ``P-`` was not
+    positive definite (there ``X = 0``: the filtered values are kept).  ``cut (N,)``, ``drop
+    (n,)`` bool: at a cut step the gain conditions only on the components of ``x_k+1`` not
+    dropped (:func:`h1_cut_masks`).
 
-    Per step, without heap allocation: ``X = C^T = P-^-1 (Phi P)`` by one Cholesky factorisation
-    and two triangular solves on the rows of ``Phi P`` (``P`` symmetric), then
-    ``P^s = P + X^T ((P^s_k+1 - P-_k+1) X)`` on the upper triangle (mirrored, so exactly
-    symmetric).  The three ``n^3`` products go to BLAS (``np.dot`` into preallocated outputs):
-    at ``n = 10-13`` dgemm is ~3x the hand-written loops, whose short rows do not vectorise
-    (kernel A/B 2026-12-21: 2.8 -> 1.9 us/step at n = 10)."""
-    N = xf.shape[0]
+    Per step, without heap allocation: one Cholesky factorisation of ``P-`` and two triangular
+    solves on the rows of ``Phi P`` (``P`` symmetric).  ``Phi P`` goes to BLAS (``np.dot`` into
+    the preallocated output): at ``n = 10-13`` dgemm is ~3x the hand-written loops, whose short
+    rows do not vectorise (kernel A/B 2026-12-21: 2.8 -> 1.9 us/step at n = 10)."""
     n = Pf.shape[1]
     L = np.zeros((n, n))
     Linv = np.empty(n)
-    X = np.empty((n, n))
-    W = np.empty((n, n))
     Pw = np.empty((n, n))
-    Dd = np.empty((n, n))
-    M = np.empty((n, n))
-    d = np.empty(n)
-    dx = np.empty(n)
-    i_j = layout[1]
-    i_e = layout[2]
-    i_m = layout[3]
     nbad = 0
-    for k in range(N - 2, -1, -1):
+    for k in range(k1 - 1, k0 - 1, -1):
+        X = Xb[k - k0]
         F = phi[k]
         P = Pf[k]
         Pn = Pp[k + 1]
-        Sn = Ps[k + 1]
         Pc = Pn
         if cut[k]:
             # condition on the kept components of x_k+1 only (h1_cut_masks): their block of P-,
@@ -159,6 +150,31 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps, cut, drop):
                 if drop[r]:
                     for c in range(n):
                         X[r, c] = 0.0
+    return nbad
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _rts_recursion(xf, Pf, xp, Pp, manifold, layout, xs, Ps, Xb, k0, k1):
+    """The backward recursion (eq. 7.5) for ``k = k1 - 1 .. k0`` with the gains ``Xb[k - k0]`` of
+    :func:`_rts_gains`, into ``xs`` (= ``xf`` on entry) and ``Ps`` (``Ps[k1]`` already smoothed;
+    ``Ps[N-1] = Pf[N-1]``).  ``xf, xp (N, d)``: for ``manifold`` the full state rows ``[q(4),
+    h(3), par(7)]``, else the linear state.  Per step, without heap allocation: ``dx = X^T d``
+    and ``P^s = P + X^T ((P^s_k+1 - P-_k+1) X)`` on the upper triangle (mirrored, so exactly
+    symmetric), its two ``n^3`` products in BLAS."""
+    n = Pf.shape[1]
+    W = np.empty((n, n))
+    Dd = np.empty((n, n))
+    M = np.empty((n, n))
+    d = np.empty(n)
+    dx = np.empty(n)
+    i_j = layout[1]
+    i_e = layout[2]
+    i_m = layout[3]
+    for k in range(k1 - 1, k0 - 1, -1):
+        X = Xb[k - k0]
+        P = Pf[k]
+        Pn = Pp[k + 1]
+        Sn = Ps[k + 1]
         if manifold:
             # attitude: rotvec(q_pred^-1 ⊗ q_s) (body); the rest additive
             px, py, pz, pw = -xp[k + 1, 0], -xp[k + 1, 1], -xp[k + 1, 2], xp[k + 1, 3]
@@ -217,7 +233,69 @@ def _rts_kernel(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps, cut, drop):
         for i in range(n):
             for c in range(i + 1, n):
                 Sk[c, i] = Sk[i, c]
-    return nbad
+
+
+# steps per chunk of gains: 1024 x 13 x 13 doubles = 1.4 MB, read back while still in cache
+_CHUNK = 1024
+_helper = None
+_helper_lock = threading.Lock()
+
+
+def _helper_pool():
+    global _helper
+    if _helper is None:
+        _helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="recon-rts")
+    return _helper
+
+
+def _rts_backward(xf, Pf, xp, Pp, phi, manifold, layout, xs, Ps, cut, drop, chunk: int = 0,
+                  parallel: bool = True) -> int:
+    """Eq. 7.4-7.5 backwards over chunks of :data:`_CHUNK` steps.  With two or more cores
+    (``numba.config.NUMBA_NUM_THREADS``; ``recon batch`` sets 1 per worker) and no other smoother
+    using the helper thread, the gains of the next chunk are computed on the helper while this
+    thread runs the recursion of the current one (both release the GIL); otherwise, or with
+    ``parallel=False``, one after the other.  The arithmetic is the same either way (bit-identical
+    results; tested).  ``chunk``: steps per chunk (0: :data:`_CHUNK`).  Returns ``nbad``.
+    Measured on one day at 1 Hz (orsted, n = 13, six alternating in-process runs): ``run_pass``
+    0.24-1.16 s faster (mean 0.7 s of 5.6-6.6 s)."""
+    N, n = Pf.shape[0], Pf.shape[1]
+    size = int(chunk) if chunk > 0 else _CHUNK
+    chunks = []
+    k1 = N - 1
+    while k1 > 0:
+        k0 = max(0, k1 - size)
+        chunks.append((k0, k1))
+        k1 = k0
+    if not chunks:
+        return 0
+    m = min(size, N - 1)
+    bufs = [np.empty((m, n, n))]
+    parallel = (parallel and len(chunks) >= 3 and int(numba.config.NUMBA_NUM_THREADS) >= 2
+                and _helper_lock.acquire(blocking=False))
+    if not parallel:
+        nbad = 0
+        for k0, k1 in chunks:
+            nbad += _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, bufs[0])
+            _rts_recursion(xf, Pf, xp, Pp, manifold, layout, xs, Ps, bufs[0], k0, k1)
+        return nbad
+    try:
+        pool = _helper_pool()
+        bufs.append(np.empty((m, n, n)))
+        k0, k1 = chunks[0]
+        nbad = _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, bufs[0])
+        for i, (k0, k1) in enumerate(chunks):
+            nxt = None
+            if i + 1 < len(chunks):
+                a, b = chunks[i + 1]
+                nxt = pool.submit(_rts_gains, Pf, Pp, phi, cut, drop, a, b, bufs[(i + 1) % 2])
+            try:
+                _rts_recursion(xf, Pf, xp, Pp, manifold, layout, xs, Ps, bufs[i % 2], k0, k1)
+            finally:
+                if nxt is not None:
+                    nbad += nxt.result()
+        return nbad
+    finally:
+        _helper_lock.release()
 
 
 def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout, out=None, cut=None, drop=None):
@@ -237,15 +315,15 @@ def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout, out=None, cut=None, drop=Non
             raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {Pf.shape} "
                              "not overlapping the filtered covariances")
     Ps[-1] = Pf[-1]
-    nbad = _rts_kernel(xf, Pf, np.ascontiguousarray(xp, float), np.ascontiguousarray(Pp, float),
-                       np.ascontiguousarray(phi, float), manifold, np.asarray(layout, np.int64), xs, Ps,
-                       np.zeros(len(xf), np.bool_) if cut is None else np.ascontiguousarray(cut, np.bool_),
-                       np.zeros(Pf.shape[1], np.bool_) if drop is None else np.ascontiguousarray(drop, np.bool_))
+    nbad = _rts_backward(xf, Pf, np.ascontiguousarray(xp, float), np.ascontiguousarray(Pp, float),
+                         np.ascontiguousarray(phi, float), manifold, np.asarray(layout, np.int64), xs, Ps,
+                         np.zeros(len(xf), np.bool_) if cut is None else np.ascontiguousarray(cut, np.bool_),
+                         np.zeros(Pf.shape[1], np.bool_) if drop is None else np.ascontiguousarray(drop, np.bool_))
     return xs, Ps, nbad
 
 
 def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
-    """Readable numpy form of :func:`_rts_kernel` (the compiled-vs-reference test): eq. 7.4
+    """Readable numpy form of :func:`_rts_backward` (the compiled-vs-reference test): eq. 7.4
     with a Cholesky solve, the same jitter retry, eq. 7.5 in matrix form."""
     qmul, rotvec, expq = nb_quat_mul.py_func, nb_quat_rotvec.py_func, nb_rotvec_quat.py_func
     N, n = Pf.shape[0], Pf.shape[1]
