@@ -72,6 +72,7 @@ from .dynamics import (
 )
 from .errors import ConvergenceError, InputError
 from .field import dip_latitude_deg
+from .prefault import populate_async
 from .rotations_nb import nb_dcm_elems
 from .rotations import quat_conj, quat_multiply, quat_positive, quat_rotate, quat_to_rotvec
 
@@ -1653,6 +1654,11 @@ def thread_map(fn, items) -> list:
         return list(ex.map(fn, items))
 
 
+# whole-pass arrays at least this large are faulted in ahead of the filter (a day of 1 Hz
+# pointer data: 470 MB; the first whole-pass run took 0.4 s longer than the re-run into them)
+PREFAULT_MIN_BYTES = 64 << 20
+
+
 def _pass_buffers(N: int, n: int) -> tuple:
     """Whole-pass ``(N, n, n)`` arrays ``(P_pred, P_filt, phi, P_smoothed)``: a segment run into
     views of them (``run_forward(out=...)``, ``rts(out=...)``) is already in place for a join."""
@@ -1836,6 +1842,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     trans_all, jq_all = inertia_walk_psd(t, ecl, options)
     trans_cum = np.cumsum(trans_all)
     spare = [_check_buffers(buffers, t.size, lay.n)]  # used by the first whole-pass run only
+    if spare[0] is None and 4 * t.size * lay.n * lay.n * 8 >= PREFAULT_MIN_BYTES and numba.config.NUMBA_NUM_THREADS > 1:
+        # fresh whole-pass arrays: fault them in on the other core while the initialisation runs
+        # (and, racing ahead of it, while the first run writes them; recon.prefault)
+        spare[0] = _pass_buffers(t.size, lay.n)
+        populate_async(spare[0])
 
     if q0 is not None:
         w = np.zeros(3) if w0_body_rad_s is None else np.asarray(w0_body_rad_s, float)
