@@ -12,7 +12,7 @@ from scipy.integrate import solve_ivp
 from recon import mekf
 from recon.config import options_from_mapping
 from recon.detect import DetectorOptions
-from recon.errors import ConfigError, InputError
+from recon.errors import ConfigError, InputError, MemoryBudgetError
 from recon.rotations import quat_conj, quat_multiply, quat_rotate, quat_to_rotvec, rotvec_to_quat
 
 INERTIA = np.array([118.0, 131.0, 159.7])  # Freja, kg m^2 (thesis table 7.2 era values)
@@ -603,3 +603,17 @@ def test_mounting_sigma_enters_the_reported_covariance(kind):
                                rtol=0, atol=1e-15)
     with pytest.raises(ValueError, match="mounting_sigma_deg"):
         mekf.EstimatorOptions(mounting_sigma_deg=-1.0)
+
+
+def test_a_pass_too_large_for_memory_is_refused_before_allocating():
+    # 10 Hz for a day at n = 13: 864001 steps x 10.8 kB = 9.3 GB against 4 GB available (4e9 / 10816 B
+    # per step = 369822 steps, 10.3 h at 10 Hz)
+    with pytest.raises(MemoryBudgetError, match=r"9\.3 GB .* 4\.0 GB are available.*at most ~369822 samples \(10\.3 h at 10 Hz\)"):
+        mekf.check_memory(864001, 13, 0.0, rate_hz=10.0, available_bytes=4 * 10**9)
+    assert mekf.check_memory(86401, 13, 0.0, available_bytes=4 * 10**9) == 64 * 169 * 86401
+    assert mekf.check_memory(864001, 13, -1.0, available_bytes=1) == 64 * 169 * 864001  # check off
+    # through estimate(): the mission file's limit, with the advice in the message
+    d = synth_spinner(duration_s=20.0, rate_hz=2.0)
+    with pytest.raises(MemoryBudgetError, match=r"memory_limit_gb.*Split the telemetry"):
+        mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, "spinner", 1.5,
+                      options=mekf.EstimatorOptions(memory_limit_gb=1e-6))

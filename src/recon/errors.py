@@ -48,6 +48,11 @@ class ConvergenceError(ReconError, RuntimeError):
     """An estimator that did not converge to an answer it can vouch for."""
 
 
+class MemoryBudgetError(ReconError, MemoryError):
+    """A pass whose estimator working set would not fit in the memory available (raised before
+    anything large is allocated, instead of the system's out-of-memory killer mid-run)."""
+
+
 def where(path: object, line: int | None = None, column: int | None = None) -> str:
     """Format a location ``path:line:column`` (1-based) for messages."""
     s = str(path)

@@ -70,7 +70,7 @@ from .dynamics import (
     nb_rotvec_quat,
     _inertia_torque_psd3,
 )
-from .errors import ConvergenceError, InputError
+from .errors import ConvergenceError, InputError, MemoryBudgetError
 from .field import dip_latitude_deg
 from .prefault import populate_async
 from .rotations_nb import nb_dcm_elems
@@ -183,6 +183,10 @@ class EstimatorOptions:
                                               # 0.85 -> 0.89 deg, one seed lost (honest sigma); the field-error
                                               # states' ~1 s time constant is shorter than a mean
     block_tol_nT: float = 0.5                 # ... as long as a mean's second-order error stays below this
+    memory_limit_gb: float = 0.0              # a pass whose estimator working set (check_memory: ~64 n^2 bytes per
+                                              # filter step, 10.8 kB at n = 13) exceeds this is refused before
+                                              # anything large is allocated; 0: the memory available when the
+                                              # estimate starts (Linux MemAvailable; elsewhere no check); < 0: none
 
     def __post_init__(self) -> None:
         if self.inertia_state not in ("auto", "on", "off"):
@@ -1659,6 +1663,55 @@ def thread_map(fn, items) -> list:
 PREFAULT_MIN_BYTES = 64 << 20
 
 
+# peak bytes of an estimate per filter step and per n^2 (n: error-state size).  The four whole-pass
+# (N, n, n) arrays are 32 n^2; with the re-runs' scratch arrays, the products and the consider runs
+# the measured peak RSS of `recon run` was 10.0 kB per step at n = 13 (orsted seed 1, 4 h at 10 Hz:
+# 1.44 GB for 144001 steps) and 12.4 kB per step over one day at 1 Hz (1.07 GB, 86401 steps)
+WORKING_SET_BYTES_PER_STEP_N2 = 64
+
+
+def available_memory_bytes() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` in bytes (Linux: what can be allocated without
+    swapping), or None where it cannot be read."""
+    try:
+        with open("/proc/meminfo", "rb") as fh:
+            for line in fh:
+                if line.startswith(b"MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_memory(n_steps: int, n: int, limit_gb: float = 0.0, *, rate_hz: float | None = None,
+                 available_bytes: int | None = None) -> int:
+    """Refuse (:class:`recon.errors.MemoryBudgetError`) an estimate of ``n_steps`` filter steps at
+    error-state size ``n`` whose working set, ``WORKING_SET_BYTES_PER_STEP_N2 * n_steps * n^2``
+    bytes, exceeds ``limit_gb`` (> 0), or with ``limit_gb == 0`` the memory available
+    (``available_bytes``, default :func:`available_memory_bytes`; unknown: no check); ``limit_gb <
+    0``: no check.  ``rate_hz``: the sampling rate, for the message's advice.  Returns the
+    estimated working set in bytes."""
+    per_step = WORKING_SET_BYTES_PER_STEP_N2 * n * n
+    need = per_step * int(n_steps)
+    if limit_gb < 0:
+        return need
+    if limit_gb > 0:
+        avail, what = int(limit_gb * 1e9), "the [estimator] memory_limit_gb"
+    else:
+        avail = available_memory_bytes() if available_bytes is None else int(available_bytes)
+        what = "available"
+    if avail is None or need <= avail:
+        return need
+    fit = max(1, avail // per_step)
+    span = f" ({fit / rate_hz / 3600.0:.1f} h at {rate_hz:g} Hz)" if rate_hz else ""
+    raise MemoryBudgetError(
+        f"this pass needs about {need / 1e9:.1f} GB for the estimator ({n_steps} filter steps with a "
+        f"{n}-element error state, ~{per_step / 1e3:.1f} kB per step) but {avail / 1e9:.1f} GB {'is' if limit_gb > 0 else 'are'} "
+        f"{what}. Split the telemetry into passes of at most ~{fit} samples{span} and run each; "
+        "for a slowly turning pointer, [estimator] block_max_s = 4 runs the filter on block means "
+        "(fewer steps); [estimator] memory_limit_gb = -1 skips this check")
+
+
 def _pass_buffers(N: int, n: int) -> tuple:
     """Whole-pass ``(N, n, n)`` arrays ``(P_pred, P_filt, phi, P_smoothed)``: a segment run into
     views of them (``run_forward(out=...)``, ``rts(out=...)``) is already in place for a join."""
@@ -1842,6 +1895,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     trans_all, jq_all = inertia_walk_psd(t, ecl, options)
     trans_cum = np.cumsum(trans_all)
     spare = [_check_buffers(buffers, t.size, lay.n)]  # used by the first whole-pass run only
+    if spare[0] is None:
+        dt_s = float(np.median(np.diff(t))) * 1e-9 if t.size > 1 else 0.0
+        check_memory(t.size, lay.n, options.memory_limit_gb, rate_hz=1.0 / dt_s if dt_s > 0 else None)
     if spare[0] is None and 4 * t.size * lay.n * lay.n * 8 >= PREFAULT_MIN_BYTES and numba.config.NUMBA_NUM_THREADS > 1:
         # fresh whole-pass arrays: fault them in on the other core while the initialisation runs
         # (and, racing ahead of it, while the first run writes them; recon.prefault)
