@@ -114,6 +114,8 @@ class Scenario:
     model_error_sigma_nT: float = 3.0
     model_error_tau_s: float = 300.0
     model_error_period_s: float = 1200.0
+    internal_core_sigma_nT: float = 3.0             # environment.InternalPerturbation: IGRF's own error ...
+    internal_crustal_Rn_nT2: float = 30.0           # ... and the crustal field beyond degree 13
 
 
 FREJA = Scenario(

@@ -299,7 +299,8 @@ def _environment(sc: Scenario, rng: dict, t0_ns: int, t_end_s: float, dur: float
     r_itrs = np.einsum("nij,nj->ni", m_gi, r_gcrs)
     z_gcrs = to_gcrs(np.broadcast_to(_dipole_axis_itrs(t0_ns), (n_env, 3)))
     b_igrf = to_gcrs(igrf_itrs(te_ns, r_itrs))
-    dg, dh = environment.InternalPerturbation().draw(rng["internal"])
+    dg, dh = environment.InternalPerturbation(core_sigma_nT=sc.internal_core_sigma_nT,
+                                              crustal_Rn_nT2=sc.internal_crustal_Rn_nT2).draw(rng["internal"])
     b_int = to_gcrs(environment.sh_field_itrs(dg, dh, r_itrs))
     rr = rng["ring"]
     ring = environment.RingCurrent(mean_nT=float(rr.uniform(*sc.ring_current_nT)), amplitude_nT=float(rr.uniform(2.0, 8.0)),
