@@ -103,3 +103,76 @@ def test_reference_time_shift_matches_the_element_set_error(tmp_path):
     assert abs(dt_true) > 0.5  # s: the case is what it claims (~10 km)
     assert sigma < 0.15
     assert abs(shift - dt_true) < 3 * sigma + 0.1, (shift, sigma, dt_true)  # s; 0.1 s for the cross-track part
+
+
+def _spinner_inputs(residual_nT: float, mission_extra: dict | None = None):
+    """The two fields reference_error_check reads: the mission's [estimator] table and kind, and
+    the scalar calibration's residual RMS."""
+    from types import SimpleNamespace
+
+    table = dict(mission_extra or {})
+    mission = SimpleNamespace(kind="spinner", section=lambda name: table if name == "estimator" else {})
+    return SimpleNamespace(mission=mission), SimpleNamespace(residual_rms_after_nT=residual_nT)
+
+
+def test_reference_error_check_triggers_on_a_large_scalar_residual():
+    from recon import pipeline
+
+    # nominal freja passes: 1.6-9.3 nT (32 seeds) -> nothing considered
+    assert pipeline.reference_error_check(*_spinner_inputs(9.3)) is None
+    # a reference 10x worse (freja 1800 s seed 1: 16.6 nT) -> 3 x 16.6 nT considered
+    assert pipeline.reference_error_check(*_spinner_inputs(16.6)) == pytest.approx(49.8)
+    assert pipeline.reference_error_check(*_spinner_inputs(500.0)) == 300.0  # capped (field_error_sigma_max_nT)
+    assert pipeline.reference_error_check(*_spinner_inputs(float("nan"))) is None  # a file without its residual
+    # off, or given in the mission file (then always that)
+    assert pipeline.reference_error_check(*_spinner_inputs(50.0, {"reference_consider_factor": 0.0})) is None
+    assert pipeline.reference_error_check(*_spinner_inputs(1.0, {"reference_consider_nT": 40.0})) == 40.0
+    # a pointer's residual check is the vector one (field_error_adapt): auto off here
+    inp, cal = _spinner_inputs(50.0)
+    inp.mission.kind = "gravity_gradient"
+    assert pipeline.reference_error_check(inp, cal) is None
+
+
+def test_reference_consider_term_widens_sigma_without_moving_the_estimate():
+    from recon import mekf
+    from tests.test_mekf import INERTIA, synth_spinner
+
+    d = synth_spinner(duration_s=300.0, rate_hz=4.0, seed=2)
+    runs = {}
+    for amp in (0.0, 60.0):
+        runs[amp] = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5,
+                                  options=mekf.EstimatorOptions(reference_consider_nT=amp))
+    a, b = runs[0.0], runs[60.0]
+    np.testing.assert_array_equal(a.q_gcrs_from_body, b.q_gcrs_from_body)  # a consider term: same estimate
+    assert np.all(b.sigma_body_deg >= a.sigma_body_deg - 1e-12)
+    # 60 nT against a ~23,500 nT field: ~0.15 deg; its effect on the spin axis must show
+    assert np.median(b.sigma_body_deg[:, 0]) > 2.0 * np.median(a.sigma_body_deg[:, 0])  # 3.6x measured
+    assert any("reference-field error (60 nT" in m for m in b.log)
+
+
+@pytest.mark.slow
+def test_spinner_with_a_much_worse_reference_stays_honest(tmp_path):
+    """freja seed 3, 1800 s at 8 Hz, with a reference-field error 10x the scenario's (core 30 nT,
+    crustal power 300 nT^2, coloured 30 nT; 58 nT RMS against IGRF).  Measured 2026-12-23: without
+    the reference consider term 0.38 deg and 51.5 % within 3 sigma (spin-axis tilt 0.14 deg against
+    a 0.09 deg sigma); with it (scalar residual 21.6 nT -> 65 nT considered) 100 %, the attitude
+    unchanged."""
+    import pyarrow.parquet as pq
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+    from recon.validation import attitude_error_body_deg
+
+    sc = dataclasses.replace(get("freja"), model_error_sigma_nT=30.0, internal_core_sigma_nT=30.0,
+                             internal_crustal_Rn_nT2=300.0)
+    d = tmp_path / "freja"
+    write_simulation(simulate(sc, seed=3, duration_s=1800.0, rate_hz=8.0), d)
+    res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
+    a = pq.read_table(res.attitude_path).to_pandas()
+    truth = pq.read_table(d / "truth.parquet").to_pandas()
+    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), truth[["qx", "qy", "qz", "qw"]].to_numpy())
+    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
+    assert res.summary["scalar_calibration_residual_rms_nT"] > 12.0  # the case is what it claims
+    assert np.mean(np.all(np.abs(e) <= 3 * sig, 1)) >= 0.95
+    assert np.sqrt(np.mean(np.sum(e ** 2, 1))) < 0.6  # deg (0.38 measured)

@@ -183,6 +183,16 @@ class EstimatorOptions:
                                               # 0.85 -> 0.89 deg, one seed lost (honest sigma); the field-error
                                               # states' ~1 s time constant is shorter than a mean
     block_tol_nT: float = 0.5                 # ... as long as a mean's second-order error stays below this
+    reference_consider_nT: float = 0.0        # > 0: a constant reference-field error of this many nT along each
+                                              # GCRS axis is considered: its effect on the attitude (consider runs)
+                                              # is added to the reported covariance; the pipeline sets it for a
+                                              # spinner whose scalar calibration residual is large
+                                              # (recon.pipeline.reference_error_check)
+    reference_consider_factor: float = -1.0   # ... that check: when the scalar calibration's residual RMS c exceeds
+                                              # reference_consider_trigger_nT, reference_consider_nT = this * c
+                                              # (capped at field_error_sigma_max_nT); < 0 auto: spinners 3, others 0
+                                              # (a pointer's vector residuals are checked instead: field_error_adapt)
+    reference_consider_trigger_nT: float = 12.0  # ... nominal freja passes: c = 1.6-9.3 nT (32 seeds)
     memory_limit_gb: float = 0.0              # a pass whose estimator working set (check_memory: ~64 n^2 bytes per
                                               # filter step, 10.8 kB at n = 13) exceeds this is refused before
                                               # anything large is allocated; 0: the memory available when the
@@ -240,6 +250,10 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # current samples are flagged; the missed ones pull the axis, seeds 2, 13, 14, 20); 300 nT
         # gives 100 %, more than the missed currents need
         kw["auroral_consider_nT"] = {"gravity_gradient": 300.0, "spinner": 100.0}.get(kind, 0.0)
+    if options.reference_consider_factor < 0:
+        # spinners 3: freja 1800 s with a reference 10x worse than the scenario's (60-180 nT RMS),
+        # 6 seeds: 10-85 % within 3 sigma -> 100 % on 5 (the sixth starts inside a current sheet)
+        kw["reference_consider_factor"] = 3.0 if kind == "spinner" else 0.0
     if options.field_error_adapt < 0:
         # spinners off: their residuals carry the spin phase's error, not the reference's (freja
         # 600 s seed 6: 36 nT outside the zone; 72 nT made it 0.155 -> 0.29 deg, detection 59 -> 8 %)
@@ -2166,6 +2180,23 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 notes.append(f"undetected field-aligned currents ({options.auroral_consider_nT:.0f} nT perpendicular to B "
                             f"in the auroral zone) move the attitude by {', '.join(moved)} deg RMS: added to the "
                             "reported covariance")
+        if options.reference_consider_nT > 0:
+            # a reference field worse than the field-error states model: a constant error along each
+            # GCRS axis, through consider runs like the currents above
+            nodet = replace(detector, enabled=False)
+            moved = []
+            tf = (t - t[0]) * 1e-9
+            ramp = (2.0 * tf / max(float(tf[-1]), 1e-9) - 1.0) * math.sqrt(3.0)  # unit RMS over the pass
+            for shape, lab0 in ((np.ones(t.size), "constant"), (ramp, "drift")):
+                for i, lab in enumerate("xyz"):
+                    u = np.zeros((t.size, 3))
+                    u[:, i] = options.reference_consider_nT * shape
+                    d = sensitivity(quat_rotate(quat_conj(sm.q_gcrs_from_body), u), nodet)
+                    extra += d[:, :, None] * d[:, None, :]
+                    moved.append(f"{lab0} {lab} {_rms_deg(d):.3f}")
+            notes.append(f"reference-field error ({options.reference_consider_nT:.0f} nT RMS along each GCRS axis, "
+                         f"constant and drifting over the pass) moves the attitude by {', '.join(moved)} deg RMS: "
+                         "added to the reported covariance")
         if options.mounting_sigma_deg > 0:
             v = math.radians(options.mounting_sigma_deg) ** 2
             m = np.eye(3) * v

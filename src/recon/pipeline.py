@@ -457,16 +457,20 @@ def _expand_rows(obj, rows: _OwnTimeRows, t_full: np.ndarray):
 
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
                    w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
-                   buffers=None, field_error_sigma_nT: float | None = None) -> Estimate:
+                   buffers=None, field_error_sigma_nT: float | None = None,
+                   reference_consider_nT: float | None = None) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
     ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
     ``covariance_terms=False`` defers the consider/mixture covariance terms
     (:meth:`recon.mekf.Estimate.with_covariance_terms`); ``buffers`` see :func:`recon.mekf.estimate`;
-    ``field_error_sigma_nT`` replaces the mission's (see :func:`field_error_check`)."""
+    ``field_error_sigma_nT`` replaces the mission's (see :func:`field_error_check`), as does
+    ``reference_consider_nT`` (:func:`reference_error_check`)."""
     m = inp.mission
     est_opt = _options(EstimatorOptions, m, "estimator")
     if field_error_sigma_nT is not None:
         est_opt = dataclasses.replace(est_opt, field_error_sigma_nT=float(field_error_sigma_nT))
+    if reference_consider_nT is not None:
+        est_opt = dataclasses.replace(est_opt, reference_consider_nT=float(reference_consider_nT))
     det_opt = _options(DetectorOptions, m, "detector")
     if not detect:
         det_opt = dataclasses.replace(det_opt, enabled=False)
@@ -500,6 +504,29 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     if rows is not None:
         est = _expand_rows(est, rows, tm.t_ns)
     return est
+
+
+def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
+    """The reference-field error amplitude (nT per GCRS axis) whose effect on the attitude is added
+    to the reported covariance (``[estimator] reference_consider_nT``, a consider term: the estimate
+    itself does not change), or None.  Set from the mission file when given there; otherwise, where
+    ``reference_consider_factor`` is on (auto: spinners), ``factor * c`` when the scalar
+    calibration's residual RMS ``c`` (``|b| - |B_ref|``, which no attitude error enters, unlike a
+    spinner's vector residuals that carry its spin-phase error) exceeds
+    ``reference_consider_trigger_nT``: the reference is then worse than the field-error states
+    model, and a spinner's axis, fitted to it, is off by more than its filter sigma says."""
+    opt = resolve_options(_options(EstimatorOptions, inp.mission, "estimator"), inp.mission.kind)
+    if opt.reference_consider_nT > 0:
+        return float(opt.reference_consider_nT)
+    c = float(scalar.residual_rms_after_nT)
+    if opt.reference_consider_factor <= 0 or not c > opt.reference_consider_trigger_nT:
+        return None
+    amp = min(opt.reference_consider_factor * c, opt.field_error_sigma_max_nT)
+    log.warning("the scalar calibration's residual is %.1f nT RMS (above %g nT): the reference field is worse than "
+                "the filter's field-error model; a %.0f nT reference error is considered in the reported uncertainty "
+                "([estimator] reference_consider_factor = %g; 0 turns this off)", c, opt.reference_consider_trigger_nT,
+                amp, opt.reference_consider_factor)
+    return amp
 
 
 def field_error_check(inp: PassInputs, est: Estimate) -> float | None:
@@ -777,6 +804,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
     scalar = calibrate_stage(inp)
     inp = with_external_field(inp, scalar)
     tick(2, "estimation")
+    ref_c = reference_error_check(inp, scalar)
     cal = scalar
     sigma_e = None  # a field-error sigma the residuals called for (field_error_check)
     first_conv = None  # (converged_ns, log line) of the first estimate when a re-estimate is kept
@@ -785,12 +813,13 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         stages = tuple(s for s in stages if s != "refine_calibration")
     else:
         # covariance terms once, on the estimate that is kept (a refinement may re-estimate)
-        est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False)
+        est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False,
+                             reference_consider_nT=ref_c)
         sigma_e = field_error_check(inp, est)
         if sigma_e is not None:
             est, bufs = est.release_covariances()
             est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False, buffers=bufs,
-                                 field_error_sigma_nT=sigma_e)
+                                 field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
     if "refine_calibration" in stages:
         tick(3, "calibration refinement")
         if est.converged_ns is None:
@@ -812,7 +841,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                 est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
                                       w0_body_rad_s=est.w_body_rad_s[k0], exclude=est.disturbed,
                                       covariance_terms=False, q0_index=k0, buffers=bufs,
-                                      field_error_sigma_nT=sigma_e)
+                                      field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
                 both = est.used & est2.used
                 r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
                 if est2.converged_ns is not None and r2 <= r1:
@@ -1033,7 +1062,8 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
     cal0 = load_calibration(calibration_path)
     inp = dataclasses.replace(with_external_field(inp, cal0), paths={**inp.paths, "calibration": str(calibration_path)})
     # covariance terms once, on the estimate that is written (a refinement re-estimates)
-    est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine)
+    ref_c = reference_error_check(inp, cal0)  # (a calibration file without its residual: None)
+    est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine, reference_consider_nT=ref_c)
     cal = cal0
     if refine:
         vec = refine_stage(inp, est, cal0)
@@ -1042,7 +1072,7 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
             est, bufs = est.release_covariances()  # the first estimate is replaced: reuse its memory
             est = estimate_stage(inp, cal, detect=detect, q0=est.q_gcrs_from_body[k0],
                                  w0_body_rad_s=est.w_body_rad_s[k0], q0_index=k0, covariance_terms=False,
-                                 buffers=bufs)
+                                 buffers=bufs, reference_consider_nT=ref_c)
         est = est.with_covariance_terms()
     return write_products(inp, cal0, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start, aem=aem,
                           report=report)
