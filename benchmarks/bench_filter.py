@@ -1,7 +1,8 @@
 """Forward MEKF + RTS smoother vs filterpy's KalmanFilter + rts_smoother at the same state size.
 
 Run: ``.venv/bin/python benchmarks/bench_filter.py [--steps N] [--repeat K] [--no-day]``.  Prints
-microseconds per step for both and the ratio (issue 5 target: recon >= 30x faster per step), and
+microseconds per step for both and the ratio (issue 5 target: recon >= 30x faster per step), the
+same for recon into output arrays allocated once and reused (the kernels without first touch), and
 the time of a full ``recon.mekf.estimate`` on one day of 1 Hz telemetry (target: < 5 s for the
 whole run).  Each side is timed ``K`` times and its best run reported (the machine is shared:
 single runs vary by tens of percent); both sides get the same treatment.
@@ -49,6 +50,27 @@ def bench_recon(n_steps: int, rate_hz: float, spin: float, repeat: int = 1):
         fwd, smo = min(fwd, (t1 - t0) / n_steps), min(smo, (t2 - t1) / n_steps)
         del fw
     return n, fwd, smo
+
+
+def bench_recon_reused(n_steps: int, rate_hz: float, spin: float, repeat: int = 1):
+    """As :func:`bench_recon`, into ``(N, n, n)`` arrays allocated once and reused (what the
+    pipeline's re-estimates do): the kernels alone, without the first touch of fresh memory
+    (1.8-2.1 ms per MB on this host)."""
+    t_ns, z, b, r, q, w = synthetic_pass(n_steps, rate_hz, spin)
+    inr = np.array([118.0, 131.0, 159.7])
+    kw = dict(q0=q[0], w0_body_rad_s=w, kind="spinner", noise_nT=1.5)
+    fw = mekf.run_forward(t_ns[:50], z[:50], b[:50], r[:50], None, None, inr, **kw)
+    bufs = [np.zeros((n_steps, fw.layout.n, fw.layout.n)) for _ in range(4)]  # zeros: touched once here
+    fwd = smo = np.inf
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        fw = mekf.run_forward(t_ns, z, b, r, None, None, inr, out=tuple(bufs[:3]), **kw)
+        t1 = time.perf_counter()
+        smoother.rts(fw, out=bufs[3])
+        t2 = time.perf_counter()
+        fwd, smo = min(fwd, (t1 - t0) / n_steps), min(smo, (t2 - t1) / n_steps)
+        del fw
+    return fwd, smo
 
 
 def bench_filterpy(n: int, n_steps: int, repeat: int = 1):
@@ -105,6 +127,9 @@ def main() -> None:
     print(f"recon   forward {fwd * 1e6:8.2f} us/step  smoother {smo * 1e6:8.2f} us/step  total {ours * 1e6:8.2f}")
     print(f"filterpy predict+update {fpf * 1e6:8.2f} us/step  rts {fps * 1e6:8.2f} us/step  total {theirs * 1e6:8.2f}")
     print(f"ratio filterpy/recon per step: {theirs / ours:.1f}x  (target >= 30x)")
+    rf, rs = bench_recon_reused(a.steps, 16.0, 1.05, a.repeat)
+    print(f"recon into reused arrays (the pipeline's re-estimates; no first touch): forward {rf * 1e6:.2f} + "
+          f"smoother {rs * 1e6:.2f} us/step, {theirs / (rf + rs):.1f}x filterpy (its own arrays fresh)")
     if not a.no_day:
         dt, est = bench_day()
         print(f"one day of 1 Hz telemetry (86400 steps), whole estimate(): {dt:.2f} s  (target < 5 s)")
