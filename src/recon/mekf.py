@@ -183,8 +183,9 @@ class EstimatorOptions:
                                               # 0.85 -> 0.89 deg, one seed lost (honest sigma); the field-error
                                               # states' ~1 s time constant is shorter than a mean
     block_tol_nT: float = 0.5                 # ... as long as a mean's second-order error stays below this
-    reference_consider_nT: float = 0.0        # > 0: a constant reference-field error of this many nT along each
-                                              # GCRS axis is considered: its effect on the attitude (consider runs)
+    reference_consider_nT: float = 0.0        # > 0: a reference-field error of this many nT RMS along each GCRS
+                                              # axis, constant and drifting linearly over the pass, is
+                                              # considered: its effect on the attitude (consider runs)
                                               # is added to the reported covariance; the pipeline sets it for a
                                               # spinner whose scalar calibration residual is large
                                               # (recon.pipeline.reference_error_check)
@@ -251,8 +252,9 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # gives 100 %, more than the missed currents need
         kw["auroral_consider_nT"] = {"gravity_gradient": 300.0, "spinner": 100.0}.get(kind, 0.0)
     if options.reference_consider_factor < 0:
-        # spinners 3: freja 1800 s with a reference 10x worse than the scenario's (60-180 nT RMS),
-        # 6 seeds: 10-85 % within 3 sigma -> 100 % on 5 (the sixth starts inside a current sheet)
+        # spinners 3: freja 1800 s with a reference 10x worse than the scenario's (58-180 nT RMS),
+        # 9 seeds: 10-97 % within 3 sigma -> 100 % on 8 (the ninth starts inside a current sheet);
+        # others 0: their nominal scalar residuals reach the trigger (tumble up to 21.6 nT)
         kw["reference_consider_factor"] = 3.0 if kind == "spinner" else 0.0
     if options.field_error_adapt < 0:
         # spinners off: their residuals carry the spin phase's error, not the reference's (freja
@@ -2181,8 +2183,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                             f"in the auroral zone) move the attitude by {', '.join(moved)} deg RMS: added to the "
                             "reported covariance")
         if options.reference_consider_nT > 0:
-            # a reference field worse than the field-error states model: a constant error along each
-            # GCRS axis, through consider runs like the currents above
+            # a reference field worse than the field-error states model: along each GCRS axis a
+            # constant error and one drifting linearly over the pass (the constant alone left freja
+            # seed 1's growing tilt error uncovered), through consider runs like the currents above
             nodet = replace(detector, enabled=False)
             moved = []
             tf = (t - t[0]) * 1e-9

@@ -804,7 +804,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
     scalar = calibrate_stage(inp)
     inp = with_external_field(inp, scalar)
     tick(2, "estimation")
-    ref_c = reference_error_check(inp, scalar)
+    ref_c = None  # a reference error to consider (reference_error_check; magnetometer-only path)
     cal = scalar
     sigma_e = None  # a field-error sigma the residuals called for (field_error_check)
     first_conv = None  # (converged_ns, log line) of the first estimate when a re-estimate is kept
@@ -813,6 +813,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         stages = tuple(s for s in stages if s != "refine_calibration")
     else:
         # covariance terms once, on the estimate that is kept (a refinement may re-estimate)
+        ref_c = reference_error_check(inp, scalar)
         est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False,
                              reference_consider_nT=ref_c)
         sigma_e = field_error_check(inp, est)
