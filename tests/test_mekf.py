@@ -617,27 +617,3 @@ def test_a_pass_too_large_for_memory_is_refused_before_allocating():
     with pytest.raises(MemoryBudgetError, match=r"memory_limit_gb.*Split the telemetry"):
         mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, "spinner", 1.5,
                       options=mekf.EstimatorOptions(memory_limit_gb=1e-6))
-
-
-def test_cgroup_headroom_counts_the_limit_and_reclaimable_cache(tmp_path):
-    # cgroup v2 (the process's own directory): 2 GB limit, 1.5 GB charged of which 0.4 GB inactive page cache
-    d2 = tmp_path / "v2" / "job.slice"
-    d2.mkdir(parents=True)
-    (d2 / "memory.max").write_text("2000000000\n")
-    (d2 / "memory.current").write_text("1500000000\n")
-    (d2 / "memory.stat").write_text("anon 1100000000\nfile 400000000\ninactive_file 400000000\n")
-    assert mekf.cgroup_headroom_bytes(str(tmp_path / "v2"), "0::/job.slice\n") == 900_000_000
-    (d2 / "memory.max").write_text("max\n")  # v2 without a limit
-    assert mekf.cgroup_headroom_bytes(str(tmp_path / "v2"), "0::/job.slice\n") is None
-    # cgroup v1, namespaced (files at the mount's root), as this host reports for unlimited groups
-    d1 = tmp_path / "v1" / "memory"
-    d1.mkdir(parents=True)
-    (d1 / "memory.limit_in_bytes").write_text("9223372036854771712\n")
-    (d1 / "memory.usage_in_bytes").write_text("1389940736\n")
-    text = "4:memory:/process_api/abc\n1:cpu:/\n0::/\n"
-    assert mekf.cgroup_headroom_bytes(str(tmp_path / "v1"), text) is None
-    (d1 / "memory.limit_in_bytes").write_text("4000000000\n")
-    (d1 / "memory.stat").write_text("cache 5\ninactive_file 1\ntotal_inactive_file 500000000\n")
-    assert mekf.cgroup_headroom_bytes(str(tmp_path / "v1"), text) == 4_000_000_000 - 1_389_940_736 + 500_000_000
-    # nothing readable: no limit known
-    assert mekf.cgroup_headroom_bytes(str(tmp_path / "none"), "") is None

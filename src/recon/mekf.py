@@ -72,7 +72,7 @@ from .dynamics import (
 )
 from .errors import ConvergenceError, InputError, MemoryBudgetError
 from .field import dip_latitude_deg
-from .prefault import populate_async
+from .sysmem import available_memory_bytes, populate_async
 from .rotations_nb import nb_dcm_elems
 from .rotations import quat_conj, quat_multiply, quat_positive, quat_rotate, quat_to_rotvec
 
@@ -1687,89 +1687,12 @@ PREFAULT_MIN_BYTES = 64 << 20
 WORKING_SET_BYTES_PER_STEP_N2 = 64
 
 
-def _read_int(path) -> int | None:
-    try:
-        with open(path, "rb") as fh:
-            return int(fh.read().split()[0])
-    except (OSError, ValueError, IndexError):
-        return None
-
-
-def _stat_value(path, key: bytes) -> int:
-    try:
-        with open(path, "rb") as fh:
-            for line in fh:
-                k, _, v = line.partition(b" ")
-                if k == key:
-                    return int(v)
-    except (OSError, ValueError):
-        pass
-    return 0
-
-
-def cgroup_headroom_bytes(root: str = "/sys/fs/cgroup", self_cgroup: str | None = None) -> int | None:
-    """What the process's memory cgroup still allows, in bytes: cgroup v2 ``memory.max -
-    memory.current + inactive_file`` (``memory.stat``), v1 ``memory.limit_in_bytes -
-    memory.usage_in_bytes + total_inactive_file`` (the page cache it could reclaim counts as free).
-    None without a limit (a container without one, or the host) or where it cannot be read.
-    ``self_cgroup``: the text of ``/proc/self/cgroup`` (read when None)."""
-    import os
-
-    if self_cgroup is None:
-        try:
-            with open("/proc/self/cgroup") as fh:
-                self_cgroup = fh.read()
-        except OSError:
-            self_cgroup = ""
-    v2, v1 = None, None
-    for line in self_cgroup.splitlines():
-        parts = line.split(":", 2)
-        if len(parts) == 3 and parts[0] == "0" and parts[1] == "":
-            v2 = parts[2].lstrip("/")
-        elif len(parts) == 3 and "memory" in parts[1].split(","):
-            v1 = parts[2].lstrip("/")
-    tries = []
-    if v2 is not None:  # the own cgroup's directory, else a namespaced mount at the root
-        tries += [(os.path.join(root, d), "memory.max", "memory.current", b"inactive_file")
-                  for d in dict.fromkeys((v2, ""))]
-    if v1 is not None:
-        tries += [(os.path.join(root, "memory", d), "memory.limit_in_bytes", "memory.usage_in_bytes",
-                   b"total_inactive_file") for d in dict.fromkeys((v1, ""))]
-    for d, f_max, f_cur, key in tries:
-        lim, cur = _read_int(os.path.join(d, f_max)), _read_int(os.path.join(d, f_cur))
-        if lim is None or cur is None:
-            continue  # "max" (v2 unlimited) does not parse: no limit here
-        if lim >= 1 << 60:
-            return None  # v1 unlimited
-        return max(0, lim - cur + _stat_value(os.path.join(d, "memory.stat"), key))
-    return None
-
-
-def available_memory_bytes() -> int | None:
-    """Bytes that can be allocated without swapping or the cgroup's out-of-memory killer: the
-    smaller of ``MemAvailable`` (``/proc/meminfo``) and :func:`cgroup_headroom_bytes`; None where
-    neither can be read (not Linux)."""
-    avail = None
-    try:
-        with open("/proc/meminfo", "rb") as fh:
-            for line in fh:
-                if line.startswith(b"MemAvailable:"):
-                    avail = int(line.split()[1]) * 1024
-                    break
-    except (OSError, ValueError, IndexError):
-        avail = None
-    cg = cgroup_headroom_bytes()
-    if cg is None:
-        return avail
-    return cg if avail is None else min(avail, cg)
-
-
 def check_memory(n_steps: int, n: int, limit_gb: float = 0.0, *, rate_hz: float | None = None,
                  available_bytes: int | None = None) -> int:
     """Refuse (:class:`recon.errors.MemoryBudgetError`) an estimate of ``n_steps`` filter steps at
     error-state size ``n`` whose working set, ``WORKING_SET_BYTES_PER_STEP_N2 * n_steps * n^2``
     bytes, exceeds ``limit_gb`` (> 0), or with ``limit_gb == 0`` the memory available
-    (``available_bytes``, default :func:`available_memory_bytes`; unknown: no check); ``limit_gb <
+    (``available_bytes``, default :func:`recon.sysmem.available_memory_bytes`; unknown: no check); ``limit_gb <
     0``: no check.  ``rate_hz``: the sampling rate, for the message's advice.  Returns the
     estimated working set in bytes."""
     per_step = WORKING_SET_BYTES_PER_STEP_N2 * n * n
@@ -1981,7 +1904,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         check_memory(t.size, lay.n, options.memory_limit_gb, rate_hz=1.0 / dt_s if dt_s > 0 else None)
     if spare[0] is None and 4 * t.size * lay.n * lay.n * 8 >= PREFAULT_MIN_BYTES and numba.config.NUMBA_NUM_THREADS > 1:
         # fresh whole-pass arrays: fault them in on the other core while the initialisation runs
-        # (and, racing ahead of it, while the first run writes them; recon.prefault)
+        # (and, racing ahead of it, while the first run writes them; recon.sysmem)
         spare[0] = _pass_buffers(t.size, lay.n)
         populate_async(spare[0])
 
