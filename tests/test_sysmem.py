@@ -42,8 +42,12 @@ def _resident_bytes() -> int:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="MADV_POPULATE_WRITE is Linux-only")
 def test_populate_makes_fresh_memory_resident():
-    # the point of the module: a fresh 64 MB array becomes resident without being written
-    a = np.empty(8 << 20, float)
+    # the point of the module: a fresh 64 MB array becomes resident without being written.  Fresh
+    # from mmap: np.empty may be served from heap memory an earlier test freed, already resident.
+    import mmap
+
+    mm = mmap.mmap(-1, 64 << 20)
+    a = np.frombuffer(mm, dtype=np.uint8)
     before = _resident_bytes()
     th = sysmem.populate_async([a])
     if th is None:
@@ -51,6 +55,8 @@ def test_populate_makes_fresh_memory_resident():
     th.join(timeout=60.0)
     assert not th.is_alive()
     assert _resident_bytes() - before > 0.9 * a.nbytes
+    del a
+    mm.close()
 
 
 
