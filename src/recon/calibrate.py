@@ -224,6 +224,112 @@ def apply_calibration(cal: Calibration | Magnetometer, mag_raw: np.ndarray,
     return (raw - cal.offset_at(temperature_C)) @ cal.gain.T
 
 
+def body_field_error_modes(cal: Calibration, mag_raw: np.ndarray, temperature_C: np.ndarray | None,
+                           sensor_to_body_dcm: np.ndarray, use: np.ndarray,
+                           max_modes: int = 6, max_rows: int = 20000,
+                           exclude_rotation: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Principal patterns of the body-field error the calibration's uncertainty makes, 1-sigma each.
+
+    Model of :class:`_ScalarModel` rotated to body: ``b_body = R L Q0 (raw - o - k (T - T_ref))``,
+    ``R`` = ``sensor_to_body_dcm (3,3)``, ``G = L Q0`` (``L`` lower-triangular). A parameter error
+    ``dp = [do (3), dL (6), dk (3)]`` moves the body field at sample ``n`` by ``J_n dp`` with
+    ``J_n = R [-G, e_i u_j (i >= j), -G dT_n]``, ``u = Q0 (raw - o(T))``. Offsets, gain and
+    temperature coefficients are taken JOINTLY from ``cal.covariance`` (their correlations
+    matter: with the temperature drifting along the pass, the offset at ``T_ref`` can be 100x
+    less certain than the offset the pass actually had, which is what moves the attitude).
+
+    With ``C = S S^T`` (``S`` from the eigendecomposition), the SVD of the stacked ``J_n S`` over
+    the ``use`` samples (at most ``max_rows`` of them, evenly spaced) ranks parameter-space
+    directions by the RMS field error they make; the first ``max_modes`` are returned as
+    ``(K, N, 3)`` nT body-frame patterns (each a 1-sigma perturbation, every sample), with their
+    RMS over the ``use`` samples ``(K,)`` nT, largest first. The sum over all modes of the
+    patterns' outer products is the full linear error covariance of the body field (Bierman 1977
+    ch. VIII consider analysis then maps each to the attitude).
+
+    Offsets a merged attitude-dependent fit replaced (``cal.extra["refinement"]``) use that fit's
+    sigma, uncorrelated. Without a joint covariance: constant patterns from ``cal.offset_sigma``.
+    """
+    raw = np.asarray(mag_raw, float)
+    n = raw.shape[0]
+    R = np.asarray(sensor_to_body_dcm, float)
+    use = np.asarray(use, bool) & np.all(np.isfinite(raw), axis=1)
+    names = tuple(cal.param_names)
+    o_keys = ("offset_x", "offset_y", "offset_z")
+    if cal.covariance is None or not all(k in names for k in o_keys):
+        m = R @ np.asarray(cal.gain, float)
+        c_b = m @ np.diag(np.asarray(cal.offset_sigma, float) ** 2) @ m.T
+        lam, vec = np.linalg.eigh(0.5 * (c_b + c_b.T))
+        order = np.argsort(-lam)[:max_modes]
+        sd = np.sqrt(np.maximum(lam[order], 0.0))
+        return np.broadcast_to((vec[:, order] * sd).T[:, None, :], (order.size, n, 3)).copy(), sd
+    l_keys = tuple(f"L_{'xyz'[i]}{'xyz'[j]}" for i, j in _TRI)
+    k_keys = ("tempco_x", "tempco_y", "tempco_z")
+    has_l = all(k in names for k in l_keys)
+    has_k = cal.temp_coeff is not None and temperature_C is not None and all(k in names for k in k_keys)
+    keys = o_keys + (l_keys if has_l else ()) + (k_keys if has_k else ())
+    ix = [names.index(k) for k in keys]
+    C = np.array(np.asarray(cal.covariance, float)[np.ix_(ix, ix)])
+    ref = cal.extra.get("refinement") if isinstance(cal.extra, dict) else None
+    if ref is not None:
+        for i, taken in enumerate(ref.get("offset_axes_from_attitude_dependent_fit", ())):
+            if taken:
+                C[i, :] = 0.0
+                C[:, i] = 0.0
+                C[i, i] = float(cal.offset_sigma[i]) ** 2
+    lam, vec = np.linalg.eigh(0.5 * (C + C.T))
+    S = vec * np.sqrt(np.maximum(lam, 0.0))                 # C = S S^T
+    G = np.asarray(cal.gain, float)
+    lmat, q0 = _lq_positive(G)
+    dT = None
+    if has_k:
+        dT = np.asarray(temperature_C, float) - float(cal.temp_ref_C)
+        dT = np.where(np.isfinite(dT), dT, 0.0)
+    off = cal.offset_at(None if dT is None else np.asarray(temperature_C, float))
+    u = np.where(np.isfinite(raw - off), raw - off, 0.0) @ q0.T    # (N,3) Q0 (raw - o(T))
+
+    nk = len(keys)
+
+    def patterns(d, uu, dt):
+        """(m, len(uu), 3) body-field errors of the parameter errors ``d (p, m)``."""
+        out = np.empty((d.shape[1], uu.shape[0], 3))
+        for c in range(d.shape[1]):
+            do = np.broadcast_to(d[:3, c], uu.shape)
+            if dt is not None:
+                do = do + dt[:, None] * d[nk - 3:, c]
+            e = -(do @ G.T)
+            if has_l:
+                dl = np.zeros((3, 3))
+                for v, (i, j) in zip(d[3:9, c], _TRI):
+                    dl[i, j] = v
+                e = e + uu @ dl.T
+            out[c] = e @ R.T
+        return out
+
+    rows = np.flatnonzero(use)
+    if rows.size == 0:
+        return np.zeros((0, n, 3)), np.zeros(0)
+    rows = rows[_decimate(rows.size, max_rows)]
+    a = patterns(S, u[rows], None if dT is None else dT[rows])      # (p, rows, 3)
+    if exclude_rotation:
+        # condition on "no rigid rotation": the rotation-like part of an error (w x b, w constant
+        # in body) is the sensor mounting, which the magnitude cannot see and the mission file
+        # defines ([estimator] mounting_sigma_deg adds its uncertainty; a spinner's tilt is measured
+        # by the spin-axis alignment); in whitened coordinates xi (dp = S xi) the rotation fitted
+        # to each column is H xi, and xi is projected onto H's null space
+        b = (u[rows] @ lmat.T) @ R.T                                  # calibrated body field
+        bx = np.zeros((rows.size, 3, 3))
+        bx[:, 0, 1], bx[:, 0, 2], bx[:, 1, 2] = -b[:, 2], b[:, 1], -b[:, 0]
+        bx[:, 1, 0], bx[:, 2, 0], bx[:, 2, 1] = b[:, 2], -b[:, 1], b[:, 0]   # [b]x, w x b = -[b]x w
+        nrm = np.einsum("kji,kjl->il", bx, bx)                        # sum [b]x^T [b]x
+        H = -np.linalg.solve(nrm, np.einsum("kji,ckj->ic", bx, a))    # (3, p): w of each column
+        P = np.eye(S.shape[1]) - np.linalg.pinv(H) @ H
+        S = S @ P
+        a = np.einsum("ckj,cm->mkj", a, P)
+    _, sv, wt = np.linalg.svd(a.transpose(1, 2, 0).reshape(-1, S.shape[1]), full_matrices=False)
+    k = min(max_modes, sv.size)
+    return patterns(S @ wt[:k].T, u, dT), sv[:k] / math.sqrt(rows.size)
+
+
 # ------------------------------------------------------------------------------- helpers
 
 

@@ -1824,7 +1824,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
-             buffers=None, averaged=None) -> Estimate:
+             buffers=None, averaged=None, field_bias_modes_body_nT=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1835,7 +1835,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ``field_bias_cov_body_nT2 (3,3)``: covariance of a constant error of the calibrated body field
     (the calibration's offset covariance, rotated to body); its poorly determined directions are
     propagated into ``sigma_body_deg`` by central differences (a consider analysis, Bierman 1977
-    ch. VIII), as is the spread of initial hypotheses the data cannot tell apart.  ``mag_lat_deg
+    ch. VIII), as is the spread of initial hypotheses the data cannot tell apart.
+    ``field_bias_modes_body_nT (K,N,3)`` instead: 1-sigma patterns of a calibration error that
+    varies along the pass (:func:`recon.calibrate.body_field_error_modes`: offsets, gains and
+    temperature coefficients jointly), each propagated the same way.  ``mag_lat_deg
     (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).  ``exclude (N,)`` samples
     already found disturbed (by an earlier estimate of the same pass): not used, reported as
     disturbed, and the second detection pass is skipped.  ``q0_index``: the sample ``q0`` /
@@ -1855,6 +1858,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                                       usable, inertia_kgm2, dipole_Am2)
     if kind not in ("spinner", "gravity_gradient", "free"):
         raise InputError(f"kind must be 'spinner', 'gravity_gradient' or 'free', got {kind!r}")
+    if field_bias_modes_body_nT is not None and (np.ndim(field_bias_modes_body_nT) != 3
+                                                 or np.shape(field_bias_modes_body_nT)[1:] != z.shape):
+        raise InputError(f"field_bias_modes_body_nT must have shape (K, {z.shape[0]}, 3) (one pattern per mode "
+                         f"at every sample), got {np.shape(field_bias_modes_body_nT)}")
     msgs: list[str] = []
     options = resolve_options(options, kind)
     lay = choose_layout(kind, inr, options)
@@ -2198,24 +2205,33 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             notes.append(f"magnetometer mounting known to {options.mounting_sigma_deg:g} deg ("
                          + ("about the spin axis; its tilt is measured" if kind == "spinner" else "every axis")
                          + "): added to the reported covariance")
-        if field_bias_cov_body_nT2 is not None:
+        modes = None
+        if field_bias_modes_body_nT is not None:
+            modes = np.asarray(field_bias_modes_body_nT, float)
+        elif field_bias_cov_body_nT2 is not None:
             cb = np.asarray(field_bias_cov_body_nT2, float)
             lam, vec = np.linalg.eigh(0.5 * (cb + cb.T))
+            modes = (vec * np.sqrt(np.maximum(lam, 0.0))).T[:, None, :] * np.ones((1, t.size, 1))
+        if modes is not None and modes.shape[0] and use.any():
             nodet = replace(detector, enabled=False)
             # a direction matters when its field-equivalent angle is not small against the attitude
             # sigma (a spin-axis offset on a narrow sweep moves the axis ~20x that angle; 5 nT on a
             # 40,000 nT pointer does nothing the covariance would show)
-            bmed = float(np.nanmedian(np.linalg.norm(bref[use], axis=1))) if use.any() else 1.0
+            bmed = float(np.nanmedian(np.linalg.norm(bref[use], axis=1)))
             sig_med = float(np.nanmedian(np.radians(sm.sigma_body_deg)))
-            for i in range(3):
-                sd = math.sqrt(max(lam[i], 0.0))
-                if sd < options.consider_bias_min_nT or sd / bmed < 0.25 * sig_med:
+            for mode in modes:
+                sd = float(np.sqrt(np.mean(np.sum(mode[use] ** 2, axis=1))))
+                if not np.isfinite(sd) or sd < options.consider_bias_min_nT or sd / bmed < 0.25 * sig_med:
                     continue
-                d = sensitivity(np.broadcast_to(sd * vec[:, i], z.shape), nodet)
+                d = sensitivity(mode, nodet)
                 extra += d[:, :, None] * d[:, None, :]
-                notes.append(f"calibration offset direction {np.array2string(vec[:, i], precision=2)} (body, 1-sigma "
-                            f"{sd:.1f} nT) moves the attitude by {_rms_deg(d):.3f} "
-                            "deg RMS: added to the reported covariance")
+                mean_dir = np.mean(mode[use], axis=0)
+                steady = float(np.linalg.norm(mean_dir)) >= 0.99 * sd
+                what = (f"offset direction {np.array2string(mean_dir / max(sd, 1e-300), precision=2)} (body, 1-sigma "
+                        f"{sd:.1f} nT)"
+                        if steady else f"error mode (offsets, gains, temperature coefficients; {sd:.1f} nT RMS)")
+                notes.append(f"calibration {what} moves the attitude by {_rms_deg(d):.3f} "
+                             "deg RMS: added to the reported covariance")
         scratch_bufs.clear()  # the Estimate's deferred terms would otherwise hold them
         return extra, notes
 

@@ -29,6 +29,7 @@ from .calibrate import (
     Calibration,
     CalibrationOptions,
     apply_calibration,
+    body_field_error_modes,
     calibrate_scalar,
     calibrate_vector,
     magnetic_latitude_weights,
@@ -401,6 +402,15 @@ def offset_cov_body_nT2(inp: PassInputs, cal: Calibration) -> np.ndarray:
     return m @ c_o @ m.T
 
 
+def calibration_error_modes(inp: PassInputs, cal: Calibration, use: np.ndarray) -> np.ndarray:
+    """(K, N, 3) nT: 1-sigma body-field error patterns of the calibration's joint uncertainty
+    (offsets, gains, temperature coefficients; :func:`recon.calibrate.body_field_error_modes`),
+    the consider terms of the estimate."""
+    modes, _ = body_field_error_modes(cal, inp.telemetry.mag_raw, inp.telemetry.mag_temp_C,
+                                      quat_to_dcm(sensor_to_body(inp, cal)), use)
+    return modes
+
+
 def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
     """(N,) geomagnetic (centred-dipole) latitude of the satellite, deg: ``asin(r_hat . m_hat)``
     with ``m_hat`` the IGRF dipole axis (g10, g11, h11) at the pass's median epoch, both ITRS."""
@@ -483,9 +493,10 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                          "see the ingest log for why samples were flagged")
     noise = math.hypot(m.magnetometer.noise_nT, 0.0)
     plan = block_plan(inp, est_opt, use)
+    modes = calibration_error_modes(inp, cal, use)
     if plan is not None:
         return _estimate_on_blocks(inp, plan, z, use, est_opt, det_opt, prior, noise,
-                                   bias_cov=offset_cov_body_nT2(inp, cal), q0=q0, w0_body_rad_s=w0_body_rad_s,
+                                   bias_modes=modes, q0=q0, w0_body_rad_s=w0_body_rad_s,
                                    exclude=exclude, covariance_terms=covariance_terms, q0_index=q0_index,
                                    buffers=buffers)
     rows = _own_time_rows(inp)
@@ -498,7 +509,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     est = estimate(tm.t_ns[sel], np.where(use[:, None], z, np.nan)[sel], inp.b_ref_gcrs_nT[sel],
                    inp.ephemeris.r_gcrs_km[sel], pick(inp.eclipse), use[sel], m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=pick(tm.dipole_Am2), q0=q0,
-                   w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_cov_body_nT2=offset_cov_body_nT2(inp, cal),
+                   w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=modes[:, sel],
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], exclude=pick(exclude),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
     if rows is not None:
@@ -564,7 +575,7 @@ def block_plan(inp: PassInputs, opt: EstimatorOptions, use: np.ndarray) -> _bloc
     return _blocks.plan_blocks(t, own, k)
 
 
-def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, noise, *, bias_cov, q0, w0_body_rad_s,
+def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, noise, *, bias_modes, q0, w0_body_rad_s,
                         exclude, covariance_terms, q0_index, buffers) -> Estimate:
     """:func:`recon.mekf.estimate` on the block means of ``plan``, expanded to every sample."""
     m = inp.mission
@@ -588,7 +599,8 @@ def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, 
     est = estimate(plan.t_ns, B.block_mean(zz, plan), B.block_mean(inp.b_ref_gcrs_nT, plan),
                    B.block_mean(inp.ephemeris.r_gcrs_km, plan), ecl, np.ones(plan.size, bool), m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=dip, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
-                   field_bias_cov_body_nT2=bias_cov,
+                   field_bias_modes_body_nT=np.stack([B.block_mean(np.where(use[:, None], m_, 0.0), plan)
+                                                      for m_ in bias_modes]).reshape(-1, plan.size, 3),
                    mag_lat_deg=B.block_mean(geomagnetic_latitude_deg(inp), plan),
                    exclude=None if exclude is None else B.block_any(exclude, plan),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers,
