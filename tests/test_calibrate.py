@@ -280,10 +280,10 @@ def test_correlation_inflation_of_ar1():
     assert dt == 1.0
 
 
-def test_correlated_score_covariance_matches_double_sum():
+@pytest.mark.parametrize("n, dt, tau, m", [(300, 2.0, 15.0, 4), (100, 1.0, 50.0, 13)])  # lag 45; lag n-1
+def test_correlated_score_covariance_matches_double_sum(n, dt, tau, m):
     rng = np.random.default_rng(1)
-    n, dt, tau = 300, 2.0, 15.0
-    a = rng.normal(size=(n, 4))
+    a = rng.normal(size=(n, m))
     sw, sc = 1.3, 7.0
     lag = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) * dt
     cmat = sw ** 2 * np.eye(n) + sc ** 2 * np.exp(-lag / tau) * (lag <= 6 * tau)

@@ -438,22 +438,23 @@ def correlated_score_covariance(a: np.ndarray, dt_s: float, sigma_white: float, 
     terms) keep their white-noise accuracy, those that vary like the reference-field error
     (orbit time scale) are inflated by up to the number of samples per correlation time.  The
     error model is parametric (not the post-fit residuals, which miss what the fit absorbed).
-    Lags to ``6 tau`` by FFT cross-correlation.
+    Lags to ``6 tau``, by one FFT convolution of each column with the kernel.
     """
     n, m = a.shape
     s = sigma_white ** 2 * (a.T @ a)
     if sigma_corr <= 0 or n < 2:
         return s
     lag = int(min(max(math.ceil(6.0 * tau_s / dt_s), 1), n - 1))
+    # S_c = A^T (K A), K the (banded) Toeplitz matrix of the kernel: one FFT convolution per
+    # column (2m transforms, not m(m+1)/2 cross-correlations)
     nfft = 1 << int(math.ceil(math.log2(n + lag + 1)))
-    f = np.fft.rfft(a, nfft, axis=0)
     kern = np.exp(-np.arange(lag + 1) * dt_s / tau_s)
-    sc = np.zeros((m, m))
-    for i in range(m):
-        cc = np.fft.irfft(f[:, i:i + 1].conj() * f[:, i:], nfft, axis=0)  # lag l: sum_k a_i[k] a_j[k+l]
-        v = kern @ cc[: lag + 1] + kern[1:] @ cc[nfft - lag:][::-1]
-        sc[i, i:] = v
-        sc[i:, i] = v
+    h = np.zeros(nfft)
+    h[: lag + 1] = kern
+    h[nfft - lag:] = kern[1:][::-1]                                     # two-sided, circular
+    ka = np.fft.irfft(np.fft.rfft(a, nfft, axis=0) * np.fft.rfft(h)[:, None], nfft, axis=0)[:n]
+    sc = a.T @ ka
+    sc = 0.5 * (sc + sc.T)
     ev, vec = np.linalg.eigh(sc)
     sc = (vec * np.clip(ev, 0, None)) @ vec.T                           # truncation can leave tiny negatives
     return s + sigma_corr ** 2 * sc
@@ -595,14 +596,22 @@ def _error_model(r: np.ndarray, t_s: np.ndarray, wt: np.ndarray, opt: Calibratio
 
 
 def _effective_information(j, wt, r, em) -> tuple[np.ndarray, np.ndarray]:
-    """``I = H S^+ H`` and the matching gradient ``H S^+ g`` (``H = J^T W J``, ``g = J^T W r``)."""
+    """``I = H S^+ H`` and the matching gradient ``H S^+ g`` (``H = J^T W J``, ``g = J^T W r``).
+
+    Computed with the parameters scaled to unit Jacobian columns (offsets in units, gain terms
+    multiply raw readings of ~1e4 units: unscaled, ``S`` spans 1e8 in its eigenvalues from units
+    alone), and ``S``'s pseudo-inverse cut at 1e-12 of its largest eigenvalue: a direction the data
+    do not inform then gets no information rather than whatever rounding left there (with the
+    default 1e-15 cut, an equal ``S`` to 2e-15 moved freja offset sigmas by 10 %)."""
     a_rows = j * wt[:, None]
-    h = a_rows.T @ j
-    g = a_rows.T @ r
-    s_cov = correlated_score_covariance(a_rows, em["dt"], em["s_white"], em["s_corr"], em["tau"])
-    sp = np.linalg.pinv(s_cov, hermitian=True)
-    info = h @ sp @ h
-    return 0.5 * (info + info.T), h @ sp @ g
+    d = 1.0 / np.maximum(np.sqrt(np.sum(a_rows * j, axis=0)), 1e-300)   # column scales of H
+    a_s = a_rows * d
+    h = a_s.T @ (j * d)
+    g = a_s.T @ r
+    s_cov = correlated_score_covariance(a_s, em["dt"], em["s_white"], em["s_corr"], em["tau"])
+    sp = np.linalg.pinv(s_cov, rcond=1e-12, hermitian=True)
+    info = (h @ sp @ h) / d[:, None] / d[None, :]                        # back to the parameters' units
+    return 0.5 * (info + info.T), (h @ sp @ g) / d
 
 
 def _gn_irls(model, p0, prior_sig, w_prior, t_s, opt: CalibrationOptions, x0=None):
