@@ -228,3 +228,90 @@ def test_second_hypothesis_is_mirror_only_when_it_fits_as_well(spinner):
     assert min(math.degrees(math.acos(np.clip(a @ mirror, -1, 1))) for a in axes) < 0.5
     q_true = R_t[0].as_quat()
     assert min(math.degrees(quat_angle_rad(h.q_gcrs_from_body, q_true)) for h in hyps) < 1.0
+
+
+# ------------------------------------------------------------------ nutation (torque-free coning)
+
+def _torque_free(inertia, w0, q0, t_s):
+    """Rigid-body torque-free motion by RK4 on (q, h): reference trajectory for the nutation
+    tests (independent of recon's filter dynamics)."""
+    inr = np.asarray(inertia, float)
+
+    def deriv(q, h):
+        w = h / inr
+        x, y, z, qw = q
+        dq = 0.5 * np.array([qw * w[0] + y * w[2] - z * w[1], qw * w[1] + z * w[0] - x * w[2],
+                             qw * w[2] + x * w[1] - y * w[0], -x * w[0] - y * w[1] - z * w[2]])
+        return dq, -np.cross(w, h)
+
+    q, h = np.array(q0, float), inr * np.asarray(w0, float)
+    qs, ws = [q.copy()], [h / inr]
+    for dt in np.diff(t_s):
+        n = max(1, int(math.ceil(dt / 0.01)))
+        for _ in range(n):
+            d = dt / n
+            k1 = deriv(q, h)
+            k2 = deriv(q + 0.5 * d * k1[0], h + 0.5 * d * k1[1])
+            k3 = deriv(q + 0.5 * d * k2[0], h + 0.5 * d * k2[1])
+            k4 = deriv(q + d * k3[0], h + d * k3[1])
+            q = q + d / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            h = h + d / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+            q /= np.linalg.norm(q)
+        qs.append(q.copy())
+        ws.append(h / inr)
+    return np.array(qs), np.array(ws)
+
+
+@pytest.mark.parametrize("theta_deg, spin", [(1.0, 1.08), (0.5, -1.08), (2.0, 0.6)])
+def test_nutation_fit_recovers_the_cone_and_the_state(theta_deg, spin):
+    """A torque-free freja-like body (118/131/159.7 kg m^2) nutating by ``theta``: the coning
+    fit finds the mean half-cone to 10 % and the body axis direction at the reference epoch to
+    0.25 theta; the state built from it is within 0.3 theta in attitude and 25 % of the
+    transverse rate of the truth, with its angular momentum along sign(spin) s."""
+    inertia = np.array([118.0, 131.0, 159.679])
+    th = math.radians(theta_deg)
+    # body rates with the angular momentum tilted by theta from the body z axis
+    h_perp = inertia[2] * spin * math.tan(th)
+    w0 = np.array([h_perp / inertia[0], 0.0, spin])
+    q0 = Rotation.from_euler("xyz", [20.0, -35.0, 10.0], degrees=True).as_quat()
+    t = np.arange(0.0, 200.0, 0.125)
+    q, w = _torque_free(inertia, w0, q0, t)
+    # a reference field that sweeps 15 deg over the window
+    ang = np.radians(60.0 + 15.0 * t / t[-1])
+    b_ref = 30000.0 * np.column_stack([np.cos(ang), 0.3 * np.ones_like(ang), np.sin(ang)])
+    b_body = quat_rotate(np.asarray([qq * [-1, -1, -1, 1] for qq in q]), b_ref)   # R^T b_ref
+    h_gcrs = quat_rotate(q[:1], (inertia * w[0])[None, :])[0]
+    s = math.copysign(1.0, spin) * h_gcrs / np.linalg.norm(h_gcrs)        # mean axis of body +z
+    c = b_body[:, 2] / np.linalg.norm(b_body, axis=1)
+    a = b_ref / np.linalg.norm(b_ref, axis=1, keepdims=True)
+    nut = init.fit_nutation(t, c, a, s, spin, inertia, 2, 0.0)
+    assert nut is not None and nut.r2 > 0.9
+    # the cone of an asymmetric body is elliptical (here 1.0-1.27 deg for theta = 1 deg): the fit
+    # is a circle through it, compared with the mean half-cone
+    z = np.array([quat_to_dcm(qq)[:, 2] for qq in q])
+    cone = float(np.mean(np.arccos(np.clip(z @ s, -1.0, 1.0))))
+    assert abs(nut.theta_rad - cone) < 0.1 * cone
+    assert math.copysign(1.0, nut.rate_rad_s) == math.copysign(1.0, spin)   # positive about H
+    assert math.acos(min(1.0, float(z[0] @ nut.axis_gcrs_at))) < 0.25 * th
+    qn, wn = init.nutating_state(s, nut, spin, 2, inertia, b_body[0], b_ref[0])
+    assert quat_angle_rad(qn, q[0]) < 0.3 * th + 1e-4
+    assert abs(wn[2] - spin) < 1e-12
+    # within the rate sigma the hypotheses give the nutating start (the circle through an
+    # elliptical cone is ~20 % off in the transverse rate at one epoch)
+    assert np.linalg.norm(wn[:2] - w[0, :2]) < 0.25 * np.linalg.norm(w[0, :2]) + 1e-3
+    hn = quat_rotate(qn, inertia * wn)
+    assert math.degrees(math.acos(min(1.0, float(hn @ (math.copysign(1.0, spin) * s)) / np.linalg.norm(hn)))) < 1e-9
+
+
+def test_no_nutation_is_not_fitted_as_one():
+    """A pure spin (no coning) with white noise on the direction cosines: the coning fit explains
+    little of the residual, below the hypotheses' threshold."""
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, 200.0, 0.125)
+    ang = np.radians(60.0 + 15.0 * t / t[-1])
+    a = np.column_stack([np.cos(ang), 0.3 * np.ones_like(ang), np.sin(ang)])
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    s = np.array([0.2, 0.9, 0.1]) / np.linalg.norm([0.2, 0.9, 0.1])
+    c = a @ s + rng.normal(0.0, 1e-3, t.size)
+    nut = init.fit_nutation(t, c, a, s, 1.08, np.array([118.0, 131.0, 159.679]), 2, 0.0)
+    assert nut is None or nut.r2 < init.NUTATION_MIN_R2

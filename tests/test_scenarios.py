@@ -424,6 +424,34 @@ def test_librating_pointer_found_by_the_yaw_bank(tmp_path):
     assert rms_deg <= 8.0, (rms_deg, within)  # 25.9 deg with the TRIAD yaw alone
 
 
+# ----------------------------------------------------------------------------------------------
+# a spinner nutating 1 deg: its axis cones about the angular momentum at ~1.3 rad/s
+# ----------------------------------------------------------------------------------------------
+def test_nutating_spinner_is_started_on_its_cone(tmp_path, caplog):
+    """freja seed 2 with a 1 deg nutation (the scenario has 0.2), 600 s at 8 Hz.  The pure-spin
+    starts put the body axis on the mean axis with no transverse rate (1.7 deg and 0.022 rad/s
+    off here), the bank chose the opposite axis, and the pass came out 37 deg RMS (measured
+    2026-12-23).  The coning fitted in the direction cosines (recon.init.fit_nutation) starts the
+    filter on the cone: measured 0.56 deg, 100 % within 3 sigma."""
+    import logging
+    from dataclasses import replace
+
+    from conftest import score_product
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+
+    write_simulation(simulate(replace(get("freja"), nutation_deg=1.0), seed=2, duration_s=600.0, rate_hz=8.0),
+                     tmp_path)
+    with caplog.at_level(logging.INFO, logger="recon"):
+        pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                          tmp_path / "out")
+    assert any("nutation about 'spin axis': half-cone" in r.getMessage() for r in caplog.records)
+    rms_deg, within = score_product(tmp_path / "out", tmp_path)
+    assert within >= 0.95, (rms_deg, within)
+    assert rms_deg <= 1.0, (rms_deg, within)  # 37 deg from the pure-spin starts
+
+
 @pytest.mark.parametrize("duration_s, decimated", [(120.0, False), (400.0, True)])
 def test_short_pointer_pass_weighs_its_yaw_bank_and_stays_honest(tmp_path, caplog, duration_s, decimated):
     """orsted seed 3, 2-7 minutes at 1 Hz: the yaw bank's alternatives are weighed on decimated

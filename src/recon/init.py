@@ -21,7 +21,12 @@ hypotheses, Magill 1965 / Bar-Shalom et al. 2001 sec. 11.6).
   hemisphere (the mirror of ``s`` about the plane the field directions sweep) when it fits about
   as well, else ``-s`` (a field nearly perpendicular to the spin axis leaves the sign ambiguous,
   thesis 7.4 orbit 7281), and every other local minimum fitting within 3x the best rms (the
-  field of a short pass sweeps a narrow arc, so the cost has a long valley with several minima).  No rotation at all raises ``ConvergenceError``.
+  field of a short pass sweeps a narrow arc, so the cost has a long valley with several minima).
+  A nutating spinner's axis cones about its angular momentum, which leaves a sinusoid at the
+  coning rate ``H / I_perp`` in the axis fit's residual; where it is clear (half-cone above
+  0.3 deg, :func:`fit_nutation`), each candidate axis also gets a start on the cone with the
+  transverse rate of torque-free motion (:func:`nutating_state`).  No rotation at all raises
+  ``ConvergenceError``.
 * Gravity-gradient pointers: the minimum-inertia (boom) axis along +-zenith, field as the
   secondary vector (TRIAD), orbit-rate body rates.
 * Anything else: the attitude that maps the measured field direction onto the reference field,
@@ -42,7 +47,8 @@ import numpy as np
 from .errors import ConvergenceError, InputError
 from .rotations import dcm_to_quat, quat_conj, quat_multiply, quat_normalize, quat_to_rotvec, rotvec_to_quat
 
-__all__ = ["PriorOptions", "Hypothesis", "SpinFit", "fit_spin", "hypotheses", "triad_dcm"]
+__all__ = ["PriorOptions", "Hypothesis", "SpinFit", "NutationFit", "fit_spin", "fit_nutation", "hypotheses",
+           "nutating_state", "triad_dcm"]
 
 
 @dataclass(frozen=True)
@@ -484,6 +490,95 @@ SPIN_ATT_SIGMA_RMS_FACTOR = 5.0
 WIDE_START_RATIO = 2.0
 
 
+# a nutation is modelled in the initial state when the fitted half-cone exceeds this and the coning
+# sinusoid explains at least NUTATION_MIN_R2 of the axis fit's residual (nominal freja: 0.2 deg,
+# R^2 0.85; the pure-spin start then does as well, so the variant is not offered)
+NUTATION_MIN_DEG = 0.3
+NUTATION_MIN_R2 = 0.5
+NUTATION_WINDOW_S = 200.0
+
+
+@dataclass(frozen=True)
+class NutationFit:
+    """Torque-free coning of the spin axis seen in the direction cosines (see :func:`fit_nutation`):
+    half-cone ``theta_rad``, signed coning rate ``rate_rad_s`` about the mean axis, the body axis's
+    inertial direction ``axis_gcrs_at (3,)`` at the reference epoch, ``r2`` the fraction of the
+    axis fit's residual variance the coning explains."""
+
+    theta_rad: float
+    rate_rad_s: float
+    axis_gcrs_at: np.ndarray
+    r2: float
+
+
+def fit_nutation(t_s: np.ndarray, c: np.ndarray, a_gcrs: np.ndarray, s_gcrs: np.ndarray, spin_rate_rad_s: float,
+                 inertia_kgm2: np.ndarray, axis: int, t_ref_s: float) -> NutationFit | None:
+    """Nutation of a spinner from the direction cosines of its spin axis.
+
+    Torque-free, the body spin axis cones about the angular momentum (the mean axis ``s``) at
+    the rate ``H / I_perp`` (Euler angle precession): ``e(t) = cos(th) s + sin(th) (cos(b) p +
+    sin(b) q)``, ``b = w t + b0``, ``(p, q, s)`` right-handed.  Then ``c - A s`` (``c (N,)`` the
+    measured direction cosine, ``A (N,3)`` the unit reference field, GCRS, ``t_s (N,)`` s) is
+    linear in ``(sin th cos b0, sin th sin b0)`` for a given ``w``; ``w`` is scanned over
+    0.6-1.6x ``I_s |spin| / sqrt(I_j I_k)`` in the sense of the spin and the best fit kept.  Returns None
+    when the fit explains little (no nutation to model) or the window is too short for the scan.
+    ``axis_gcrs_at``: ``e`` at ``t_ref_s``."""
+    t_s = np.asarray(t_s, float)
+    if t_s.size < 20 or t_s[-1] - t_s[0] < 20.0:
+        return None
+    s = _unit(np.asarray(s_gcrs, float))
+    p = np.cross(s, [1.0, 0.0, 0.0] if abs(s[0]) < 0.9 else [0.0, 1.0, 0.0])
+    p = _unit(p)
+    q = np.cross(s, p)
+    r = np.asarray(c, float) - a_gcrs @ s
+    r = r - r.mean()
+    var = float(r @ r)
+    if var <= 0:
+        return None
+    inr = np.asarray(inertia_kgm2, float)
+    j, k = (axis + 1) % 3, (axis + 2) % 3
+    w0 = inr[axis] * abs(spin_rate_rad_s) / math.sqrt(inr[j] * inr[k])
+    dw = 2.0 * math.pi / (t_s[-1] - t_s[0]) / 8.0      # an eighth of the window's frequency resolution
+    ap, aq = a_gcrs @ p, a_gcrs @ q
+    best = None
+    tt = t_s - t_ref_s
+    # the body axis precesses about the angular momentum in the positive sense (Euler's
+    # psi-dot = H / I_perp > 0), and s = sign(spin) H-hat: a nearly fixed field cannot tell the
+    # sense itself (one real sinusoid), so it comes from the physics
+    sense = math.copysign(1.0, spin_rate_rad_s)
+    for w in sense * np.arange(0.6 * w0, 1.6 * w0, dw):
+        cw, sw = np.cos(w * tt), np.sin(w * tt)
+        X = np.column_stack([ap * cw + aq * sw, -ap * sw + aq * cw, np.ones_like(tt)])
+        coef, *_ = np.linalg.lstsq(X, r, rcond=None)
+        res = r - X @ coef
+        r2 = 1.0 - float(res @ res) / var
+        if best is None or r2 > best[0]:
+            best = (r2, w, coef)
+    r2, w, coef = best
+    sin_th = math.hypot(coef[0], coef[1])
+    if sin_th >= 1.0:
+        return None
+    b0 = math.atan2(coef[1], coef[0])
+    th = math.asin(sin_th)
+    e = math.cos(th) * s + sin_th * (math.cos(b0) * p + math.sin(b0) * q)
+    return NutationFit(theta_rad=th, rate_rad_s=float(w), axis_gcrs_at=e, r2=float(r2))
+
+
+def nutating_state(s_gcrs, nut: NutationFit, spin_rate_rad_s: float, axis: int, inertia_kgm2, b_body_nT,
+                   b_ref_gcrs_nT) -> tuple[np.ndarray, np.ndarray]:
+    """``(q_gcrs_from_body (4,), w_body_rad_s (3,))`` of a torque-free nutating spinner: TRIAD with
+    the body ``axis`` along ``nut.axis_gcrs_at`` and the field; the angular momentum along
+    ``sign(spin) s`` with the measured spin rate as its body-axis component, ``w = I^-1 R^T H``."""
+    e = np.zeros(3)
+    e[axis] = 1.0
+    R = triad_dcm(e, nut.axis_gcrs_at, b_body_nT, b_ref_gcrs_nT)
+    inr = np.asarray(inertia_kgm2, float)
+    h_hat = math.copysign(1.0, spin_rate_rad_s) * _unit(np.asarray(s_gcrs, float))
+    h_body_dir = R.T @ h_hat
+    h = inr[axis] * spin_rate_rad_s / h_body_dir[axis]          # |H| from the spin-axis rate
+    return dcm_to_quat(R), (h * h_body_dir) / inr
+
+
 def _first_usable(usable):
     idx = np.flatnonzero(usable)
     if idx.size == 0:
@@ -555,6 +650,11 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
                 if r_m <= AXIS_MINIMA_RMS_RATIO * sf.rms and all(float(s_m @ x) < 0.9998 for _, x in cands):
                     ang = math.degrees(math.acos(min(1.0, float(s_m @ sf.s_gcrs))))
                     cands.append((f"spin axis minimum {i + 2} ({ang:.0f} deg away)", s_m))
+            # the direction cosines of the first minutes, for a nutation fit per candidate axis
+            ts = (t - t[k0]) * 1e-9
+            nsel = use & np.all(np.isfinite(b), axis=1) & np.all(np.isfinite(br), axis=1) & (ts <= NUTATION_WINDOW_S)
+            c_n = b[nsel, axis] / np.linalg.norm(b[nsel], axis=1)
+            a_n = br[nsel] / np.linalg.norm(br[nsel], axis=1, keepdims=True)
             for lab, s in cands:
                 R = triad_dcm(e, s, b[k0], br[k0])
                 q = _propagate_back(dcm_to_quat(R), w, dt0)
@@ -562,6 +662,23 @@ def hypotheses(t_ns, b_body_nT, b_ref_gcrs_nT, r_gcrs_km, usable, inertia_kgm2, 
                 extra = triad_attitude_covariance(e, s, b[k0], br[k0], w, dt0, sf.axis_covariance(s))
                 if extra is not None and np.sqrt(max(np.linalg.eigvalsh(extra)[-1], 0.0)) > WIDE_START_RATIO * att_sig:
                     out.append(Hypothesis(q, w, att_sig, 0.02 * abs(sf.rate_rad_s) + 1e-3, lab + " (wide start)", extra))
+                # a nutating spinner: its axis cones about the angular momentum, and a pure-spin
+                # start (no transverse rate) is a degree off in attitude and ~0.02 rad/s in rate
+                nut = fit_nutation(ts[nsel], c_n, a_n, s, sf.rate_rad_s, inr, axis, 0.0)
+                if nut is not None and nut.theta_rad >= math.radians(NUTATION_MIN_DEG) and nut.r2 >= NUTATION_MIN_R2:
+                    qn, wn = nutating_state(s, nut, sf.rate_rad_s, axis, inr, b[k0], br[k0])
+                    # the rates now come from the coning fit (measured: within 10-15 % of the
+                    # transverse rate), not from a pure-spin guess 0.02 rad/s off
+                    w_perp = float(np.hypot(*np.delete(wn, axis)))
+                    # and the attitude sigma from what the coning leaves of the axis fit's residual
+                    # (the coning inflates the pure-spin rms: 1 deg nutation, 0.0099 -> 2.8 deg; a
+                    # 2.8 deg start walked 2.5-4 deg off, 0.5 deg kept it at 0.56)
+                    att_n = max(math.radians(SPIN_ATT_SIGMA_FLOOR_DEG),
+                                min(math.radians(30.0), SPIN_ATT_SIGMA_RMS_FACTOR * sf.rms * math.sqrt(max(1.0 - nut.r2, 0.0))))
+                    out.append(Hypothesis(_propagate_back(qn, wn, dt0), wn, att_n, 0.25 * w_perp + 1e-3,
+                                          f"{lab} (nutating {math.degrees(nut.theta_rad):.2f} deg)"))
+                    msgs.append(f"nutation about '{lab}': half-cone {math.degrees(nut.theta_rad):.2f} deg, coning "
+                                f"{nut.rate_rad_s:+.4f} rad/s, explains {100 * nut.r2:.0f} % of the axis fit's residual")
     if kind == "gravity_gradient" or (kind == "free" and not out):
         a = int(np.argmin(inr))
         e = np.zeros(3)
