@@ -49,9 +49,15 @@ def test_triad_against_scipy_align_vectors():
 def test_spinner_hypotheses_contain_truth(spinner):
     d = spinner
     hyps, msgs = init.hypotheses(d["t_ns"], d["z"], d["b"], d["r"], np.ones(len(d["t_ns"]), bool), INERTIA, "spinner")
-    assert [h.label for h in hyps] == ["spin axis", "opposite spin axis"]
+    labels = [h.label for h in hyps]
+    # this synthetic spinner nutates by 0.46 deg (w0 = 0.01, -0.005, 1.047 rad/s): a start on its cone too
+    assert labels[0] == "spin axis" and labels[-1] == "opposite spin axis" and len(labels) == 3
+    assert re.fullmatch(r"spin axis \(nutating 0\.(4[0-9]|5[0-5]) deg\)", labels[1]), labels
     err = math.degrees(quat_angle_rad(hyps[0].q_gcrs_from_body, d["q"][0]))
     assert err < math.degrees(hyps[0].att_sigma_rad) * 3
+    err_n = math.degrees(quat_angle_rad(hyps[1].q_gcrs_from_body, d["q"][0]))   # measured 0.11 vs 0.75 deg
+    assert err_n < 0.3 * err
+    assert np.linalg.norm(hyps[1].w_body_rad_s - d["w"][0]) < 0.5 * np.linalg.norm(hyps[0].w_body_rad_s - d["w"][0])
     assert any("spin fit" in m for m in msgs)
 
 
@@ -207,7 +213,7 @@ def test_second_hypothesis_is_mirror_only_when_it_fits_as_well(spinner):
     f = init.fit_spin(d["t_ns"], d["z"], d["b"], use, 2, 600.0)
     assert f.rms <= f.rms_alt
     hyps, _ = init.hypotheses(d["t_ns"], d["z"], d["b"], d["r"], use, INERTIA, "spinner")
-    s2 = quat_to_dcm(hyps[1].q_gcrs_from_body)[:, 2]
+    s2 = quat_to_dcm(next(h for h in hyps if h.label == "opposite spin axis").q_gcrs_from_body)[:, 2]
     if f.rms_alt > init.ALT_RMS_RATIO * f.rms:  # here 0.017 vs 0.0032: the mirror is not offered
         np.testing.assert_allclose(s2, -f.s_gcrs, atol=1e-9)
     # field directions exactly on a great circle (the x-y plane): s and its mirror (z flipped)

@@ -106,7 +106,7 @@ def test_no_prior_spinner_converges_and_is_accurate(quiet_pass, quiet_estimate):
     # honest uncertainty: the true error within 3 sigma on each axis for >= 95 % of samples
     assert np.all(np.mean(np.abs(e) < 3 * est.sigma_body_deg, axis=0) >= 0.95)
     assert est.converged_ns is not None and est.converged_ns - d["t_ns"][0] < 60e9
-    assert any("chose 'spin axis'" in m for m in est.log)
+    assert any("chose 'spin axis" in m for m in est.log)   # the pure spin or, nutating 0.46 deg, its cone
     np.testing.assert_allclose(est.w_body_rad_s, d["w"], atol=2e-4)  # rad/s
     assert est.disturbed.mean() < 0.02
 
@@ -118,7 +118,12 @@ def test_quaternions_unit_and_positive(quiet_estimate):
 
 
 def test_smoothed_sigma_not_above_filtered(quiet_estimate):
-    assert np.all(quiet_estimate.sigma_body_deg <= quiet_estimate.sigma_filt_deg * (1 + 1e-9) + 1e-12)
+    """The RTS smoother's covariance never exceeds the filtered one; the product's sigma is that
+    plus the terms the filter does not carry (here the spread of an initial hypothesis the data
+    cannot tell apart, ~1e-4 deg), never less."""
+    est = quiet_estimate
+    assert np.all(est.smoothed.sigma_body_deg <= est.sigma_filt_deg * (1 + 1e-9) + 1e-12)
+    assert np.all(est.sigma_body_deg >= est.smoothed.sigma_body_deg * (1 - 1e-9))
 
 
 def test_residuals_are_measured_minus_model(quiet_pass, quiet_estimate):
