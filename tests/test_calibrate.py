@@ -290,6 +290,28 @@ def test_correlated_score_covariance_matches_double_sum(n, dt, tau, m):
     np.testing.assert_allclose(correlated_score_covariance(a, dt, sw, sc, tau), a.T @ cmat @ a, rtol=1e-6)
 
 
+def test_effective_information_does_not_depend_on_parameter_units():
+    """Rescaling the parameters (offsets in units, gain terms times raw readings of ~1e4) must
+    rescale the information and nothing else: I(J D) = D I(J) D to 1e-8.  The unscaled
+    pseudo-inverse with numpy's 1e-15 cut failed this (two equal S to 2e-15 gave freja offset
+    sigmas 10 % apart, 2026-12-23); a nearly degenerate pair of columns is included."""
+    from recon.calibrate import _effective_information
+
+    rng = np.random.default_rng(8)
+    n = 3000
+    t = np.arange(n) * 0.125
+    x = np.column_stack([np.cos(1.05 * t), np.sin(1.05 * t), 0.3 + 0.01 * np.sin(t / 200),
+                         np.cos(1.05 * t) * (1 + 1e-4 * t), rng.normal(size=n), np.sin(t / 300)])
+    r = rng.normal(0.0, 2.0, n)
+    wt = np.ones(n)
+    em = dict(dt=0.125, s_white=1.5, s_corr=10.0, tau=300.0)
+    info, grad = _effective_information(x, wt, r, em)
+    D = np.diag([1.0, 3.0, 1e4, 2e4, 0.5, 1e3])
+    info_d, grad_d = _effective_information(x @ D, wt, r, em)
+    np.testing.assert_allclose(info_d, D @ info @ D, rtol=1e-8, atol=1e-8 * np.max(np.abs(D @ info @ D)))
+    np.testing.assert_allclose(grad_d, D @ grad, rtol=1e-6, atol=1e-6 * np.max(np.abs(D @ grad)))  # cond(S) ~1e9
+
+
 def test_physical_parameters_of_coil_model():
     g = coil_gain([2.1, 1.9, 2.05], [0.5, -0.3, 0.2])
     scale, nonorth = physical_parameters(g)

@@ -604,7 +604,8 @@ def _effective_information(j, wt, r, em) -> tuple[np.ndarray, np.ndarray]:
     do not inform then gets no information rather than whatever rounding left there (with the
     default 1e-15 cut, an equal ``S`` to 2e-15 moved freja offset sigmas by 10 %)."""
     a_rows = j * wt[:, None]
-    d = 1.0 / np.maximum(np.sqrt(np.sum(a_rows * j, axis=0)), 1e-300)   # column scales of H
+    hd = np.sum(a_rows * j, axis=0)
+    d = 1.0 / np.sqrt(np.where(hd > 0, hd, 1.0))                         # column scales of H
     a_s = a_rows * d
     h = a_s.T @ (j * d)
     g = a_s.T @ r
