@@ -387,21 +387,6 @@ def body_field(inp: PassInputs, cal: Calibration) -> np.ndarray:
     return quat_rotate(sensor_to_body(inp, cal), b_sensor)
 
 
-def offset_cov_body_nT2(inp: PassInputs, cal: Calibration) -> np.ndarray:
-    """(3,3) nT^2 covariance of the constant body-frame field error a calibration offset error
-    makes: ``b_body = R G (raw - o)``, so ``C_b = R G C_o G^T R^T`` with ``C_o`` the offset block
-    of the calibration covariance (its diagonal when the fit did not report one)."""
-    names = tuple(cal.param_names)
-    keys = ("offset_x", "offset_y", "offset_z")
-    if cal.covariance is not None and all(k in names for k in keys):
-        ix = [names.index(k) for k in keys]
-        c_o = np.asarray(cal.covariance, float)[np.ix_(ix, ix)]
-    else:
-        c_o = np.diag(np.asarray(cal.offset_sigma, float) ** 2)
-    m = quat_to_dcm(sensor_to_body(inp, cal)) @ np.asarray(cal.gain, float)
-    return m @ c_o @ m.T
-
-
 def calibration_error_modes(inp: PassInputs, cal: Calibration, use: np.ndarray) -> np.ndarray:
     """(K, N, 3) nT: 1-sigma body-field error patterns of the calibration's joint uncertainty
     (offsets, gains, temperature coefficients; :func:`recon.calibrate.body_field_error_modes`),
@@ -599,8 +584,8 @@ def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, 
     est = estimate(plan.t_ns, B.block_mean(zz, plan), B.block_mean(inp.b_ref_gcrs_nT, plan),
                    B.block_mean(inp.ephemeris.r_gcrs_km, plan), ecl, np.ones(plan.size, bool), m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=dip, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
-                   field_bias_modes_body_nT=np.stack([B.block_mean(np.where(use[:, None], m_, 0.0), plan)
-                                                      for m_ in bias_modes]).reshape(-1, plan.size, 3),
+                   field_bias_modes_body_nT=B.block_mean(np.where(use[:, None, None], bias_modes.transpose(1, 0, 2), 0.0),
+                                                         plan).transpose(1, 0, 2),
                    mag_lat_deg=B.block_mean(geomagnetic_latitude_deg(inp), plan),
                    exclude=None if exclude is None else B.block_any(exclude, plan),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers,
