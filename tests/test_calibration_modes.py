@@ -47,7 +47,7 @@ def _param_jacobian(cal: Calibration, raw, temp, R) -> np.ndarray:
         for v, (i, j) in zip(dp[3:9], _TRI):
             lmat[i, j] += v
         c = Calibration(**{**cal.__dict__, "gain": lmat @ q0, "offset": cal.offset + dp[:3],
-                           "temp_coeff": cal.temp_coeff + dp[9:12]})
+                           "temp_coeff": None if cal.temp_coeff is None else cal.temp_coeff + dp[9:12]})
         return apply_calibration(c, raw, temp) @ R.T
 
     steps = np.array([1e-3] * 3 + [1e-6] * 6 + [1e-4] * 3)
@@ -59,21 +59,29 @@ def _param_jacobian(cal: Calibration, raw, temp, R) -> np.ndarray:
     return np.stack(cols, axis=2)
 
 
-def test_modes_reproduce_the_linear_field_covariance():
+@pytest.mark.parametrize("with_temperature", [True, False])
+def test_modes_reproduce_the_linear_field_covariance(with_temperature):
     """With every mode kept and no rotation excluded, sum_m mode_m mode_m^T = J_n C J_n^T at every
-    sample, J_n from finite differences of apply_calibration (1e-6 relative)."""
+    sample, J_n from finite differences of apply_calibration (1e-6 relative); without a
+    temperature model (no sensor temperature) over the 9 offset and gain terms."""
     rng = np.random.default_rng(11)
     raw, temp = _spinning_raw(600, rng)
     a = rng.normal(size=(12, 12)) * np.array([2.0] * 3 + [1e-3] * 6 + [0.05] * 3)
     cov = a @ a.T
     gain = np.array([[2.0, 0.0, 0.0], [-0.01, 2.01, 0.0], [0.005, 0.015, 1.99]])
     cal = _calibration(cov, gain)
+    p = 12
+    if not with_temperature:
+        p, cov = 9, cov[:9, :9]
+        cal = Calibration(**{**cal.__dict__, "covariance": cov, "param_names": NAMES[:9], "temp_coeff": None,
+                             "temp_coeff_sigma": None, "temp_ref_C": None})
+        temp = None
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])   # sensor x -> body y
     modes, rms = body_field_error_modes(cal, raw, temp, R, np.ones(600, bool), max_modes=12,
                                         exclude_rotation=False)
-    assert modes.shape == (12, 600, 3)
+    assert modes.shape == (p, 600, 3)
     got = np.einsum("mni,mnj->nij", modes, modes)
-    J = _param_jacobian(cal, raw, temp, R)
+    J = _param_jacobian(cal, raw, temp, R)[:, :, :p]
     want = np.einsum("nia,ab,njb->nij", J, cov, J)
     scale = np.max(np.abs(want))
     np.testing.assert_allclose(got, want, atol=1e-6 * scale)
