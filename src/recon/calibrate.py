@@ -226,7 +226,7 @@ def apply_calibration(cal: Calibration | Magnetometer, mag_raw: np.ndarray,
 
 def body_field_error_modes(cal: Calibration, mag_raw: np.ndarray, temperature_C: np.ndarray | None,
                            sensor_to_body_dcm: np.ndarray, use: np.ndarray,
-                           max_modes: int = 6, max_rows: int = 20000,
+                           max_modes: int = 6, max_rows: int = 5000,
                            exclude_rotation: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Principal patterns of the body-field error the calibration's uncertainty makes, 1-sigma each.
 
@@ -290,20 +290,20 @@ def body_field_error_modes(cal: Calibration, mag_raw: np.ndarray, temperature_C:
     nk = len(keys)
 
     def patterns(d, uu, dt):
-        """(m, len(uu), 3) body-field errors of the parameter errors ``d (p, m)``."""
-        out = np.empty((d.shape[1], uu.shape[0], 3))
-        for c in range(d.shape[1]):
-            do = np.broadcast_to(d[:3, c], uu.shape)
-            if dt is not None:
-                do = do + dt[:, None] * d[nk - 3:, c]
-            e = -(do @ G.T)
+        """(m, len(uu), 3) body-field errors of the parameter errors ``d (p, m)``: per mode
+        ``R (dL u - G do - dT G dk)``, all modes in one product ``[u, 1, dT] M^T``."""
+        m = d.shape[1]
+        M = np.zeros((m, 3, 5))                   # columns: u (3), 1, dT
+        for c in range(m):
             if has_l:
-                dl = np.zeros((3, 3))
                 for v, (i, j) in zip(d[3:9, c], _TRI):
-                    dl[i, j] = v
-                e = e + uu @ dl.T
-            out[c] = e @ R.T
-        return out
+                    M[c, i, j] = v
+            M[c, :, 3] = -(G @ d[:3, c])
+            if dt is not None:
+                M[c, :, 4] = -(G @ d[nk - 3:, c])
+        M = R @ M                                 # (m, 3, 5), body frame
+        x = np.column_stack([uu, np.ones(uu.shape[0]), np.zeros(uu.shape[0]) if dt is None else dt])
+        return (x @ M.reshape(m * 3, 5).T).reshape(uu.shape[0], m, 3).transpose(1, 0, 2)
 
     rows = np.flatnonzero(use)
     if rows.size == 0:
@@ -317,11 +317,9 @@ def body_field_error_modes(cal: Calibration, mag_raw: np.ndarray, temperature_C:
         # by the spin-axis alignment); in whitened coordinates xi (dp = S xi) the rotation fitted
         # to each column is H xi, and xi is projected onto H's null space
         b = (u[rows] @ lmat.T) @ R.T                                  # calibrated body field
-        bx = np.zeros((rows.size, 3, 3))
-        bx[:, 0, 1], bx[:, 0, 2], bx[:, 1, 2] = -b[:, 2], b[:, 1], -b[:, 0]
-        bx[:, 1, 0], bx[:, 2, 0], bx[:, 2, 1] = b[:, 2], -b[:, 1], b[:, 0]   # [b]x, w x b = -[b]x w
-        nrm = np.einsum("kji,kjl->il", bx, bx)                        # sum [b]x^T [b]x
-        H = -np.linalg.solve(nrm, np.einsum("kji,ckj->ic", bx, a))    # (3, p): w of each column
+        # least squares w x b_k ~ e_k: normal matrix sum(|b|^2 I - b b^T), right side sum(b x e)
+        nrm = np.eye(3) * float(np.sum(b * b)) - b.T @ b
+        H = np.linalg.solve(nrm, np.cross(b[None, :, :], a).sum(axis=1).T)   # (3, p): w of each column
         P = np.eye(S.shape[1]) - np.linalg.pinv(H) @ H
         S = S @ P
         a = np.einsum("ckj,cm->mkj", a, P)
