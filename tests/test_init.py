@@ -321,3 +321,13 @@ def test_no_nutation_is_not_fitted_as_one():
     c = a @ s + rng.normal(0.0, 1e-3, t.size)
     nut = init.fit_nutation(t, c, a, s, 1.08, np.array([118.0, 131.0, 159.679]), 2, 0.0)
     assert nut is None or nut.r2 < init.NUTATION_MIN_R2
+
+
+@pytest.mark.parametrize("spin", [0.0, 0.02])
+def test_nutation_fit_needs_two_coning_periods(spin):
+    """No spin, or a spin so slow that the window holds less than two coning periods: no fit."""
+    t = np.arange(0.0, 200.0, 0.5)
+    a = np.tile([0.6, 0.0, 0.8], (t.size, 1))
+    s = np.array([0.0, 0.0, 1.0])
+    c = a @ s + 1e-3 * np.sin(0.03 * t)
+    assert init.fit_nutation(t, c, a, s, spin, np.array([118.0, 131.0, 159.679]), 2, 0.0) is None

@@ -521,7 +521,7 @@ def fit_nutation(t_s: np.ndarray, c: np.ndarray, a_gcrs: np.ndarray, s_gcrs: np.
     measured direction cosine, ``A (N,3)`` the unit reference field, GCRS, ``t_s (N,)`` s) is
     linear in ``(sin th cos b0, sin th sin b0)`` for a given ``w``; ``w`` is scanned over
     0.6-1.6x ``I_s |spin| / sqrt(I_j I_k)`` in the sense of the spin and the best fit kept.  Returns None
-    when the fit explains little (no nutation to model) or the window is too short for the scan.
+    when the window holds fewer than 20 samples, 20 s or two coning periods (a spin too slow).
     ``axis_gcrs_at``: ``e`` at ``t_ref_s``."""
     t_s = np.asarray(t_s, float)
     if t_s.size < 20 or t_s[-1] - t_s[0] < 20.0:
@@ -538,7 +538,10 @@ def fit_nutation(t_s: np.ndarray, c: np.ndarray, a_gcrs: np.ndarray, s_gcrs: np.
     inr = np.asarray(inertia_kgm2, float)
     j, k = (axis + 1) % 3, (axis + 2) % 3
     w0 = inr[axis] * abs(spin_rate_rad_s) / math.sqrt(inr[j] * inr[k])
-    dw = 2.0 * math.pi / (t_s[-1] - t_s[0]) / 8.0      # an eighth of the window's frequency resolution
+    span = t_s[-1] - t_s[0]
+    if not (w0 * span >= 4.0 * math.pi):                 # fewer than two coning periods in the window
+        return None
+    dw = 2.0 * math.pi / span / 8.0                      # an eighth of the window's frequency resolution
     ap, aq = a_gcrs @ p, a_gcrs @ q
     best = None
     tt = t_s - t_ref_s
