@@ -164,3 +164,33 @@ def test_estimate_rejects_modes_of_the_wrong_shape(bad):
         mekf.estimate(t, np.ones((n, 3)), np.ones((n, 3)), np.ones((n, 3)) * 7000.0, None, np.ones(n, bool),
                       np.array([10.0, 11.0, 12.0]), "spinner", 1.0, field_bias_modes_body_nT=bad,
                       q0=np.array([0, 0, 0, 1.0]), w0_body_rad_s=np.zeros(3))
+
+
+def test_estimate_evaluates_callable_modes_only_for_its_covariance_terms():
+    """Given as a callable, the modes are computed only when the covariance terms are (an estimate
+    a re-estimate replaces never pays for them), once, and their shape is checked then."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_mekf import INERTIA, synth_spinner
+
+    from recon import mekf
+    from recon.errors import InputError
+
+    d = synth_spinner(duration_s=200.0, rate_hz=4.0, seed=3)
+    n = d["t_ns"].size
+    calls = []
+
+    def modes():
+        calls.append(1)
+        return np.zeros((1, n, 3))
+
+    args = (d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    est = mekf.estimate(*args, field_bias_modes_body_nT=modes, covariance_terms=False)
+    assert calls == []
+    est.with_covariance_terms()
+    assert calls == [1]
+    bad = mekf.estimate(*args, field_bias_modes_body_nT=lambda: np.zeros((1, n - 1, 3)), covariance_terms=False)
+    with pytest.raises(InputError, match="field_bias_modes_body_nT"):
+        bad.with_covariance_terms()

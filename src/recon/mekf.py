@@ -1838,7 +1838,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ch. VIII), as is the spread of initial hypotheses the data cannot tell apart.
     ``field_bias_modes_body_nT (K,N,3)`` instead: 1-sigma patterns of a calibration error that
     varies along the pass (:func:`recon.calibrate.body_field_error_modes`: offsets, gains and
-    temperature coefficients jointly), each propagated the same way.  ``mag_lat_deg
+    temperature coefficients jointly), each propagated the same way; or a callable returning
+    them, called only when the covariance terms are computed.  ``mag_lat_deg
     (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).  ``exclude (N,)`` samples
     already found disturbed (by an earlier estimate of the same pass): not used, reported as
     disturbed, and the second detection pass is skipped.  ``q0_index``: the sample ``q0`` /
@@ -1858,10 +1859,17 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                                       usable, inertia_kgm2, dipole_Am2)
     if kind not in ("spinner", "gravity_gradient", "free"):
         raise InputError(f"kind must be 'spinner', 'gravity_gradient' or 'free', got {kind!r}")
-    if field_bias_modes_body_nT is not None and (np.ndim(field_bias_modes_body_nT) != 3
-                                                 or np.shape(field_bias_modes_body_nT)[1:] != z.shape):
-        raise InputError(f"field_bias_modes_body_nT must have shape (K, {z.shape[0]}, 3) (one pattern per mode "
-                         f"at every sample), got {np.shape(field_bias_modes_body_nT)}")
+    def bias_modes() -> np.ndarray | None:
+        """The calibration error modes, evaluated (when given as a callable) only where the
+        covariance terms are computed: an estimate a re-estimate replaces never needs them."""
+        mo = field_bias_modes_body_nT() if callable(field_bias_modes_body_nT) else field_bias_modes_body_nT
+        if mo is not None and (np.ndim(mo) != 3 or np.shape(mo)[1:] != z.shape):
+            raise InputError(f"field_bias_modes_body_nT must have shape (K, {z.shape[0]}, 3) (one pattern per mode "
+                             f"at every sample), got {np.shape(mo)}")
+        return None if mo is None else np.asarray(mo, float)
+
+    if not callable(field_bias_modes_body_nT):
+        bias_modes()  # an array given: its shape is checked before any work
     msgs: list[str] = []
     options = resolve_options(options, kind)
     lay = choose_layout(kind, inr, options)
@@ -2205,10 +2213,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             notes.append(f"magnetometer mounting known to {options.mounting_sigma_deg:g} deg ("
                          + ("about the spin axis; its tilt is measured" if kind == "spinner" else "every axis")
                          + "): added to the reported covariance")
-        modes = None
-        if field_bias_modes_body_nT is not None:
-            modes = np.asarray(field_bias_modes_body_nT, float)
-        elif field_bias_cov_body_nT2 is not None:
+        modes = bias_modes()
+        if modes is None and field_bias_cov_body_nT2 is not None:
             cb = np.asarray(field_bias_cov_body_nT2, float)
             lam, vec = np.linalg.eigh(0.5 * (cb + cb.T))
             modes = (vec * np.sqrt(np.maximum(lam, 0.0))).T[:, None, :] * np.ones((1, t.size, 1))

@@ -478,7 +478,10 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                          "see the ingest log for why samples were flagged")
     noise = math.hypot(m.magnetometer.noise_nT, 0.0)
     plan = block_plan(inp, est_opt, use)
-    modes = calibration_error_modes(inp, cal, use)
+
+    def modes():  # evaluated only for the estimate whose covariance terms are computed
+        return calibration_error_modes(inp, cal, use)
+
     if plan is not None:
         return _estimate_on_blocks(inp, plan, z, use, est_opt, det_opt, prior, noise,
                                    bias_modes=modes, q0=q0, w0_body_rad_s=w0_body_rad_s,
@@ -494,7 +497,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     est = estimate(tm.t_ns[sel], np.where(use[:, None], z, np.nan)[sel], inp.b_ref_gcrs_nT[sel],
                    inp.ephemeris.r_gcrs_km[sel], pick(inp.eclipse), use[sel], m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=pick(tm.dipole_Am2), q0=q0,
-                   w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=modes[:, sel],
+                   w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=lambda: modes()[:, sel],
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], exclude=pick(exclude),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
     if rows is not None:
@@ -562,7 +565,8 @@ def block_plan(inp: PassInputs, opt: EstimatorOptions, use: np.ndarray) -> _bloc
 
 def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, noise, *, bias_modes, q0, w0_body_rad_s,
                         exclude, covariance_terms, q0_index, buffers) -> Estimate:
-    """:func:`recon.mekf.estimate` on the block means of ``plan``, expanded to every sample."""
+    """:func:`recon.mekf.estimate` on the block means of ``plan``, expanded to every sample
+    (``bias_modes``: a callable returning the per-sample calibration error modes)."""
     m = inp.mission
     tm = inp.telemetry
     B = _blocks
@@ -584,8 +588,8 @@ def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, 
     est = estimate(plan.t_ns, B.block_mean(zz, plan), B.block_mean(inp.b_ref_gcrs_nT, plan),
                    B.block_mean(inp.ephemeris.r_gcrs_km, plan), ecl, np.ones(plan.size, bool), m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=dip, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
-                   field_bias_modes_body_nT=B.block_mean(np.where(use[:, None, None], bias_modes.transpose(1, 0, 2), 0.0),
-                                                         plan).transpose(1, 0, 2),
+                   field_bias_modes_body_nT=lambda: B.block_mean(
+                       np.where(use[:, None, None], bias_modes().transpose(1, 0, 2), 0.0), plan).transpose(1, 0, 2),
                    mag_lat_deg=B.block_mean(geomagnetic_latitude_deg(inp), plan),
                    exclude=None if exclude is None else B.block_any(exclude, plan),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers,
