@@ -3,7 +3,9 @@ containment, RMS errors (issue 5 "honest uncertainty" target), over >= 20 seeds.
 
 Run: ``.venv/bin/python benchmarks/bench_montecarlo.py [--seeds 20] [--quick] [--workers 1]
 [--scenarios freja,orsted] [--freja-duration-s 600] [--freja-rate-hz 8] [--orsted-duration-s 23800]
-[--per-seed] [--json FILE]``.
+[--per-seed] [--json FILE] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]``.
+``--estimator`` / ``--detector`` append those keys to every simulated mission file (ablations, e.g.
+``--estimator auroral_consider_nT=50``).
 ``--quick`` = 5 seeds, freja 300 s, orsted 2 orbits (a smoke run, not the target).
 
 Per seed ``s`` (1..M): ``recon.sim.simulate(scenario, seed=s)`` -> ``recon.pipeline.run_pass``
@@ -50,8 +52,10 @@ from pathlib import Path
 import numpy as np
 
 
-def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | None, root: str) -> dict:
-    """Simulate, run, score one seed (in a worker process)."""
+def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | None, root: str,
+         estimator: tuple = ()) -> dict:
+    """Simulate, run, score one seed (in a worker process).  ``estimator``: TOML lines (``"[section]"``
+    headers and ``"key = value"``) appended to the mission file (ablations)."""
     import logging
 
     import pyarrow.parquet as pq
@@ -65,6 +69,9 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     d = Path(root) / f"{scenario}-{seed}"
     t0 = time.perf_counter()
     write_simulation(simulate(scenario, seed=seed, duration_s=duration_s, rate_hz=rate_hz), d)
+    if estimator:
+        m = d / "mission.toml"
+        m.write_text(m.read_text() + "\n" + "\n".join(estimator) + "\n")
     captured = []
     real = pipeline.estimate_stage
 
@@ -262,7 +269,19 @@ def main(argv=None) -> int:
     ap.add_argument("--orsted-duration-s", type=float, default=23800.0)
     ap.add_argument("--per-seed", action="store_true", help="also print one line per seed")
     ap.add_argument("--json", type=Path, default=None, help="write the per-seed numbers to this JSON file")
+    for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "release_quiet=false")):
+        ap.add_argument(f"--{sec}", action="append", default=[], metavar="KEY=VALUE",
+                        help=f"a [{sec}] key for every seed's mission file (TOML value; repeatable), e.g. {eg}")
     args = ap.parse_args(argv)
+    est_lines: tuple = ()
+    for sec in ("estimator", "detector"):
+        kvs = getattr(args, sec)
+        if any("=" not in kv for kv in kvs):
+            ap.error(f"--{sec} takes KEY=VALUE")
+        if kvs:
+            lines = tuple(f"{kv.split('=', 1)[0].strip()} = {kv.split('=', 1)[1].strip()}" for kv in kvs)
+            print(f"[{sec}] overrides: " + "; ".join(lines))
+            est_lines += (f"[{sec}]",) + lines
     dump: dict = {"argv": sys.argv[1:], "seeds": {}}
     seeds = args.seeds
     fd, od = args.freja_duration_s, args.orsted_duration_s
@@ -274,7 +293,7 @@ def main(argv=None) -> int:
         for scen in args.scenarios.split(","):
             dur, rate = setup.get(scen, (None, None))
             print(f"{scen}: {seeds} seeds, duration {dur or 'default'} s, rate {rate or 'default'} Hz", flush=True)
-            jobs = [(scen, s, dur, rate, root) for s in range(1, seeds + 1)]
+            jobs = [(scen, s, dur, rate, root, est_lines) for s in range(1, seeds + 1)]
             if args.workers > 1:
                 with ProcessPoolExecutor(args.workers) as ex:
                     out = list(ex.map(_one, *zip(*jobs)))
