@@ -269,7 +269,7 @@ def main(argv=None) -> int:
     ap.add_argument("--orsted-duration-s", type=float, default=23800.0)
     ap.add_argument("--per-seed", action="store_true", help="also print one line per seed")
     ap.add_argument("--json", type=Path, default=None, help="write the per-seed numbers to this JSON file")
-    for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "release_quiet=false")):
+    for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "deweight_factor=16")):
         ap.add_argument(f"--{sec}", action="append", default=[], metavar="KEY=VALUE",
                         help=f"a [{sec}] key for every seed's mission file (TOML value; repeatable), e.g. {eg}")
     args = ap.parse_args(argv)
