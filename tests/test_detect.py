@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from recon import detect
 from recon.config import options_from_mapping
 from recon.detect import DetectorOptions
-from recon.errors import ConfigError
+from recon.errors import ConfigError, InputError
 
 
 def test_llr_increment_by_hand():
@@ -76,6 +76,18 @@ def test_intervals_and_dilate():
     assert d.tolist() == [1, 1, 1, 1, 0, 1, 1, 1, 1, 1]
 
 
+def test_run_tails_releases_what_follows_the_last_hit_of_each_run():
+    runs = np.array([0, 1, 1, 1, 1, 1, 0, 1, 1, 1, 0, 1, 1], bool)
+    hits = np.array([0, 0, 1, 0, 1, 0, 0, 0, 0, 0, 1, 1, 0], bool)  # index 10 lies outside every run
+    # run [1, 6): last hit at 4 -> 5 released; run [7, 10): no hit -> kept (or all with whole_if_clean);
+    # run [11, 13): hit at 11 -> 12
+    assert np.flatnonzero(detect.run_tails(runs, hits)).tolist() == [5, 12]
+    assert np.flatnonzero(detect.run_tails(runs, hits, whole_if_clean=True)).tolist() == [5, 7, 8, 9, 12]
+    assert not detect.run_tails(np.zeros(5, bool), np.ones(5, bool)).any()
+    with pytest.raises(InputError, match="same 1-d shape"):
+        detect.run_tails(runs, hits[:-1])
+
+
 def test_perpendicular_anomaly():
     n = 600
     t = np.arange(n, dtype=np.int64) * 1_000_000_000
@@ -103,6 +115,8 @@ def test_options():
     assert o.threshold == 30.0 and o.sigma1_nT == 200.0 and o.sigma0_nT == 10.0
     with pytest.raises(ConfigError, match="sigma1_nT"):
         options_from_mapping(DetectorOptions, {"sigma1_nT": 5.0}, "detector")
+    with pytest.raises(ConfigError, match="release_quiet"):
+        options_from_mapping(DetectorOptions, {"release_quiet": True}, "detector")
 
 
 def _sheet_crossing(seed=4, width_s=3.0):

@@ -153,7 +153,10 @@ def test_compiled_matches_reference_path(gap):
                                             auroral_maglat_deg=(1.0, 60.0)),
               dipole_Am2=np.tile([0.5, -0.2, 1.0], (len(d["t_ns"]), 1)),
               # steps that are means of 1-4 samples (recon.blocks): R scaled per step
-              r_scale=1.0 / np.random.default_rng(7).integers(1, 5, len(d["t_ns"])))
+              r_scale=1.0 / np.random.default_rng(7).integers(1, 5, len(d["t_ns"])),
+              # samples a re-run knows to be quiet (recon.detect.run_tails): short stretches, some
+              # inside the disturbance
+              released=np.arange(len(d["t_ns"])) % 41 < 4)
     eclipse = np.arange(len(d["t_ns"])) > 60
     a = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, **kw)
     b = mekf.run_forward_reference(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, **kw)
@@ -166,6 +169,29 @@ def test_compiled_matches_reference_path(gap):
     for name in ("used", "tripped", "gated", "forced", "h1_held"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.h1_held.any() and not (a.h1_held & a.used).any()  # H1-held updates ran, never on used samples
+    rel = kw["released"]
+    # released samples are used, untested: the CUSUM is 0 there and they never trip or gate
+    assert np.all(a.used[rel]) and np.all(a.cusum_g[rel] == 0.0)
+    assert not (a.tripped[rel] | a.gated[rel]).any()
+
+
+def test_released_samples_are_used_through_a_disturbance():
+    """``released`` (samples a re-run knows to be quiet) bypasses the CUSUM and the gate: a 400 nT
+    current over them is used at full weight (so the release must come from an attitude that fits
+    the field there), while without the release the same samples trip the test."""
+    d = synth_spinner(duration_s=60.0, rate_hz=4.0, fac=(30.0, 45.0, 400.0), seed=4)
+    t_s = (d["t_ns"] - d["t_ns"][0]) * 1e-9
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0], kind="spinner", noise_nT=1.5,
+              detector=DetectorOptions(start_after_s=5.0))
+    eclipse = np.zeros(t_s.size, bool)
+    cur = (t_s >= 31.0) & (t_s <= 44.0)
+    plain = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, **kw)
+    rel = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, released=cur, **kw)
+    assert plain.tripped[cur].mean() > 0.8 and plain.used[cur].mean() < 0.2
+    assert np.all(rel.used[cur]) and not rel.tripped[cur].any()
+    # flagged wins over released where both are given
+    both = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, released=cur, flagged=cur, **kw)
+    assert not both.used[cur].any()
 
 
 def test_inertia_change_at_eclipse_is_tracked():
@@ -622,3 +648,74 @@ def test_a_pass_too_large_for_memory_is_refused_before_allocating():
     with pytest.raises(MemoryBudgetError, match=r"memory_limit_gb.*Split the telemetry"):
         mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, "spinner", 1.5,
                       options=mekf.EstimatorOptions(memory_limit_gb=1e-6))
+
+
+def _second_pass_case(current_until_s):
+    """A 1 Hz pass, 1000 s, with a CUSUM alarm run over 400-600 s and a 60 nT current
+    perpendicular to B over 400 s .. ``current_until_s``; the smoothed attitude is the truth
+    (60 nT: above the anomaly floor after the 300 s high-pass, its echo in the high-pass below)."""
+    from types import SimpleNamespace
+
+    t_s = np.arange(1000.0)
+    t = (t_s * 1e9).astype(np.int64)
+    ang = 2 * math.pi * t_s / 5900.0
+    bref = 30000.0 * np.stack([np.cos(ang), np.sin(ang), 0.3 * np.ones_like(ang)], 1)
+    q = np.tile(rotvec_to_quat(np.array([0.2, -0.1, 0.3])), (t.size, 1))
+    b_body = quat_rotate(quat_conj(q), bref)
+    east = np.cross(b_body, [0.0, 0.0, 1.0])
+    east /= np.linalg.norm(east, axis=1, keepdims=True)
+    cur = (t_s >= 400) & (t_s < current_until_s)
+    z = b_body + 60.0 * cur[:, None] * east + np.random.default_rng(5).normal(0, 1.5, b_body.shape)
+    g = np.zeros((t.size, 3))
+    run = (t_s >= 400) & (t_s <= 600)
+    g[run] = 40.0
+    fw = SimpleNamespace(cusum_g=g, tripped=run.copy())
+    n = 10
+    P = np.tile(np.eye(n) * 1e-10, (t.size, 1, 1))
+    sm = SimpleNamespace(q_gcrs_from_body=q, P=P, field_error_gcrs_nT=np.zeros((t.size, 3)))
+    return t, t_s, z, bref, fw, sm, cur, run
+
+
+@pytest.mark.parametrize("kind, release", [("spinner", True), ("gravity_gradient", False)])
+def test_second_pass_releases_the_quiet_tail_of_an_alarm(kind, release):
+    """The samples of a first-pass alarm after the last one that carries a current (smoothed
+    residual perpendicular to B above the floor) are released for the re-run (spinners,
+    ``release_quiet = "auto"``); the current itself, and everything on a pointer, stays flagged."""
+    t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=500.0)
+    use = np.ones(t.size, bool)
+    det = DetectorOptions()
+    flagged, released = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
+                                                kind=kind)
+    assert np.all(flagged[cur]) and not released[cur].any()
+    tail = run & (t_s > 500 + det.dilate_s)
+    if release:
+        assert np.all(released[tail]) and not flagged[tail].any()
+        assert not (released & ~run).any()
+    else:
+        assert not released.any() and np.all(flagged[tail])
+    off = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(),
+                                  DetectorOptions(release_quiet="off"), kind="spinner")
+    assert not off[1].any() and np.all(off[0][run])
+    # no release where the current lasts to the end of the alarm
+    t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=601.0)
+    flagged, released = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
+                                                kind=kind)
+    assert not released.any() and np.all(flagged[run])
+
+
+def test_reestimate_releases_what_the_first_estimate_released():
+    """A re-estimate with an earlier estimate's flags (``exclude``) and released samples
+    (``release``) uses the released ones untested, the flagged ones not at all, and reports the
+    release it made (``Estimate.released``); with ``release_quiet = "off"`` nothing is released."""
+    d = synth_spinner(duration_s=200.0, rate_hz=4.0, fac=(60.0, 100.0, 400.0), seed=6)
+    t_s = (d["t_ns"] - d["t_ns"][0]) * 1e-9
+    flags = (t_s >= 58.0) & (t_s <= 102.0)
+    rel = (t_s > 120.0) & (t_s < 140.0)
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0], exclude=flags, release=rel, covariance_terms=False)
+    est = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5, **kw)
+    np.testing.assert_array_equal(est.released, rel)
+    assert np.all(est.used[rel]) and not est.used[flags].any() and np.all(est.disturbed[flags])
+    assert np.all(est.forward.cusum_g[rel] == 0.0)
+    off = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5,
+                        detector=DetectorOptions(release_quiet="off"), **kw)
+    assert not off.released.any()

@@ -33,6 +33,7 @@ __all__ = [
     "intervals",
     "change_points",
     "extend_to_change_points",
+    "run_tails",
     "nis_divergence",
     "perpendicular_anomaly_nT",
 ]
@@ -68,6 +69,19 @@ class DetectorOptions:
     anomaly_floor_nT: float = 30.0 # second pass: and above this many nT
     anomaly_window_s: float = 300.0  # second pass: high-pass window of the anomaly
     dilate_s: float = 5.0          # widen flagged stretches by this much on each side
+    release_quiet: str = "auto"    # second pass: the tails of the first run's alarms that its smoothed
+                                   # state explains are used at full weight in the re-run, untested (and
+                                   # again in a re-estimate with that estimate's flags): "on" | "off" |
+                                   # "auto" (with H1 updates, i.e. spinners: a held spin axis a long
+                                   # crossing left off tripped the test for minutes after it; freja 1800 s
+                                   # 12 seeds 6.7 -> 4.3 % false alarms; orsted 30 seeds, an earlier form:
+                                   # no false alarm fewer, seed 7 1.2 -> 3.1 deg)
+    release_floor_nT: float = 25.0 # ... where the perpendicular residual against the smoothed attitude and
+                                   # field error stays below this (freja 1800 s: 20 nT left seed 6's
+                                   # false alarms, 30 nT pulled seed 2's spin axis 0.023 -> 0.072 deg)
+    release_min_s: float = 3.0     # ... for at least this long (a few samples between loud ones are no
+                                   # tail: freja 600 s seed 14 released one, 0.12 -> 0.18 deg; 30 s
+                                   # released none of the 1800 s set's tails)
     step_edges: str = "auto"       # second pass: find whole current crossings by their sheet edges:
                                    # "on" | "off" | "auto" (gravity-gradient pointers: a spinner's
                                    # residual has structure at the spin period that reads as steps,
@@ -81,7 +95,8 @@ class DetectorOptions:
 
     def __post_init__(self) -> None:
         for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit",
-                     "deweight_factor", "gap_reset_s", "step_threshold_nT"):
+                     "deweight_factor", "gap_reset_s", "step_threshold_nT", "release_floor_nT",
+                     "release_min_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("step_window_s", "step_group_gap_s"):
@@ -91,6 +106,8 @@ class DetectorOptions:
             raise ValueError(f"sigma1_nT ({self.sigma1_nT}) must exceed sigma0_nT ({self.sigma0_nT})")
         if self.deweight not in ("auto", "on", "off"):
             raise ValueError(f"deweight must be 'auto', 'on' or 'off', got {self.deweight!r}")
+        if self.release_quiet not in ("auto", "on", "off"):
+            raise ValueError(f"release_quiet must be 'auto', 'on' or 'off', got {self.release_quiet!r}")
         if self.step_edges not in ("auto", "on", "off"):
             raise ValueError(f"step_edges must be 'auto', 'on' or 'off', got {self.step_edges!r}")
         if self.g_max_factor < 1.0:
@@ -228,6 +245,28 @@ def intervals(t_ns: np.ndarray, flags: np.ndarray) -> list[tuple[int, int]]:
     starts = np.flatnonzero(d == 1)
     stops = np.flatnonzero(d == -1) - 1
     return [(int(t[a]), int(t[b])) for a, b in zip(starts, stops)]
+
+
+def run_tails(runs: np.ndarray, hits: np.ndarray, whole_if_clean: bool = False) -> np.ndarray:
+    """(N,) bool: in each contiguous run of ``runs (N,)`` the samples after its last ``hits (N,)``
+    sample (the whole run if it holds none and ``whole_if_clean``).  The second pass releases these
+    tails of the first run's alarms: the field there is quiet by the smoothed attitude, while the
+    gaps between the hits of one crossing stay flagged."""
+    r = np.asarray(runs, bool)
+    h = np.asarray(hits, bool)
+    if r.shape != h.shape or r.ndim != 1:
+        raise InputError(f"run_tails: runs {r.shape} and hits {h.shape} must be the same 1-d shape")
+    h = h & r
+    out = np.zeros(r.size, bool)
+    d = np.diff(np.concatenate([[0], r.astype(np.int8), [0]]))
+    idx = np.flatnonzero(h)
+    for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):  # run = [a, b)
+        j = np.searchsorted(idx, b) - 1  # the last hit before b
+        if j >= 0 and idx[j] >= a:
+            out[idx[j] + 1:b] = True
+        elif whole_if_clean:
+            out[a:b] = True
+    return out
 
 
 def _window_mean(t_s: np.ndarray, x: np.ndarray, used: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -350,6 +350,11 @@ def _step_edges_on(det: DetectorOptions, kind: str) -> bool:
     return det.step_edges == "on" or (det.step_edges == "auto" and kind == "gravity_gradient")
 
 
+def _release_on(det: DetectorOptions, kind: str) -> bool:
+    """Whether a re-run uses the quiet tails of the first run's alarms untested (``release_quiet``)."""
+    return det.release_quiet == "on" or (det.release_quiet == "auto" and _deweight_on(det, kind))
+
+
 def _deweight_on(det: DetectorOptions, kind: str) -> bool:
     """Whether samples inside a CUSUM alarm update the state with the H1 variance."""
     return det.deweight == "on" or (det.deweight == "auto" and kind == "spinner")
@@ -882,7 +887,13 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                 s_pred[k, i] = S[i]
             dewt = False
             use = True
-            if det_on and (k <= block_until or usable[k] == 2):
+            if det_on and usable[k] == 3:
+                # known quiet (a re-run: the earlier run's smoothed attitude fits this sample): a full
+                # update without the tests, the CUSUM restarted, so a state the disturbance left
+                # wrong (a held spin axis) is corrected here instead of tripping the test for minutes
+                g[:] = 0.0
+                prev_trip = False
+            elif det_on and (k <= block_until or usable[k] == 2):
                 # re-run after a rewind: the stretch from the change point to the alarm
                 tripped[k] = True
                 use = False
@@ -1127,7 +1138,10 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             def h1_variance():
                 return r_lin + prm[27] * np.maximum(np.maximum(S, prm[14]) * prm[15], res**2)
             long_trip = prm[25] >= 0.0 and t_s[k] - last_full_t > prm[25]
-            if prm[11] > 0.5 and (k <= block_until or usable[k] == 2):
+            if prm[11] > 0.5 and usable[k] == 3:
+                g = np.zeros(3)
+                prev_trip = False
+            elif prm[11] > 0.5 and (k <= block_until or usable[k] == 2):
                 trip, use = True, False
                 if long_trip:
                     dewt, Rk = True, h1_variance()
@@ -1305,7 +1319,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
                 layout: Layout | None = None, kind: str = "free", noise_nT: float = 1.0,
                 options: EstimatorOptions = EstimatorOptions(), detector: DetectorOptions = DetectorOptions(),
                 dipole_Am2=None, par0=None, reference: bool = False, field_var_extra_nT2=None,
-                inertia_walk=None, mag_lat_deg=None, flagged=None, out=None, r_scale=None,
+                inertia_walk=None, mag_lat_deg=None, flagged=None, released=None, out=None, r_scale=None,
                 rate_hz: float | None = None) -> ForwardPass:
     """Forward MEKF pass over ``N`` samples.
 
@@ -1320,6 +1334,9 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     ``mag_lat_deg (N,)`` geomagnetic latitude for the auroral zone (see :func:`auroral_weight`);
     ``flagged (N,)`` usable samples already found disturbed: treated like a CUSUM alarm (not
     used; with ``deweight`` an H1-variance update, for a spinner on phase and rate only).
+    ``released (N,)`` usable samples already found quiet (:func:`_second_pass_flags`): used at
+    full weight without the CUSUM test and the gate, the CUSUM restarted there (``flagged`` wins
+    where both are set).
     ``out``: ``(P_pred, P_filt, phi)`` preallocated ``(N, n, n)`` arrays the pass writes into
     (compiled path only; :func:`estimate` passes views of whole-pass buffers).
     ``r_scale (N,)`` multiplies each step's measurement variance (sensor noise, white reference
@@ -1363,7 +1380,9 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
             raise InputError(f"r_scale must be ({t.size},) positive numbers (1/samples averaged per step)")
     prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind, rate_hz)
     kern = _reference_kernel if reference else _forward_kernel
-    use_code = use.astype(np.int8)  # 0 unusable, 1 usable, 2 usable but flagged disturbed
+    use_code = use.astype(np.int8)  # 0 unusable, 1 usable, 2 usable but flagged disturbed, 3 known quiet
+    if released is not None:
+        use_code[np.asarray(released, bool) & use] = 3
     if flagged is not None:
         fl = np.asarray(flagged, bool) & use
         if _deweight_on(detector, kind):
@@ -1440,6 +1459,8 @@ class Estimate:
     # smoothed attitude block plus the mixture and consider terms (what sigma_body_deg reports)
     finish: object = field(default=None, repr=False, compare=False)  # pending covariance terms (see below)
     start_index: int = 0  # the sample the filter started from (> 0: a quiet start inside the pass)
+    released: np.ndarray | None = field(default=None, repr=False)  # (N,) bool: samples of first-pass alarms
+    # the second pass found quiet and used untested (DetectorOptions.release_quiet); pass to a re-estimate
 
     def with_covariance_terms(self) -> "Estimate":
         """This estimate with the covariance terms the filter does not carry (hypothesis mixture,
@@ -1596,13 +1617,20 @@ def perpendicular_attitude_variance_nT2(P_att_rad2: np.ndarray, b_body_nT: np.nd
     return np.maximum(bn2 * np.trace(P, axis1=1, axis2=2) - np.einsum("ni,nij,nj->n", b, P, b), 0.0)
 
 
-def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None, r_scale=None, rate_hz=None):
+def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None, r_scale=None, rate_hz=None,
+                       kind="free"):
     """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
     extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
     first pass that lost lock is no basis for excluding data).  Then, inside ``zone (N,)`` (the
     auroral zone), crossings found by their current-sheet edges (:func:`recon.detect.step_crossings`
     on the perpendicular residual): bounded by the edges seen, they may be longer.
-    ``r_scale (N,)``/``rate_hz``: as in :func:`run_forward` (steps that are means of samples)."""
+    ``r_scale (N,)``/``rate_hz``: as in :func:`run_forward` (steps that are means of samples).
+    Returns ``(flagged, released) (N,)`` bool: ``released`` the samples of this run's alarms
+    (CUSUM runs) that the smoothed state explains: the tail of each run after its last sample with
+    an anomaly, a sheet edge or a perpendicular residual against the smoothed attitude and field
+    error above ``detector.release_floor_nT`` (within ``dilate_s``; tails of at least
+    ``release_min_s``; ``detector.release_quiet``, for ``kind``), for the re-run to use at full
+    weight without the test."""
     rs = np.ones(t.size) if r_scale is None else np.asarray(r_scale, float)
     bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
     res = z - bmod
@@ -1615,7 +1643,8 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
                   + perpendicular_attitude_variance_nT2(sm.P[:, 0:3, 0:3], bmod))
     lim = np.maximum(detector.anomaly_floor_nT, detector.anomaly_sigma * sig)
     cus = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
-    flagged = _detect.dilate(t, (np.nan_to_num(an) > lim) | cus, detector.dilate_s) & use
+    hit = np.nan_to_num(an) > lim
+    flagged = _detect.dilate(t, hit | cus, detector.dilate_s) & use
     for a, b in _detect.intervals(t, flagged):
         if (b - a) * 1e-9 > detector.max_outage_s:
             flagged[(t >= a) & (t <= b)] = False
@@ -1632,8 +1661,29 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         s_step = math.sqrt(10.0 * (noise_nT**2 + white_reference_variance_nT2(options, rate)) * float(np.median(rs))
                            / n_side)
         lim = max(detector.step_threshold_nT, 8.0 * s_step)
-        flagged |= _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s) & use
-    return flagged
+        steps = _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s) & use
+        flagged |= steps
+        hit |= steps
+    released = np.zeros(t.size, bool)
+    if _release_on(detector, kind):
+        # the tail of an alarm after its last sample with an anomaly, or with a perpendicular
+        # residual against the whole smoothed model (attitude and field-error states; not
+        # high-passed: a current minutes long passes the high-pass) above release_floor_nT: there
+        # the smoothed state explains the field.  A fixed floor, not the anomaly limit: where the
+        # smoothed attitude is uncertain the limit is large and a current fits it (freja 600 s seed
+        # 16: 124 nT at the pass start).  After a long crossing the forward state (a spinner's held
+        # axis) can stay off and keep the test tripped for minutes (freja 1800 s seed 6: 250 s)
+        res_e = z - quat_rotate(quat_conj(sm.q_gcrs_from_body), bref + sm.field_error_gcrs_nT)
+        perp = np.linalg.norm(_detect.perpendicular_part_nT(res_e, bmod), axis=1)
+        loud = hit | ~(perp <= detector.release_floor_nT)
+        released = _detect.run_tails(cus, _detect.dilate(t, loud, detector.dilate_s)) & use
+        for a, b in _detect.intervals(t, released):
+            if (b - a) * 1e-9 < detector.release_min_s:
+                # a few samples between loud ones are no tail: a CUSUM restarted inside a crossing
+                # lets its next samples in (freja 600 s seed 14: one sample, 0.12 -> 0.18 deg)
+                released[(t >= a) & (t <= b)] = False
+        flagged &= ~released
+    return flagged, released
 
 
 def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOptions, mag_lat_deg=None,
@@ -1824,7 +1874,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
-             buffers=None, averaged=None, field_bias_modes_body_nT=None) -> Estimate:
+             buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1842,7 +1892,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     them, called only when the covariance terms are computed.  ``mag_lat_deg
     (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).  ``exclude (N,)`` samples
     already found disturbed (by an earlier estimate of the same pass): not used, reported as
-    disturbed, and the second detection pass is skipped.  ``q0_index``: the sample ``q0`` /
+    disturbed, and the second detection pass is skipped; ``release (N,)`` with it: the samples that
+    estimate's second pass released (``Estimate.released``), used untested again.  ``q0_index``: the sample ``q0`` /
     ``w0_body_rad_s`` refer to (default 0); a state inside the pass is filtered forward from there
     and backward in time to the start (see ``Estimate.start_index``).  ``buffers``: the
     ``(P_pred, P_filt, phi, P_smoothed)`` whole-pass arrays of an earlier estimate of the same pass
@@ -1970,9 +2021,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         hy = hyps[0]
 
     def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None, out=None,
-                smooth=True):
+                smooth=True, released=None):
         """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
         increasing time, or decreasing: then time runs backward and the rates change sign).
+        Returns ``(fw, sm, flagged, released)``, the last two ``(idx.size,)`` bool.
         ``out``: ``(P_pred, P_filt, phi, P_smoothed)`` (idx.size, n, n) arrays the runs write
         into (the second pass overwrites the first's).  ``smooth=False``: the forward filter
         only (smoothed None, no second pass)."""
@@ -1980,7 +2032,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
         dseg = None if dip_in is None else dip_in[idx]
 
-        def once(u, fl=None):
+        def once(u, fl=None, rel=None):
             # an eclipse transition anywhere between two kept samples (idx may skip samples)
             if idx[-1] >= idx[0]:
                 tr = np.concatenate([[bool(trans_all[idx[0]])], trans_cum[idx[1:]] - trans_cum[idx[:-1]] > 0])
@@ -1988,19 +2040,20 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 tr = np.concatenate([[False], trans_cum[idx[:-1]] - trans_cum[idx[1:]] > 0])
             fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
                              field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
-                             mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl,
+                             mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl, released=rel,
                              out=None if out is None else out[:3], r_scale=rs_all[idx], **common)
             return fw, (rts(fw, out=None if out is None else out[3]) if smooth else None)
 
         u0 = use_mask[idx]
-        fw, sm = once(u0, None if flags is None else flags[idx])
+        rel = None if released is None else released[idx]
+        fw, sm = once(u0, None if flags is None else flags[idx], rel)
         fl = np.zeros(idx.size, bool)
         if smooth and second and det.enabled and det.second_pass:
-            fl = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
-                                    zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
-                                    rate_hz=rate_in)
-            fw, sm = once(u0, fl)
-        return fw, sm, fl
+            fl, rel = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
+                                         zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
+                                         rate_hz=rate_in, kind=kind)
+            fw, sm = once(u0, fl, rel)
+        return fw, sm, fl, (np.zeros(idx.size, bool) if rel is None else rel)
 
     scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
 
@@ -2011,7 +2064,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         return b
 
     def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1, joined=True, reuse=None,
-              score_only=False):
+              score_only=False, released=None):
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
         when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start.
         ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too.
@@ -2030,27 +2083,33 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         if joined:
             whole = spare[0] if spare[0] is not None and nb + i_f.size == t.size else _pass_buffers(nb + i_f.size, lay.n)
             spare[0] = None
-        fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
+        fw, sm, fl, rel_f = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
                              _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags,
+                             released=released,
                              out=tuple(a[nb:] for a in whole) if whole is not None
                              else (None if reuse is None else scratch(reuse, "f", i_f.size)),
                              smooth=joined or not score_only)
         if score_only and not joined:
             return fw, None, None, i_f
         if ks == 0:
+            if joined:
+                released_of[id(fw)] = rel_f
             return (fw, sm, fl, i_f) if joined else (fw, sm.q_gcrs_from_body, None, i_f)
         T = np.ones(lay.n)
         T[3:6] = -1.0  # momentum error changes sign with time
         P_b = sm.P[0] * T[:, None] * T[None, :]
-        fb, sb, flb = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
-                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags,
+        fb, sb, flb, rel_b = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
+                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags, released=released,
                               out=_pass_buffers(i_b.size, lay.n) if joined
                               else (None if reuse is None else scratch(reuse, "b", i_b.size)))
         kept = np.concatenate([i_b[1:][::-1], i_f])
         if not joined:
             return fw, np.concatenate([sb.q_gcrs_from_body[1:][::-1], sm.q_gcrs_from_body]), None, kept
-        return (_join_forward(fb, fw, T, t[kept], whole), _join_smoothed(sb, sm, T, whole),
-                np.concatenate([flb[1:][::-1], fl]), kept)
+        fj = _join_forward(fb, fw, T, t[kept], whole)
+        released_of[id(fj)] = np.concatenate([rel_b[1:][::-1], rel_f])
+        return fj, _join_smoothed(sb, sm, T, whole), np.concatenate([flb[1:][::-1], fl]), kept
+
+    released_of: dict = {}  # id(joined forward pass) -> (N,) the samples its second pass released
 
     # consider runs (covariance sensitivities) of a slowly turning body keep one sample per 10 s
     # (auroral crossings last minutes; orsted 6 seeds, within 3 sigma: every sample 96.2 %, one
@@ -2075,7 +2134,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
 
     def detect_and_rerun(hyp):
         if exclude is not None:  # flags from an earlier estimate of the same pass: no second pass
-            fw, sm, _, _ = solve(hyp, use, second=False, flags=excl)
+            # (the samples its second pass released are released again: untested, they would trip
+            # the test after a long crossing as in the first run)
+            rel = None if release is None or not _release_on(detector, kind) else (np.asarray(release, bool) & use & ~excl)
+            fw, sm, _, _ = solve(hyp, use, second=False, flags=excl, released=rel)
+            released_of[id(fw)] = np.zeros(t.size, bool) if rel is None else rel
             return fw, sm, excl.copy()
         fw, sm, flagged, _ = solve(hyp)
         if hyp is hy and detector.enabled and detector.second_pass:
@@ -2319,7 +2382,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
-                    attitude_cov_rad2=cov_s, start_index=int(ks))
+                    attitude_cov_rad2=cov_s, start_index=int(ks), released=released_of.get(id(fw)))
 
     def finish():
         extra, notes = covariance_extra()
