@@ -166,7 +166,7 @@ def test_compiled_matches_reference_path(gap):
         x, y = getattr(a, name), getattr(b, name)
         scale = max(np.nanmax(np.abs(y)), 1e-300)
         np.testing.assert_allclose(x / scale, y / scale, atol=1e-9, err_msg=name)
-    for name in ("used", "tripped", "gated", "forced", "h1_held"):
+    for name in ("used", "tripped", "gated", "forced", "h1_held", "released"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.h1_held.any() and not (a.h1_held & a.used).any()  # H1-held updates ran, never on used samples
     rel = kw["released"]

@@ -373,7 +373,8 @@ class ForwardPass:
     ``phi (N,n,n)`` with ``phi[k]`` the transition k -> k+1 (last one unused); ``innov_nT,
     s_pred_nT2, cusum_g (N,3)``; ``used, tripped, gated, forced (N,)``; ``h1_held (N,)`` the samples
     whose H1-variance update held a spinner's spin axis and field error (a Schmidt update; see
-    :func:`recon.smoother.h1_cut_masks`), or None.
+    :func:`recon.smoother.h1_cut_masks`), or None; ``released (N,)`` the samples
+    :func:`run_forward` was given as released.
     """
 
     t_ns: np.ndarray
@@ -396,6 +397,7 @@ class ForwardPass:
     gated: np.ndarray
     forced: np.ndarray
     h1_held: np.ndarray | None = None
+    released: np.ndarray | None = None  # (N,) bool: usable samples given as released (used untested)
 
     def inertia_series(self, which: str = "filt") -> np.ndarray:
         """(N,3) inertia with the spin-axis moment replaced by the estimate."""
@@ -1397,7 +1399,8 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc, held) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
                        h_filt=hf, par_filt=pf, P_pred=Pp, P_filt=Pf, phi=phi, innov_nT=innov, s_pred_nT2=S,
-                       cusum_g=g, used=used, tripped=trip, gated=gate, forced=frc, h1_held=held)
+                       cusum_g=g, used=used, tripped=trip, gated=gate, forced=frc, h1_held=held,
+                       released=use_code == 3)
 
 
 def run_forward_reference(*args, **kwargs) -> ForwardPass:
@@ -1825,7 +1828,8 @@ def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndar
                        s_pred_nT2=cat(fb.s_pred_nT2, ff.s_pred_nT2), cusum_g=cat(fb.cusum_g, ff.cusum_g),
                        used=cat(fb.used, ff.used), tripped=cat(fb.tripped, ff.tripped),
                        gated=cat(fb.gated, ff.gated), forced=cat(fb.forced, ff.forced),
-                       h1_held=None if fb.h1_held is None or ff.h1_held is None else cat(fb.h1_held, ff.h1_held))
+                       h1_held=None if fb.h1_held is None or ff.h1_held is None else cat(fb.h1_held, ff.h1_held),
+                       released=None if fb.released is None or ff.released is None else cat(fb.released, ff.released))
 
 
 def _join_smoothed(sb, sf, T: np.ndarray, whole=None):
@@ -2024,7 +2028,6 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 smooth=True, released=None):
         """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
         increasing time, or decreasing: then time runs backward and the rates change sign).
-        Returns ``(fw, sm, flagged, released)``, the last two ``(idx.size,)`` bool.
         ``out``: ``(P_pred, P_filt, phi, P_smoothed)`` (idx.size, n, n) arrays the runs write
         into (the second pass overwrites the first's).  ``smooth=False``: the forward filter
         only (smoothed None, no second pass)."""
@@ -2053,7 +2056,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                          zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
                                          rate_hz=rate_in, kind=kind)
             fw, sm = once(u0, fl, rel)
-        return fw, sm, fl, (np.zeros(idx.size, bool) if rel is None else rel)
+        return fw, sm, fl
 
     scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
 
@@ -2083,7 +2086,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         if joined:
             whole = spare[0] if spare[0] is not None and nb + i_f.size == t.size else _pass_buffers(nb + i_f.size, lay.n)
             spare[0] = None
-        fw, sm, fl, rel_f = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
+        fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
                              _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags,
                              released=released,
                              out=tuple(a[nb:] for a in whole) if whole is not None
@@ -2092,24 +2095,19 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         if score_only and not joined:
             return fw, None, None, i_f
         if ks == 0:
-            if joined:
-                released_of[id(fw)] = rel_f
             return (fw, sm, fl, i_f) if joined else (fw, sm.q_gcrs_from_body, None, i_f)
         T = np.ones(lay.n)
         T[3:6] = -1.0  # momentum error changes sign with time
         P_b = sm.P[0] * T[:, None] * T[None, :]
-        fb, sb, flb, rel_b = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
+        fb, sb, flb = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
                               -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags, released=released,
                               out=_pass_buffers(i_b.size, lay.n) if joined
                               else (None if reuse is None else scratch(reuse, "b", i_b.size)))
         kept = np.concatenate([i_b[1:][::-1], i_f])
         if not joined:
             return fw, np.concatenate([sb.q_gcrs_from_body[1:][::-1], sm.q_gcrs_from_body]), None, kept
-        fj = _join_forward(fb, fw, T, t[kept], whole)
-        released_of[id(fj)] = np.concatenate([rel_b[1:][::-1], rel_f])
-        return fj, _join_smoothed(sb, sm, T, whole), np.concatenate([flb[1:][::-1], fl]), kept
-
-    released_of: dict = {}  # id(joined forward pass) -> (N,) the samples its second pass released
+        return (_join_forward(fb, fw, T, t[kept], whole), _join_smoothed(sb, sm, T, whole),
+                np.concatenate([flb[1:][::-1], fl]), kept)
 
     # consider runs (covariance sensitivities) of a slowly turning body keep one sample per 10 s
     # (auroral crossings last minutes; orsted 6 seeds, within 3 sigma: every sample 96.2 %, one
@@ -2138,7 +2136,6 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             # the test after a long crossing as in the first run)
             rel = None if release is None or not _release_on(detector, kind) else (np.asarray(release, bool) & use & ~excl)
             fw, sm, _, _ = solve(hyp, use, second=False, flags=excl, released=rel)
-            released_of[id(fw)] = np.zeros(t.size, bool) if rel is None else rel
             return fw, sm, excl.copy()
         fw, sm, flagged, _ = solve(hyp)
         if hyp is hy and detector.enabled and detector.second_pass:
@@ -2382,7 +2379,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
-                    attitude_cov_rad2=cov_s, start_index=int(ks), released=released_of.get(id(fw)))
+                    attitude_cov_rad2=cov_s, start_index=int(ks), released=fw.released)
 
     def finish():
         extra, notes = covariance_extra()
