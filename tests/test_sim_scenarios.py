@@ -185,6 +185,29 @@ def test_bit_for_bit_reproducible(tmp_path):
             hashlib.sha256((tmp_path / "b" / f).read_bytes()).digest(), f
 
 
+def test_fac_amplitude_scale_changes_the_currents_only(freja):
+    """``fac_amplitude_scale`` (the oracle runs of benchmarks/bench_oracle.py): 0 removes the
+    currents, 0.5 halves them, and every other stream of the pass is the same draw, to the bit."""
+    import dataclasses
+
+    from recon.errors import InputError
+    from recon.sim.scenarios import get
+
+    assert freja.disturbed.any()
+    sc = get("freja")
+    none = simulate(dataclasses.replace(sc, fac_amplitude_scale=0.0), seed=1, rate_hz=RATE_HZ)
+    half = simulate(dataclasses.replace(sc, fac_amplitude_scale=0.5), seed=1, rate_hz=RATE_HZ)
+    assert not none.disturbed.any() and np.all(none.fac_nT == 0.0)
+    np.testing.assert_allclose(half.fac_gcrs_nT, 0.5 * freja.fac_gcrs_nT, rtol=1e-12, atol=1e-9)  # nT
+    for name in ("q_gcrs_from_body", "r_gcrs_km", "b_igrf_gcrs_nT", "eclipse"):
+        assert np.array_equal(getattr(none, name), getattr(freja, name)), name
+    # the measured field differs from the nominal pass by the currents alone (noise, quantisation
+    # and calibration are the same draws)
+    np.testing.assert_allclose(none.b_gcrs_nT + freja.fac_gcrs_nT, freja.b_gcrs_nT, rtol=0, atol=1e-6)  # nT
+    with pytest.raises(InputError, match="fac_amplitude_scale"):
+        simulate(dataclasses.replace(sc, fac_amplitude_scale=-1.0), seed=1, duration_s=60.0)
+
+
 @pytest.mark.slow
 def test_orsted_librates_a_few_degrees():
     s = simulate("orsted", seed=2, duration_s=6000.0)

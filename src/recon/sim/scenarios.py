@@ -110,6 +110,8 @@ class Scenario:
     max_step_s: float = 0.05                        # RK4 step bound
     default_start: str = "2024-03-20T04:00:00Z"
     fac_threshold_nT: float = 5.0                   # truth 'disturbed' = |dB_FAC| above this
+    fac_amplitude_scale: float = 1.0                # scale of the drawn FAC sheets (0: no currents; the
+                                                    # draws, and so every other stream, stay the same)
     ring_current_nT: tuple[float, float] = (-40.0, -20.0)
     model_error_sigma_nT: float = 3.0
     model_error_tau_s: float = 300.0

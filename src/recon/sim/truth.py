@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -417,6 +417,9 @@ def simulate(scenario: str | Scenario, seed: int = 1, start: str | int | None = 
     seed = int(seed)
     if seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed}")
+    if not sc.fac_amplitude_scale >= 0:
+        raise InputError(f"scenario {sc.name!r}: fac_amplitude_scale must be >= 0 (0: no currents), "
+                         f"got {sc.fac_amplitude_scale}")
     t0_ns, t_ns, dur, rate = _time_grid(sc, start, duration_s, rate_hz)
     t_s = (t_ns - t0_ns) / NS
     dt_out = 1.0 / rate
@@ -448,6 +451,9 @@ def simulate(scenario: str | Scenario, seed: int = 1, start: str | int | None = 
     r_hat = r_gcrs / np.linalg.norm(r_gcrs, axis=1, keepdims=True)
     mlat = np.degrees(np.arcsin(np.clip(np.sum(r_hat * z_out, axis=1), -1, 1)))
     crossings = environment.draw_fac_crossings(rng["fac"], mlat, environment.FacModel())
+    if sc.fac_amplitude_scale != 1.0:
+        k = float(sc.fac_amplitude_scale)
+        crossings = [replace(c, level_nT=c.level_nT * k, fine_amp_nT=c.fine_amp_nT * k) for c in crossings]
     fac = environment.fac_perturbation(mlat, r_hat, b_smooth, z_out, crossings)
     fac_mag = np.linalg.norm(fac, axis=1)
     disturbed = fac_mag > sc.fac_threshold_nT
