@@ -48,7 +48,7 @@ def scenario_variant(name: str, variant: str):
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
     rep: dict = {}
-    if variant in ("no_ring",):
+    if variant == "no_ring":
         rep["ring_current_nT"] = (0.0, 0.0)
     if variant in ("true_reference", "clean"):
         rep.update(model_error_sigma_nT=0.0, internal_core_sigma_nT=0.0, internal_crustal_Rn_nT2=0.0,

@@ -201,8 +201,7 @@ def test_fac_amplitude_scale_changes_the_currents_only(freja):
     np.testing.assert_allclose(half.fac_gcrs_nT, 0.5 * freja.fac_gcrs_nT, rtol=1e-12, atol=1e-9)  # nT
     for name in ("q_gcrs_from_body", "r_gcrs_km", "b_igrf_gcrs_nT", "eclipse"):
         assert np.array_equal(getattr(none, name), getattr(freja, name)), name
-    # the measured field differs from the nominal pass by the currents alone (noise, quantisation
-    # and calibration are the same draws)
+    # the true field differs from the nominal pass's by the currents alone
     np.testing.assert_allclose(none.b_gcrs_nT + freja.fac_gcrs_nT, freja.b_gcrs_nT, rtol=0, atol=1e-6)  # nT
     with pytest.raises(InputError, match="fac_amplitude_scale"):
         simulate(dataclasses.replace(sc, fac_amplitude_scale=-1.0), seed=1, duration_s=60.0)
