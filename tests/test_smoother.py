@@ -149,15 +149,16 @@ def test_linear_cut_conditions_on_the_kept_components_only():
     phi = np.repeat(F[None], len(zs), axis=0)
     lay = np.array([0, -1, -1, -1, 0], np.int64)
     N, k = len(zs), 150
-    cut = np.zeros(N, bool)
-    cut[[40, k]] = True
-    drop = np.array([False, True, False, True])  # condition on position and acceleration only
+    cut = np.zeros(N, np.int8)
+    cut[[40, k]] = smoother.CUT_H1  # a cut of kind 1: the components drop[1] keeps
+    drop = np.zeros((4, 4), bool)
+    drop[smoother.CUT_H1] = [False, True, False, True]  # condition on position and acceleration only
     xs, Ps, nbad = smoother._run_rts(xf, Pf, xp, Pp, phi, False, lay, cut=cut, drop=drop)
     xr, Pr, _ = smoother._rts_reference(xf, Pf, xp, Pp, phi, False, lay, cut=cut, drop=drop)
     assert nbad == 0
     np.testing.assert_allclose(xs, xr, atol=1e-9)
     np.testing.assert_allclose(Ps, Pr, atol=1e-9)
-    keep = ~drop
+    keep = ~drop[smoother.CUT_H1]
     C = (Pf[k] @ F.T)[:, keep] @ np.linalg.inv(Pp[k + 1][np.ix_(keep, keep)])
     np.testing.assert_allclose(xs[k], xf[k] + C @ (xs[k + 1] - xp[k + 1])[keep], atol=1e-9)
     np.testing.assert_allclose(Ps[k], Pf[k] + C @ (Ps[k + 1] - Pp[k + 1])[np.ix_(keep, keep)] @ C.T, atol=1e-9)
@@ -165,7 +166,9 @@ def test_linear_cut_conditions_on_the_kept_components_only():
         assert np.linalg.eigvalsh(Pf[j] - Ps[j]).min() > -1e-9 * np.abs(Pf[j]).max()
     # a full cut: the filtered values at k (filterpy's P is symmetric to rounding; the kernel's
     # is mirrored), and the steps after k are those of the plain RTS
-    xa, Pa, _ = smoother._run_rts(xf, Pf, xp, Pp, phi, False, lay, cut=cut, drop=np.ones(4, bool))
+    everything = np.zeros((4, 4), bool)
+    everything[smoother.CUT_H1] = True
+    xa, Pa, _ = smoother._run_rts(xf, Pf, xp, Pp, phi, False, lay, cut=cut, drop=everything)
     np.testing.assert_array_equal(xa[k], xf[k])
     np.testing.assert_allclose(Pa[k], Pf[k], rtol=1e-14, atol=0)  # mirrored upper triangle
     x0, P0 = smoother.rts_linear(xf, Pf, xp, Pp, phi)
@@ -181,16 +184,54 @@ def test_h1_held_stretch_cut_in_both_paths(forward):
     held = np.zeros(fw.t_ns.size, bool)
     held[200:260] = True
     f2 = replace(fw, h1_held=held)
-    cut, drop = smoother.h1_cut_masks(f2)
-    assert np.flatnonzero(cut).tolist() == [199]
-    assert drop.tolist() == [False, False] + [True] * (fw.layout.n - 2)  # spin axis z: keep x, y tilt
+    cut, drop = smoother.cut_masks(f2)
+    assert np.flatnonzero(cut).tolist() == [199] and cut[199] == smoother.CUT_H1
+    assert drop[smoother.CUT_H1].tolist() == [False, False] + [True] * (fw.layout.n - 2)  # spin axis z: keep x, y tilt
     a = smoother.rts(f2)
     b = smoother.rts(f2, reference=True)
     np.testing.assert_allclose(a.q_gcrs_from_body, b.q_gcrs_from_body, atol=1e-9)
     np.testing.assert_allclose(a.P / np.abs(b.P).max(), b.P / np.abs(b.P).max(), atol=1e-9)
-    plain = smoother.rts(f2, h1_cut=False)
+    plain = smoother.rts(f2, cuts=False)
     assert not np.allclose(a.q_gcrs_from_body[:200], plain.q_gcrs_from_body[:200], atol=1e-12)
     np.testing.assert_array_equal(a.q_gcrs_from_body[200:], plain.q_gcrs_from_body[200:])
+
+
+def test_eclipse_transition_cut_in_both_paths():
+    """A spinner pass with an eclipse exit (the inertia covariance reset there): the cut sits at
+    the step into the transition and leaves out the momentum and the inertia; compiled and
+    interpreted smoothers agree; it changes the smoothed state only before the transition; both
+    H1-held and transition steps at one sample drop the union; without resets there is no cut."""
+    from dataclasses import replace
+
+    d = synth_spinner(duration_s=120.0, rate_hz=4.0, seed=5)
+    N = d["t_ns"].size
+    ecl = np.arange(N) < N // 2  # leaves eclipse at sample N // 2
+    fw = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], ecl, None, INERTIA, q0=d["q"][0],
+                          w0_body_rad_s=d["w"][0] + [0, 0, 2e-3], kind="spinner", noise_nT=1.5)
+    assert np.flatnonzero(fw.transition).tolist() == [N // 2]
+    cut, drop = smoother.cut_masks(fw)
+    lay = fw.layout
+    assert np.flatnonzero(cut).tolist() == [N // 2 - 1] and cut[N // 2 - 1] == smoother.CUT_TRANSITION
+    expect = np.zeros(lay.n, bool)
+    expect[3:6] = True
+    expect[lay.i_j] = True
+    np.testing.assert_array_equal(drop[smoother.CUT_TRANSITION], expect)
+    a = smoother.rts(fw)
+    b = smoother.rts(fw, reference=True)
+    np.testing.assert_allclose(a.q_gcrs_from_body, b.q_gcrs_from_body, atol=1e-9)
+    np.testing.assert_allclose(a.P / np.abs(b.P).max(), b.P / np.abs(b.P).max(), atol=1e-9)
+    plain = smoother.rts(fw, cuts=False)
+    assert not np.allclose(a.h_body_Nms[:N // 2], plain.h_body_Nms[:N // 2], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(a.q_gcrs_from_body[N // 2:], plain.q_gcrs_from_body[N // 2:])
+    held = np.zeros(N, bool)
+    held[N // 2:N // 2 + 20] = True
+    cut2, drop2 = smoother.cut_masks(replace(fw, h1_held=held))
+    assert cut2[N // 2 - 1] == smoother.CUT_H1 | smoother.CUT_TRANSITION
+    np.testing.assert_array_equal(drop2[3], drop2[smoother.CUT_H1] | drop2[smoother.CUT_TRANSITION])
+    off = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], ecl, None, INERTIA, q0=d["q"][0],
+                           w0_body_rad_s=d["w"][0] + [0, 0, 2e-3], kind="spinner", noise_nT=1.5,
+                           options=mekf.EstimatorOptions(smoother_transition_cut=False))
+    assert off.transition is None and smoother.cut_masks(off) == (None, None)
 
 
 def test_chunked_and_two_thread_backward_pass_are_bit_identical(forward):
@@ -203,10 +244,12 @@ def test_chunked_and_two_thread_backward_pass_are_bit_identical(forward):
     N, n = fw.P_filt.shape[0], fw.layout.n
     Pp = fw.P_pred.copy()
     Pp[N // 3] = -np.eye(n)
-    cut = np.zeros(N, bool)
-    cut[[17, N // 2 + 3]] = True
-    drop = np.ones(n, bool)
-    drop[[0, 1]] = False
+    cut = np.zeros(N, np.int8)
+    cut[17] = smoother.CUT_H1
+    cut[N // 2 + 3] = smoother.CUT_TRANSITION
+    drop = np.zeros((4, n), bool)
+    drop[smoother.CUT_H1, 2:] = True
+    drop[smoother.CUT_TRANSITION, 3:7] = True
     lay = fw.layout.as_array()
     runs = []
     for chunk, parallel in ((N, False), (37, False), (37, True), (50, True)):

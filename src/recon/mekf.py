@@ -136,6 +136,10 @@ class EstimatorOptions:
     inertia_reset_sigma_kgm2: float = 5.0     # added at each eclipse transition (thesis 7.3.1)
     eclipse_resets: bool = True
     inertia_window_s: float = 900.0           # after a transition J also random-walks this long (thermal lag)
+    smoother_transition_cut: bool = True      # the smoother does not carry momentum and inertia back across
+                                              # an eclipse transition (recon.smoother.cut_masks): freja 1800 s
+                                              # seed 10 without currents 0.178 -> 0.099 deg, 92 -> 100 % within
+                                              # 3 sigma
     att_sigma0_deg: float = 0.0               # 0: take it from the initialiser / prior
     rate_sigma0_rad_s: float = 0.0            # 0: take it from the initialiser / prior
     # integration
@@ -373,8 +377,9 @@ class ForwardPass:
     ``phi (N,n,n)`` with ``phi[k]`` the transition k -> k+1 (last one unused); ``innov_nT,
     s_pred_nT2, cusum_g (N,3)``; ``used, tripped, gated, forced (N,)``; ``h1_held (N,)`` the samples
     whose H1-variance update held a spinner's spin axis and field error (a Schmidt update; see
-    :func:`recon.smoother.h1_cut_masks`), or None; ``released (N,)`` the samples
-    :func:`run_forward` was given as released.
+    :func:`recon.smoother.cut_masks`), or None; ``released (N,)`` the samples
+    :func:`run_forward` was given as released; ``transition (N,)`` the samples whose prediction
+    reset the inertia covariance (eclipse transitions; the smoother cuts there), or None.
     """
 
     t_ns: np.ndarray
@@ -398,6 +403,7 @@ class ForwardPass:
     forced: np.ndarray
     h1_held: np.ndarray | None = None
     released: np.ndarray | None = None  # (N,) bool: usable samples given as released (used untested)
+    transition: np.ndarray | None = None  # (N,) bool: inertia reset in the prediction to this sample
 
     def inertia_series(self, which: str = "filt") -> np.ndarray:
         """(N,3) inertia with the spin-axis moment replaced by the estimate."""
@@ -1400,7 +1406,9 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
                        h_filt=hf, par_filt=pf, P_pred=Pp, P_filt=Pf, phi=phi, innov_nT=innov, s_pred_nT2=S,
                        cusum_g=g, used=used, tripped=trip, gated=gate, forced=frc, h1_held=held,
-                       released=use_code == 3)
+                       released=use_code == 3,
+                       transition=(np.asarray(transition, bool).copy() if lay.i_j >= 0 and options.eclipse_resets
+                                   and options.smoother_transition_cut and np.any(transition) else None))
 
 
 def run_forward_reference(*args, **kwargs) -> ForwardPass:
@@ -1829,7 +1837,8 @@ def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndar
                        used=cat(fb.used, ff.used), tripped=cat(fb.tripped, ff.tripped),
                        gated=cat(fb.gated, ff.gated), forced=cat(fb.forced, ff.forced),
                        h1_held=None if fb.h1_held is None or ff.h1_held is None else cat(fb.h1_held, ff.h1_held),
-                       released=None if fb.released is None or ff.released is None else cat(fb.released, ff.released))
+                       released=None if fb.released is None or ff.released is None else cat(fb.released, ff.released),
+                       transition=None)  # the joined pass is not smoothed again (each segment was)
 
 
 def _join_smoothed(sb, sf, T: np.ndarray, whole=None):

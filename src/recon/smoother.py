@@ -89,9 +89,9 @@ def _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, Xb):
     ``[k0, k1)`` into ``Xb[k - k0]`` (``Xb (>= k1 - k0, n, n)``).  They do not depend on the
     backward recursion, so :func:`_rts_backward` computes the next chunk's gains on a second
     core while :func:`_rts_recursion` runs.  Returns the number of steps whose ``P-`` was not
-    positive definite (there ``X = 0``: the filtered values are kept).  ``cut (N,)``, ``drop
-    (n,)`` bool: at a cut step the gain conditions only on the components of ``x_k+1`` not
-    dropped (:func:`h1_cut_masks`).
+    positive definite (there ``X = 0``: the filtered values are kept).  ``cut (N,)`` int8, ``drop
+    (4, n)`` bool: at a step with ``cut[k] = c > 0`` the gain conditions only on the components of
+    ``x_k+1`` that ``drop[c]`` keeps (:func:`cut_masks`).
 
     Per step, without heap allocation: one Cholesky factorisation of ``P-`` and two triangular
     solves on the rows of ``Phi P`` (``P`` symmetric).  ``Phi P`` goes to BLAS (``np.dot`` into
@@ -108,13 +108,15 @@ def _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, Xb):
         P = Pf[k]
         Pn = Pp[k + 1]
         Pc = Pn
-        if cut[k]:
-            # condition on the kept components of x_k+1 only (h1_cut_masks): their block of P-,
+        ck = cut[k]
+        if ck > 0:
+            # condition on the kept components of x_k+1 only (cut_masks): their block of P-,
             # identity elsewhere, and below the dropped rows of X = C^T zeroed
+            dk = drop[ck]
             for r in range(n):
                 for c in range(n):
-                    Pw[r, c] = 0.0 if (drop[r] or drop[c]) else Pn[r, c]
-                if drop[r]:
+                    Pw[r, c] = 0.0 if (dk[r] or dk[c]) else Pn[r, c]
+                if dk[r]:
                     Pw[r, r] = 1.0
             Pc = Pw
         good = _chol_into(Pc, L, Linv, 0.0)
@@ -145,9 +147,10 @@ def _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, Xb):
             for r in range(n):
                 for c in range(n):
                     X[r, c] = 0.0
-        if cut[k]:
+        if ck > 0:
+            dk = drop[ck]
             for r in range(n):
-                if drop[r]:
+                if dk[r]:
                     for c in range(n):
                         X[r, c] = 0.0
     return nbad
@@ -317,8 +320,8 @@ def _run_rts(xf, Pf, xp, Pp, phi, manifold, layout, out=None, cut=None, drop=Non
     Ps[-1] = Pf[-1]
     nbad = _rts_backward(xf, Pf, np.ascontiguousarray(xp, float), np.ascontiguousarray(Pp, float),
                          np.ascontiguousarray(phi, float), manifold, np.asarray(layout, np.int64), xs, Ps,
-                         np.zeros(len(xf), np.bool_) if cut is None else np.ascontiguousarray(cut, np.bool_),
-                         np.zeros(Pf.shape[1], np.bool_) if drop is None else np.ascontiguousarray(drop, np.bool_))
+                         np.zeros(len(xf), np.int8) if cut is None else np.ascontiguousarray(cut, np.int8),
+                         np.zeros((4, Pf.shape[1]), np.bool_) if drop is None else np.ascontiguousarray(drop, np.bool_))
     return xs, Ps, nbad
 
 
@@ -335,8 +338,8 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
         B = Pf[k] @ phi[k].T
         C = None
         Pk1 = Pp[k + 1]
-        if cut is not None and cut[k]:
-            keep = ~np.asarray(drop, bool)
+        if cut is not None and cut[k] > 0:
+            keep = ~np.asarray(drop, bool)[cut[k]]
             Pk1 = np.where(keep[:, None] & keep[None, :], Pk1, 0.0) + np.diag((~keep).astype(float))
         for jit in (0.0, 1e-9):
             A = Pk1 + np.diag(jit * np.abs(np.diag(Pk1)) + (1e-300 if jit > 0 else 0.0))
@@ -349,7 +352,7 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
         if C is None:
             nbad += 1
             C = np.zeros((n, n))
-        if cut is not None and cut[k]:
+        if cut is not None and cut[k] > 0:
             C = C * keep[None, :]
         if manifold:
             d = np.zeros(n)
@@ -404,45 +407,68 @@ def _pack(q, h, par):
     return np.ascontiguousarray(np.concatenate([q, h, par], axis=1))
 
 
-def h1_cut_masks(forward) -> tuple:
-    """Where the backward pass conditions on the spin-axis tilt of ``x_k+1`` only, and on what.
+CUT_H1, CUT_TRANSITION = 1, 2  # cut kinds (bits): cut[k] = 3 is both
 
-    A spinner's filter updates phase, spin rate and inertia through a long disturbance with the
-    H1 variance and holds the spin-axis direction and the field-error states (a Schmidt update,
-    ``mekf`` H1 updates).  The RTS gain (eq. 7.4) assumes optimal updates: across such a stretch it
-    moves the field-error states by the currents' size (a 400 nT current read as ~200 nT of
-    reference error, with the phase turned 0.5 deg to match, over the quiet samples before it;
-    measured on freja seed 8, 600 s).  So at the last sample before a held stretch (in the
-    filter's direction of time) the smoother conditions on the tilt of the smoothed ``x_k+1``
-    only - the held, current-free part - with the gain of that marginal, ``C = (P Phi^T)[:, tilt]
-    (P-[tilt, tilt])^-1`` and ``P^s = P + C (P^s - P-)[tilt, tilt] C^T``: an RTS step that
-    conditions on less, so its covariance stays consistent; the phase, rates, inertia and field
-    error of the stretch are not carried back across it.  freja Monte Carlo (2026-12-21): 20 x
-    600 s median 0.203 -> 0.153 deg, 12 x 1800 s pooled 0.302 -> 0.155 deg, 100 % within 3 sigma.
-    Returns ``(cut (N,) bool, drop (n,) bool)`` (cut at k: condition on the components of x_k+1
-    not dropped), or ``(None, None)`` when nothing was held."""
-    hold = forward.h1_held
-    if hold is None or not hold.any():
-        return None, None
+
+def cut_masks(forward) -> tuple:
+    """Where the backward pass conditions on part of ``x_k+1`` only, and on which part.
+
+    Two kinds of step, as bits of ``cut[k]``:
+
+    * ``CUT_H1`` - into an H1-held stretch.  A spinner's filter updates phase, spin rate and
+      inertia through a long disturbance with the H1 variance and holds the spin-axis direction
+      and the field-error states (a Schmidt update, ``mekf`` H1 updates).  The RTS gain (eq. 7.4)
+      assumes optimal updates: across such a stretch it moves the field-error states by the
+      currents' size (a 400 nT current read as ~200 nT of reference error, with the phase turned
+      0.5 deg to match, over the quiet samples before it; measured on freja seed 8, 600 s).  So at
+      the last sample before a held stretch (in the filter's direction of time) the smoother
+      conditions on the tilt of the smoothed ``x_k+1`` only - the held, current-free part.  freja
+      Monte Carlo (2026-12-21): 20 x 600 s median 0.203 -> 0.153 deg, 12 x 1800 s pooled 0.302 ->
+      0.155 deg, 100 % within 3 sigma.
+    * ``CUT_TRANSITION`` - across an eclipse transition where the filter reset the inertia
+      covariance (``ForwardPass.transition``).  The spin-axis moment then follows a thermal lag the
+      filter models as a random walk; its lagging rate after the transition, carried back through
+      the momentum, bent the smoothed rate before it by up to 56 urad/s while the filter there was
+      right (freja 1800 s seed 10 without currents: phase -0.35 deg at a 0.11 deg sigma, 92 %
+      within 3 sigma).  The step conditions on everything but the momentum and the inertia:
+      the attitude at the transition still ties the two sides.
+
+    Each is an RTS step on a marginal, ``C = (P Phi^T)[:, kept] (P-[kept, kept])^-1`` and ``P^s =
+    P + C (P^s - P-)[kept, kept] C^T``: it conditions on less, so its covariance stays consistent.
+    Returns ``(cut (N,) int8, drop (4, n) bool)`` (``drop[c]`` the components a step of kind ``c``
+    leaves out), or ``(None, None)`` when there is no such step."""
     lay = forward.layout
-    cut = np.zeros(hold.size, bool)
-    cut[:-1] = ~hold[:-1] & hold[1:]
-    drop = np.ones(lay.n, bool)
-    drop[[a for a in range(3) if a != lay.spin_axis]] = False
+    N = forward.t_ns.size
+    cut = np.zeros(N, np.int8)
+    drop = np.zeros((4, lay.n), bool)
+    hold = forward.h1_held
+    if hold is not None and hold.any():
+        cut[:-1] |= np.where(~hold[:-1] & hold[1:], CUT_H1, 0).astype(np.int8)
+        drop[CUT_H1] = True
+        drop[CUT_H1, [a for a in range(3) if a != lay.spin_axis]] = False
+    tr = getattr(forward, "transition", None)
+    if tr is not None and lay.i_j >= 0 and np.any(tr[1:]):
+        cut[:-1] |= np.where(np.asarray(tr, bool)[1:], CUT_TRANSITION, 0).astype(np.int8)
+        drop[CUT_TRANSITION, 3:6] = True
+        drop[CUT_TRANSITION, lay.i_j] = True
+    if not cut.any():
+        return None, None
+    drop[3] = drop[CUT_H1] | drop[CUT_TRANSITION]
     return cut, drop
 
 
-def rts(forward, reference: bool = False, out=None, h1_cut: bool = True) -> Smoothed:
+def rts(forward, reference: bool = False, out=None, cuts: bool = True) -> Smoothed:
     """Smooth a :class:`recon.mekf.ForwardPass` (thesis 7.3.1).  ``reference=True`` runs the
     readable numpy recursion :func:`_rts_reference` for the compiled-vs-reference test.
     ``out``: preallocated ``(N, n, n)`` array the smoothed covariance is written into (compiled
-    path only; :func:`recon.mekf.estimate` passes a view of a whole-pass buffer).  ``h1_cut``:
-    condition on the tilt only across the start of each H1-held stretch (:func:`h1_cut_masks`)."""
+    path only; :func:`recon.mekf.estimate` passes a view of a whole-pass buffer).  ``cuts``:
+    condition on part of the state only into H1-held stretches and across eclipse transitions
+    (:func:`cut_masks`)."""
     lay: Layout = forward.layout
     xf = _pack(forward.q_filt, forward.h_filt, forward.par_filt)
     xp = _pack(forward.q_pred, forward.h_pred, forward.par_pred)
     kern = _rts_reference if reference else _run_rts
-    cut, drop = (None, None) if not h1_cut else h1_cut_masks(forward)
+    cut, drop = (None, None) if not cuts else cut_masks(forward)
     kw = {} if out is None or reference else {"out": out}
     xs, Ps, nbad = kern(xf, forward.P_filt, xp, forward.P_pred, forward.phi, True, lay.as_array(), cut=cut, drop=drop, **kw)
     if nbad:
