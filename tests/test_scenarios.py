@@ -513,7 +513,7 @@ def test_freja_pass_leaving_eclipse_is_honest(tmp_path):
     phase 0.75 deg off at a 0.10 deg sigma (83 % within 3 sigma, measured 2026-12-21).  The
     smoothed-vs-filtered consistency test (``mekf.smoother_filter_split``) adds the difference to
     the covariance there: measured 0.46 deg total RMS, 100 % within 3 sigma.  Since the smoother
-    conditions on the tilt only across H1-held stretches (``smoother.h1_cut_masks``): 0.131 deg,
+    conditions on the tilt only across H1-held stretches (``smoother.cut_masks``, kind ``CUT_H1``): 0.131 deg,
     100 % (2026-12-21)."""
     from conftest import simulate_run_score
 

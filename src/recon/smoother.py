@@ -446,7 +446,7 @@ def cut_masks(forward) -> tuple:
         cut[:-1] |= np.where(~hold[:-1] & hold[1:], CUT_H1, 0).astype(np.int8)
         drop[CUT_H1] = True
         drop[CUT_H1, [a for a in range(3) if a != lay.spin_axis]] = False
-    tr = getattr(forward, "transition", None)
+    tr = forward.transition
     if tr is not None and lay.i_j >= 0 and np.any(tr[1:]):
         cut[:-1] |= np.where(np.asarray(tr, bool)[1:], CUT_TRANSITION, 0).astype(np.int8)
         drop[CUT_TRANSITION, 3:6] = True
