@@ -215,8 +215,9 @@ def test_inertia_change_at_eclipse_is_tracked():
     # phase a little and the alarm outlasts it by ~60 s while the phase re-converges; variance x1:
     # 0.175 deg / 3.1 %), while on the simulator's freja passes it is what keeps the phase: 20 seeds
     # of 600 s at 717a41f, median 0.27 deg, 99.5 % within 3 sigma, 2.7 % false alarms (x1: 93.9 %, 1.4 %;
-    # bridging alone: 2.9 deg phase errors on seeds 4 and 12)
-    ("auto", 0.09, 0.12),
+    # bridging alone: 2.9 deg phase errors on seeds 4 and 12).  Since the backward test (2026-12-23,
+    # sixteenth session) the alarm's tail after the box is reported quiet: 0.073 deg, 5.9 -> 0.7 %
+    ("auto", 0.02, 0.12),
 ])
 def test_disturbance_detected_and_bridged(deweight, max_false_alarm, max_err_deg):
     d = synth_spinner(duration_s=900.0, fac=(400.0, 520.0, 300.0), seed=3)
@@ -230,6 +231,16 @@ def test_disturbance_detected_and_bridged(deweight, max_false_alarm, max_err_deg
     e = axis_err_deg(est.q_gcrs_from_body, d["q"])
     assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < max_err_deg  # the disturbed stretch included
     assert any(ev.kind == "disturbance" for ev in est.events)
+    qf = est.quiet_flagged
+    if deweight == "auto":
+        # the alarm's tail after the box: found quiet by the backward run (from dilate_s = 5 s after
+        # the current's last > 50 nT sample), still not used (the filter processes it as before),
+        # reported as not disturbed, with a note event
+        assert qf.sum() * 0.125 >= 40.0 and t[qf].min() >= t[dist].max() + 5.0 and not est.used[qf].any()
+        assert not est.disturbed[qf].any()
+        assert any(ev.kind == "note" and "backward" in ev.detail for ev in est.events)
+    else:
+        assert not qf.any()  # no H1 updates, no release, no backward test (pointers and deweight off)
 
 
 def test_bad_samples_become_flags_not_crashes():
@@ -684,8 +695,9 @@ def test_second_pass_releases_the_quiet_tail_of_an_alarm(kind, release):
     t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=500.0)
     use = np.ones(t.size, bool)
     det = DetectorOptions()
-    flagged, released = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
-                                                kind=kind)
+    flagged, released, quiet = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
+                                                       kind=kind)
+    assert not quiet.any()  # no backward test without the backward run
     assert np.all(flagged[cur]) and not released[cur].any()
     tail = run & (t_s > 500 + det.dilate_s)
     if release:
@@ -698,9 +710,104 @@ def test_second_pass_releases_the_quiet_tail_of_an_alarm(kind, release):
     assert not off[1].any() and np.all(off[0][run])
     # no release where the current lasts to the end of the alarm
     t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=601.0)
-    flagged, released = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
-                                                kind=kind)
+    flagged, released, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
+                                                   kind=kind)
     assert not released.any() and np.all(flagged[run])
+
+
+@pytest.mark.parametrize("kind, seconds, expect", [("spinner", 300.0, True), ("spinner", 0.0, False),
+                                                   ("gravity_gradient", 300.0, False)])
+def test_second_pass_backward_test_reports_the_tail_after_a_current(kind, seconds, expect):
+    """A current over 400-500 s and an alarm over 400-600 s, with a release floor below the noise
+    (as where the smoothed attitude in the tail is off): nothing is released, and a backward run
+    whose latest alarm ends at 500 s makes the run's samples from 505 s quiet (spinners, with the
+    release; ``backward_test_s = 0`` or a pointer: none).  They stay flagged."""
+    t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=500.0)
+    use = np.ones(t.size, bool)
+    det = DetectorOptions(backward_test_s=seconds, release_floor_nT=0.01)
+    flagged, released, quiet = mekf._second_pass_flags(
+        t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det, kind=kind,
+        backward=lambda k, lo: t_s[lo:k + 1] <= 500.0)
+    assert not released.any() and np.all(flagged[run])
+    if expect:
+        np.testing.assert_array_equal(quiet, run & (t_s > 505.0))
+    else:
+        assert not quiet.any()
+
+
+def _backward_case(run_s=(400.0, 500.0), quiet_after_s=None, rate_hz=4.0, duration_s=900.0):
+    """Times (1 Hz-ish grid), a CUSUM run over ``run_s`` and the flags the second pass would
+    give it (the run dilated by 5 s), plus a second alarm ``quiet_after_s`` after the run's end."""
+    t_s = np.arange(0.0, duration_s, 1.0 / rate_hz)
+    t = (t_s * 1e9).astype(np.int64)
+    runs = (t_s >= run_s[0]) & (t_s <= run_s[1])
+    if quiet_after_s is not None:
+        runs |= (t_s >= run_s[1] + quiet_after_s) & (t_s <= run_s[1] + quiet_after_s + 20.0)
+    flagged = mekf._detect.dilate(t, runs, 5.0)
+    return t, t_s, np.ones(t.size, bool), flagged, runs
+
+
+def test_backward_quiet_takes_the_run_after_the_backward_alarm():
+    """A backward detection run from the quiet data after an alarm: the alarm's samples after the
+    backward run's latest alarm (the current's end seen from after it, plus ``dilate_s``) are quiet,
+    and nothing else is; the backward run starts at the first unflagged sample after the alarm and
+    reaches ``backward_test_s`` back."""
+    t, t_s, use, flagged, runs = _backward_case()
+    det = DetectorOptions()
+    calls = []
+
+    def backward(k, lo):  # the current ended at 440 s: the backward run's alarm covers lo..440 s
+        calls.append((k, lo))
+        return t_s[lo:k + 1] <= 440.0
+
+    quiet = mekf._backward_quiet(t, use, flagged, runs, backward, det)
+    (k, lo), = calls
+    assert t_s[k] == pytest.approx(505.25) and t_s[k - 1] < 505.0 + 1e-9  # first sample after the flags
+    assert t_s[lo] == pytest.approx(t_s[k] - det.backward_test_s, abs=0.25)
+    expect = runs & (t_s > 440.0 + det.dilate_s)
+    np.testing.assert_array_equal(quiet, expect)
+
+
+@pytest.mark.parametrize("case, why", [
+    (dict(run_s=(400.0, 420.0)), "an alarm shorter than MIN_QUIET_RUN_S is a sheet edge's answer, not a tail"),
+    (dict(quiet_after_s=60.0), "the anchor must open ANCHOR_QUIET_S of unflagged data"),
+    (dict(run_s=(400.0, 899.0)), "no anchor after the alarm"),
+])
+def test_backward_quiet_needs_a_long_alarm_and_a_quiet_anchor(case, why):
+    t, t_s, use, flagged, runs = _backward_case(**case)
+    called = []
+    quiet = mekf._backward_quiet(t, use, flagged, runs, lambda k, lo: called.append(k) or np.ones(k - lo + 1, bool),
+                                 DetectorOptions())
+    assert not quiet.any() and not called, why
+
+
+def test_backward_quiet_is_no_evidence_without_a_backward_alarm():
+    """A backward run that raises no alarm may have absorbed the current: nothing is quiet; nor when
+    the backward run cannot reach back to the alarm's start."""
+    t, t_s, use, flagged, runs = _backward_case()
+    none = mekf._backward_quiet(t, use, flagged, runs, lambda k, lo: np.zeros(k - lo + 1, bool), DetectorOptions())
+    assert not none.any()
+    short = mekf._backward_quiet(t, use, flagged, runs, lambda k, lo: np.ones(k - lo + 1, bool),
+                                 DetectorOptions(backward_test_s=60.0))
+    assert not short.any()
+
+
+def test_reestimate_reports_the_quiet_samples_it_is_given():
+    """A re-estimate given an earlier estimate's ``quiet_flagged`` samples (in ``exclude`` too)
+    processes them exactly as flagged ones and reports them as not disturbed."""
+    d = synth_spinner(duration_s=200.0, rate_hz=4.0, fac=(60.0, 100.0, 400.0), seed=6)
+    t_s = (d["t_ns"] - d["t_ns"][0]) * 1e-9
+    flags = (t_s >= 58.0) & (t_s <= 102.0)
+    qf = (t_s > 102.0) & (t_s < 130.0)
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0], exclude=flags | qf, covariance_terms=False)
+    base = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5, **kw)
+    est = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5,
+                        quiet_flagged=qf, **kw)
+    np.testing.assert_array_equal(est.q_gcrs_from_body, base.q_gcrs_from_body)
+    np.testing.assert_array_equal(est.used, base.used)
+    np.testing.assert_array_equal(est.quiet_flagged, qf)
+    np.testing.assert_array_equal(est.disturbed, base.disturbed & ~qf)
+    assert np.all(base.disturbed[qf]) and np.all(est.disturbed[flags])
 
 
 def test_reestimate_releases_what_the_first_estimate_released():

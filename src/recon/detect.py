@@ -82,6 +82,12 @@ class DetectorOptions:
     release_min_s: float = 3.0     # ... for at least this long (a few samples between loud ones are no
                                    # tail: freja 600 s seed 14 released one, 0.12 -> 0.18 deg; 30 s
                                    # released none of the 1800 s set's tails)
+    backward_test_s: float = 300.0 # second pass, where it releases (release_quiet): an alarm's samples that a
+                                   # detection run backward in time from the quiet data after the alarm
+                                   # (reaching this far back; 0: off) finds quiet are not reported disturbed
+                                   # (still processed as flagged): a spinner's test stays tripped for 1-2 min
+                                   # after a current while the pulled phase recovers (freja 1800 s, 12 seeds:
+                                   # false alarms 4.3 -> 1.4 %, the attitude unchanged)
     step_edges: str = "auto"       # second pass: find whole current crossings by their sheet edges:
                                    # "on" | "off" | "auto" (gravity-gradient pointers: a spinner's
                                    # residual has structure at the spin period that reads as steps,
@@ -99,6 +105,8 @@ class DetectorOptions:
                      "release_min_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.backward_test_s < 0:
+            raise ValueError(f"backward_test_s must be >= 0 (0: off), got {self.backward_test_s}")
         for name in ("step_window_s", "step_group_gap_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

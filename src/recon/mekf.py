@@ -1470,6 +1470,9 @@ class Estimate:
     # smoothed attitude block plus the mixture and consider terms (what sigma_body_deg reports)
     finish: object = field(default=None, repr=False, compare=False)  # pending covariance terms (see below)
     start_index: int = 0  # the sample the filter started from (> 0: a quiet start inside the pass)
+    quiet_flagged: np.ndarray | None = field(default=None, repr=False)  # (N,) bool: samples the filter did
+    # not use that the second pass's backward test found quiet (not in ``disturbed``); a re-estimate
+    # takes them with the flags (exclude=disturbed | quiet_flagged, quiet_flagged=...)
     released: np.ndarray | None = field(default=None, repr=False)  # (N,) bool: samples of first-pass alarms
     # the second pass found quiet and used untested (DetectorOptions.release_quiet); pass to a re-estimate
 
@@ -1629,19 +1632,26 @@ def perpendicular_attitude_variance_nT2(P_att_rad2: np.ndarray, b_body_nT: np.nd
 
 
 def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None, r_scale=None, rate_hz=None,
-                       kind="free"):
+                       kind="free", backward=None):
     """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
     extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
     first pass that lost lock is no basis for excluding data).  Then, inside ``zone (N,)`` (the
     auroral zone), crossings found by their current-sheet edges (:func:`recon.detect.step_crossings`
     on the perpendicular residual): bounded by the edges seen, they may be longer.
     ``r_scale (N,)``/``rate_hz``: as in :func:`run_forward` (steps that are means of samples).
-    Returns ``(flagged, released) (N,)`` bool: ``released`` the samples of this run's alarms
+    Returns ``(flagged, released, quiet) (N,)`` bool: ``released`` the samples of this run's alarms
     (CUSUM runs) that the smoothed state explains: the tail of each run after its last sample with
     an anomaly, a sheet edge or a perpendicular residual against the smoothed attitude and field
     error above ``detector.release_floor_nT`` (within ``dilate_s``; tails of at least
     ``release_min_s``; ``detector.release_quiet``, for ``kind``), for the re-run to use at full
-    weight without the test."""
+    weight without the test.  ``quiet``: the samples of alarms (CUSUM runs) that a detection run
+    backward in time from the quiet data after them finds quiet (:func:`_backward_quiet`;
+    ``backward(k, lo)`` gives the CUSUM alarms ``(k-lo+1,)`` bool of that run from the smoothed state
+    at sample ``k`` back to sample ``lo``; None: no such samples).  They are for the report only: the
+    re-run processes them as it would without them (flagged, or tripping its own test), because the
+    filter's state after a crossing whose current it partly absorbed is not fit to use them at full
+    weight (freja 1800 s seed 10: 0.127 -> 0.180 deg and 83 % within 3 sigma when they were
+    released); where the re-run does not use them, they are not reported disturbed."""
     rs = np.ones(t.size) if r_scale is None else np.asarray(r_scale, float)
     bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
     res = z - bmod
@@ -1676,6 +1686,7 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         flagged |= steps
         hit |= steps
     released = np.zeros(t.size, bool)
+    quiet = np.zeros(t.size, bool)
     if _release_on(detector, kind):
         # the tail of an alarm after its last sample with an anomaly, or with a perpendicular
         # residual against the whole smoothed model (attitude and field-error states; not
@@ -1693,8 +1704,72 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
                 # a few samples between loud ones are no tail: a CUSUM restarted inside a crossing
                 # lets its next samples in (freja 600 s seed 14: one sample, 0.12 -> 0.18 deg)
                 released[(t >= a) & (t <= b)] = False
+        if backward is not None and detector.backward_test_s > 0:
+            quiet = _backward_quiet(t, use, flagged, cus, backward, detector) & use & ~released
         flagged &= ~released
-    return flagged, released
+    return flagged, released, quiet
+
+
+# the codes of the per-sample flags estimate's solve returns
+FLAG_DISTURBED, FLAG_QUIET = 1, 2
+
+# an anchor of the backward test must open this many seconds of data with no flag and no alarm (an
+# anchor between the alarms of one crossing sits in a current the filter absorbed: freja 1800 s seed
+# 2, alarms 24-40 s apart; seed 10, 68 s)
+ANCHOR_QUIET_S = 120.0
+# ... and only alarms at least this long are tested: the alarm after a crossing lasts while the
+# filter's state recovers (freja 1800 s: 80-120 s); a few seconds' alarm is the test's answer to a
+# sheet edge, and one inside a crossing the filter absorbed was found quiet (seed 4: 4 s of 244 nT)
+MIN_QUIET_RUN_S = 30.0
+
+
+def _backward_quiet(t, use, flagged, runs, backward, detector) -> np.ndarray:
+    """(N,) bool: the samples of alarm runs ``runs (N,)`` that a detection run backward in time,
+    from the quiet data after the run, finds quiet.
+
+    A run ``[a, b)`` is tested when it lasts at least ``MIN_QUIET_RUN_S``; its anchor ``k``, the
+    first usable sample after it that is neither flagged nor in a run, lies within ``2 dilate_s +
+    1`` s of its end; and ``ANCHOR_QUIET_S`` of data without flag or run follow the anchor.
+    ``backward(k, lo)`` runs the filter with the CUSUM test from the smoothed state at ``k``
+    backward in time to ``lo``, ``detector.backward_test_s`` before it (and before ``a``), and
+    returns its alarms widened to their change points, for samples ``lo..k``.  The latest of those
+    alarms in time ends where the current ends, seen from after it: the run is quiet from
+    ``dilate_s`` after that.  No alarm is no evidence (the backward run may have absorbed the
+    current); the anchor conditions keep the backward run from starting inside a current the
+    filter absorbed (freja 1800 s seed 2: an anchor 81 s before the next alarm of the same crossing
+    had the backward run absorb 150-200 nT and call 94 s of it quiet).
+
+    Why: a spinner's forward test can trip where a current *ends*, its phase pulled by the current
+    through the H1 updates, and the smoothed attitude in the run after it is tied to the crossing
+    too (freja 1800 s seed 10: 0.2 deg, a 150 nT residual for 100 s after the current ended), so
+    the residual against it (the ``release_floor_nT`` test) does not show that the field is quiet."""
+    quiet = np.zeros(t.size, bool)
+    r = np.asarray(runs, bool)
+    if not r.any():
+        return quiet
+    t_s = (t - t[0]) * 1e-9
+    ok = np.asarray(use, bool) & ~np.asarray(flagged, bool) & ~r
+    d = np.diff(np.concatenate([[0], r.astype(np.int8), [0]]))
+    for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):  # run = [a, b)
+        if t_s[b - 1] - t_s[a] < MIN_QUIET_RUN_S:
+            continue
+        k = b + int(np.argmax(ok[b:])) if b < t.size and ok[b:].any() else -1
+        if k < 0 or t_s[k] - t_s[b - 1] > 2.0 * detector.dilate_s + 1.0:
+            continue
+        # the anchor opens a quiet stretch: no flag and no alarm for ANCHOR_QUIET_S after it (an
+        # anchor between the alarms of one crossing sits in a current the filter has absorbed)
+        nxt = k + int(np.argmax(~ok[k:])) if (~ok[k:]).any() else t.size
+        if nxt < t.size and t_s[nxt] - t_s[k] < ANCHOR_QUIET_S:
+            continue
+        lo = int(np.searchsorted(t_s, t_s[k] - detector.backward_test_s))
+        if lo >= a:
+            continue  # the backward run would not reach the run's start: no evidence of where it begins
+        alarm = backward(k, lo)
+        if not alarm.any():
+            continue
+        last = lo + int(np.flatnonzero(alarm)[-1])  # the latest alarm sample in time: the current's end
+        quiet[max(a, int(np.searchsorted(t_s, t_s[last] + detector.dilate_s, side="right"))):b] = True
+    return quiet
 
 
 def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOptions, mag_lat_deg=None,
@@ -1887,7 +1962,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
-             buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None) -> Estimate:
+             buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None,
+             quiet_flagged=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1906,7 +1982,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).  ``exclude (N,)`` samples
     already found disturbed (by an earlier estimate of the same pass): not used, reported as
     disturbed, and the second detection pass is skipped; ``release (N,)`` with it: the samples that
-    estimate's second pass released (``Estimate.released``), used untested again.  ``q0_index``: the sample ``q0`` /
+    estimate's second pass released (``Estimate.released``), used untested again; ``quiet_flagged
+    (N,)`` with it: that estimate's ``Estimate.quiet_flagged`` (to be flagged, i.e. in ``exclude``
+    too, as that estimate processed them), reported as not disturbed.  ``q0_index``: the sample ``q0`` /
     ``w0_body_rad_s`` refer to (default 0); a state inside the pass is filtered forward from there
     and backward in time to the start (see ``Estimate.start_index``).  ``buffers``: the
     ``(P_pred, P_filt, phi, P_smoothed)`` whole-pass arrays of an earlier estimate of the same pass
@@ -2033,38 +2111,59 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     else:
         hy = hyps[0]
 
+    def transitions(ix):
+        # an eclipse transition anywhere between two kept samples (ix may skip samples)
+        if ix.size < 2 or ix[-1] >= ix[0]:
+            return np.concatenate([[bool(trans_all[ix[0]])], trans_cum[ix[1:]] - trans_cum[ix[:-1]] > 0])
+        # backward in time: the reset belongs to the sample before the change
+        return np.concatenate([[False], trans_cum[ix[:-1]] - trans_cum[ix[1:]] > 0])
+
     def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None, out=None,
                 smooth=True, released=None):
         """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
         increasing time, or decreasing: then time runs backward and the rates change sign).
         ``out``: ``(P_pred, P_filt, phi, P_smoothed)`` (idx.size, n, n) arrays the runs write
         into (the second pass overwrites the first's).  ``smooth=False``: the forward filter
-        only (smoothed None, no second pass)."""
+        only (smoothed None, no second pass).  Returns ``(forward, smoothed, flags (idx.size,)
+        int8)``: 0, FLAG_DISTURBED (flagged in the re-run) or FLAG_QUIET (found quiet by the
+        second pass's backward test: processed as the re-run decides, not reported disturbed)."""
         tt = t[idx] if idx[-1] >= idx[0] else 2 * t[idx[0]] - t[idx]
         arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
         dseg = None if dip_in is None else dip_in[idx]
 
         def once(u, fl=None, rel=None):
-            # an eclipse transition anywhere between two kept samples (idx may skip samples)
-            if idx[-1] >= idx[0]:
-                tr = np.concatenate([[bool(trans_all[idx[0]])], trans_cum[idx[1:]] - trans_cum[idx[:-1]] > 0])
-            else:  # backward in time: the reset belongs to the sample before the change
-                tr = np.concatenate([[False], trans_cum[idx[:-1]] - trans_cum[idx[1:]] > 0])
             fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
-                             field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(tr, jq_all[idx]),
+                             field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(transitions(idx), jq_all[idx]),
                              mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl, released=rel,
                              out=None if out is None else out[:3], r_scale=rs_all[idx], **common)
             return fw, (rts(fw, out=None if out is None else out[3]) if smooth else None)
 
+        def backward(a, b):
+            # the CUSUM alarms (samples b..a) of a filter run from the first run's smoothed state at
+            # segment sample a backward in time to sample b < a (time reversed as in solve)
+            j = np.arange(a, b - 1, -1)
+            g = idx[j]
+            T = np.ones(lay.n)
+            T[3:6] = -1.0
+            fc = run_forward(2 * tt[a] - tt[j], zz[g], bref[g], r[g], ecl[g], use_mask[g], inr,
+                             q0=sm.q_gcrs_from_body[a], w0_body_rad_s=-sm.w_body_rad_s[a],
+                             P0=sm.P[a] * T[:, None] * T[None, :], par0=sm.par[a], detector=det,
+                             field_var_extra_nT2=vx[g], dipole_Am2=None if dip_in is None else dip_in[g],
+                             inertia_walk=(transitions(g), jq_all[g]), mag_lat_deg=None if mlat is None else mlat[g],
+                             r_scale=rs_all[g], **common)
+            return _detect.extend_to_change_points(fc.cusum_g, fc.tripped)[::-1]
+
         u0 = use_mask[idx]
         rel = None if released is None else released[idx]
         fw, sm = once(u0, None if flags is None else flags[idx], rel)
-        fl = np.zeros(idx.size, bool)
+        fl = np.zeros(idx.size, np.int8)
         if smooth and second and det.enabled and det.second_pass:
-            fl, rel = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
-                                         zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
-                                         rate_hz=rate_in, kind=kind)
-            fw, sm = once(u0, fl, rel)
+            flg, rel, qh = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
+                                              zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
+                                              rate_hz=rate_in, kind=kind, backward=backward)
+            fw, sm = once(u0, flg, rel)
+            fl = flg.astype(np.int8)
+            fl[qh] = FLAG_QUIET  # found quiet by the backward test: processed as above, not reported disturbed
         return fw, sm, fl
 
     scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
@@ -2145,11 +2244,17 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             # the test after a long crossing as in the first run)
             rel = None if release is None or not _release_on(detector, kind) else (np.asarray(release, bool) & use & ~excl)
             fw, sm, _, _ = solve(hyp, use, second=False, flags=excl, released=rel)
-            return fw, sm, excl.copy()
+            codes = excl.astype(np.int8)
+            if quiet_flagged is not None:
+                codes[np.asarray(quiet_flagged, bool) & use] = FLAG_QUIET
+            return fw, sm, codes
         fw, sm, flagged, _ = solve(hyp)
         if hyp is hy and detector.enabled and detector.second_pass:
-            msgs.append(f"second pass: {int(flagged.sum())} samples flagged (perpendicular anomaly or CUSUM "
-                        "run); re-running without them")
+            msgs.append(f"second pass: {int(np.count_nonzero(flagged == FLAG_DISTURBED))} samples flagged "
+                        "(perpendicular anomaly or CUSUM run); re-running without them"
+                        + (f"; {int(np.count_nonzero(flagged == FLAG_QUIET))} samples of alarms a detection run "
+                           "backward in time found quiet (not reported disturbed)" if np.any(flagged == FLAG_QUIET)
+                           else ""))
         return fw, sm, flagged
 
     # the alternatives the initialisation window could not rule out are run over the whole pass
@@ -2310,7 +2415,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         scratch_bufs.clear()  # the Estimate's deferred terms would otherwise hold them
         return extra, notes
 
-    disturbed = (use & ~fw.used) | flagged
+    # not used, but found quiet by the backward test: reported as not disturbed
+    quiet_held = (np.asarray(flagged) == FLAG_QUIET) & use & ~fw.used
+    disturbed = ((use & ~fw.used) | (np.asarray(flagged) == FLAG_DISTURBED)) & ~quiet_held
     q_s = sm.q_gcrs_from_body
     sig_s = sm.sigma_body_deg
     w_s = sm.w_body_rad_s
@@ -2346,6 +2453,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     events: list[Event] = []
     for a, b in _detect.intervals(t, disturbed):
         events.append(Event("disturbance", a, b, "field disturbed: measurements not used"))
+    for a, b in _detect.intervals(t, quiet_held):
+        events.append(Event("note", a, b, "quiet field after a disturbance (a detection run backward in time "
+                                          "found no current): measurements not used, as the filter was not yet "
+                                          "fit to test them; not flagged disturbed"))
     div = _detect.nis_divergence(t, fw.nu, fw.used, detector)
     for a, b in _detect.intervals(t, div):
         events.append(Event("divergence", a, b, f"mean NIS per axis > {detector.nis_limit}: innovations "
@@ -2388,7 +2499,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     q_filt=quat_positive(fw.q_filt), w_filt=fw.h_filt / inr_f, sigma_filt_deg=sig_f,
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
-                    attitude_cov_rad2=cov_s, start_index=int(ks), released=fw.released)
+                    attitude_cov_rad2=cov_s, start_index=int(ks), released=fw.released,
+                    quiet_flagged=quiet_held)
 
     def finish():
         extra, notes = covariance_extra()
