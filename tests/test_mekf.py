@@ -715,6 +715,25 @@ def test_second_pass_releases_the_quiet_tail_of_an_alarm(kind, release):
     assert not released.any() and np.all(flagged[run])
 
 
+def test_second_pass_keeps_a_tail_of_few_samples_flagged():
+    """A tail of 6 samples at 1 Hz (longer than release_min_s = 3 s) is too little evidence of a
+    quiet field to use untested: it stays flagged unless ``release_min_samples`` allows it (freja
+    seed 2, 6000 s at 1 Hz: 6 released samples of a 45 nT current, 2.0 -> 4.6 deg)."""
+    t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=500.0)
+    run &= t_s <= 510.0  # the alarm ends 10 s after the current: a tail of 505-510 s
+    fw.tripped[~run] = False
+    fw.cusum_g[~run] = 0.0
+    use = np.ones(t.size, bool)
+    tail = run & (t_s > 500.0 + 4.0)
+    assert tail.sum() == 6
+    flagged, released, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(),
+                                                   DetectorOptions(), kind="spinner")
+    assert not released.any() and np.all(flagged[run])
+    flagged, released, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(),
+                                                   DetectorOptions(release_min_samples=4), kind="spinner")
+    np.testing.assert_array_equal(released, tail)
+
+
 @pytest.mark.parametrize("kind, seconds, expect", [("spinner", 300.0, True), ("spinner", 0.0, False),
                                                    ("gravity_gradient", 300.0, False)])
 def test_second_pass_backward_test_reports_the_tail_after_a_current(kind, seconds, expect):

@@ -82,6 +82,9 @@ class DetectorOptions:
     release_min_s: float = 3.0     # ... for at least this long (a few samples between loud ones are no
                                    # tail: freja 600 s seed 14 released one, 0.12 -> 0.18 deg; 30 s
                                    # released none of the 1800 s set's tails)
+    release_min_samples: int = 16  # ... and at least this many samples (freja seed 2, 6000 s at 1 Hz: 6
+                                   # released samples of a 45 nT current, 2.0 -> 4.6 deg; at 8 Hz 3 s
+                                   # hold 24)
     backward_test_s: float = 300.0 # second pass, where it releases (release_quiet): an alarm's samples that a
                                    # detection run backward in time from the quiet data after the alarm
                                    # (reaching this far back; 0: off) finds quiet are not reported disturbed
@@ -105,6 +108,8 @@ class DetectorOptions:
                      "release_min_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not (isinstance(self.release_min_samples, int) and self.release_min_samples >= 1):
+            raise ValueError(f"release_min_samples must be an integer >= 1, got {self.release_min_samples!r}")
         if self.backward_test_s < 0:
             raise ValueError(f"backward_test_s must be >= 0 (0: off), got {self.backward_test_s}")
         for name in ("step_window_s", "step_group_gap_s"):

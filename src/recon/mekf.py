@@ -1700,10 +1700,12 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         loud = hit | ~(perp <= detector.release_floor_nT)
         released = _detect.run_tails(cus, _detect.dilate(t, loud, detector.dilate_s)) & use
         for a, b in _detect.intervals(t, released):
-            if (b - a) * 1e-9 < detector.release_min_s:
+            sel = (t >= a) & (t <= b)
+            if (b - a) * 1e-9 < detector.release_min_s or np.count_nonzero(sel) < detector.release_min_samples:
                 # a few samples between loud ones are no tail: a CUSUM restarted inside a crossing
-                # lets its next samples in (freja 600 s seed 14: one sample, 0.12 -> 0.18 deg)
-                released[(t >= a) & (t <= b)] = False
+                # lets its next samples in (freja 600 s seed 14: one sample, 0.12 -> 0.18 deg; at
+                # 1 Hz, 6 samples of a 45 nT current took a 100-minute pass from 2.0 to 4.6 deg)
+                released[sel] = False
         if backward is not None and detector.backward_test_s > 0:
             quiet = _backward_quiet(t, use, flagged, cus, backward, detector) & use & ~released
         flagged &= ~released
