@@ -781,7 +781,7 @@ def test_backward_quiet_takes_the_run_after_the_backward_alarm():
 
     quiet = mekf._backward_quiet(t, use, flagged, runs, backward, det)
     (k, lo), = calls
-    assert t_s[k] == pytest.approx(505.25) and t_s[k - 1] < 505.0 + 1e-9  # first sample after the flags
+    assert flagged[k - 1] and not flagged[k] and t_s[k] == pytest.approx(505.25)  # first sample after the flags
     assert t_s[lo] == pytest.approx(t_s[k] - det.backward_test_s, abs=0.25)
     expect = runs & (t_s > 440.0 + det.dilate_s)
     np.testing.assert_array_equal(quiet, expect)

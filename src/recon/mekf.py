@@ -2113,6 +2113,19 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     else:
         hy = hyps[0]
 
+    T_rev = np.ones(lay.n)
+    T_rev[3:6] = -1.0  # momentum error changes sign with time
+
+    def reversed_start(s, k):
+        # the smoothed state at sample k of s as the start of a run backward in time
+        return s.q_gcrs_from_body[k], -s.w_body_rad_s[k], s.P[k] * T_rev[:, None] * T_rev[None, :], s.par[k]
+
+    def samples_kw(ix):
+        # run_forward's per-sample inputs besides the measurements, for the samples ix
+        return dict(field_var_extra_nT2=vx[ix], dipole_Am2=None if dip_in is None else dip_in[ix],
+                    inertia_walk=(transitions(ix), jq_all[ix]), mag_lat_deg=None if mlat is None else mlat[ix],
+                    r_scale=rs_all[ix], **common)
+
     def transitions(ix):
         # an eclipse transition anywhere between two kept samples (ix may skip samples)
         if ix.size < 2 or ix[-1] >= ix[0]:
@@ -2131,13 +2144,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         second pass's backward test: processed as the re-run decides, not reported disturbed)."""
         tt = t[idx] if idx[-1] >= idx[0] else 2 * t[idx[0]] - t[idx]
         arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
-        dseg = None if dip_in is None else dip_in[idx]
+        kw_idx = samples_kw(idx)
 
         def once(u, fl=None, rel=None):
             fw = run_forward(*arrs, u, inr, q0=q_0, w0_body_rad_s=w_0, P0=P_0, par0=par_0, detector=det,
-                             field_var_extra_nT2=vx[idx], dipole_Am2=dseg, inertia_walk=(transitions(idx), jq_all[idx]),
-                             mag_lat_deg=None if mlat is None else mlat[idx], flagged=fl, released=rel,
-                             out=None if out is None else out[:3], r_scale=rs_all[idx], **common)
+                             flagged=fl, released=rel, out=None if out is None else out[:3], **kw_idx)
             return fw, (rts(fw, out=None if out is None else out[3]) if smooth else None)
 
         def backward(a, b):
@@ -2145,14 +2156,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             # segment sample a backward in time to sample b < a (time reversed as in solve)
             j = np.arange(a, b - 1, -1)
             g = idx[j]
-            T = np.ones(lay.n)
-            T[3:6] = -1.0
-            fc = run_forward(2 * tt[a] - tt[j], zz[g], bref[g], r[g], ecl[g], use_mask[g], inr,
-                             q0=sm.q_gcrs_from_body[a], w0_body_rad_s=-sm.w_body_rad_s[a],
-                             P0=sm.P[a] * T[:, None] * T[None, :], par0=sm.par[a], detector=det,
-                             field_var_extra_nT2=vx[g], dipole_Am2=None if dip_in is None else dip_in[g],
-                             inertia_walk=(transitions(g), jq_all[g]), mag_lat_deg=None if mlat is None else mlat[g],
-                             r_scale=rs_all[g], **common)
+            q_a, w_a, P_a, par_a = reversed_start(sm, a)
+            fc = run_forward(2 * tt[a] - tt[j], zz[g], bref[g], r[g], ecl[g], use_mask[g], inr, q0=q_a,
+                             w0_body_rad_s=w_a, P0=P_a, par0=par_a, detector=det, **samples_kw(g))
             return _detect.extend_to_change_points(fc.cusum_g, fc.tripped)[::-1]
 
         u0 = use_mask[idx]
@@ -2206,17 +2212,14 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             return fw, None, None, i_f
         if ks == 0:
             return (fw, sm, fl, i_f) if joined else (fw, sm.q_gcrs_from_body, None, i_f)
-        T = np.ones(lay.n)
-        T[3:6] = -1.0  # momentum error changes sign with time
-        P_b = sm.P[0] * T[:, None] * T[None, :]
-        fb, sb, flb = segment(i_b, use_mask, zz, det, sm.q_gcrs_from_body[0],
-                              -sm.w_body_rad_s[0], P_b, sm.par[0], second=second, flags=flags, released=released,
+        fb, sb, flb = segment(i_b, use_mask, zz, det, *reversed_start(sm, 0), second=second, flags=flags,
+                              released=released,
                               out=_pass_buffers(i_b.size, lay.n) if joined
                               else (None if reuse is None else scratch(reuse, "b", i_b.size)))
         kept = np.concatenate([i_b[1:][::-1], i_f])
         if not joined:
             return fw, np.concatenate([sb.q_gcrs_from_body[1:][::-1], sm.q_gcrs_from_body]), None, kept
-        return (_join_forward(fb, fw, T, t[kept], whole), _join_smoothed(sb, sm, T, whole),
+        return (_join_forward(fb, fw, T_rev, t[kept], whole), _join_smoothed(sb, sm, T_rev, whole),
                 np.concatenate([flb[1:][::-1], fl]), kept)
 
     # consider runs (covariance sensitivities) of a slowly turning body keep one sample per 10 s
