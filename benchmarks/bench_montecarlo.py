@@ -3,12 +3,13 @@ containment, RMS errors (issue 5 "honest uncertainty" target), over >= 20 seeds.
 
 Run: ``.venv/bin/python benchmarks/bench_montecarlo.py [--seeds 20] [--quick] [--workers 1]
 [--scenarios freja,orsted] [--freja-duration-s 600] [--freja-rate-hz 8] [--orsted-duration-s 23800]
-[--per-seed] [--json FILE] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]``.
-``--estimator`` / ``--detector`` append those keys to every simulated mission file (ablations, e.g.
+[--per-seed] [--json FILE] [--first-seed 1] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]
+[--calibration KEY=VALUE ...]``.
+``--estimator`` / ``--detector`` / ``--calibration`` append those keys to every simulated mission file (ablations, e.g.
 ``--estimator auroral_consider_nT=50``).
 ``--quick`` = 5 seeds, freja 300 s, orsted 2 orbits (a smoke run, not the target).
 
-Per seed ``s`` (1..M): ``recon.sim.simulate(scenario, seed=s)`` -> ``recon.pipeline.run_pass``
+Per seed ``s`` (``--first-seed`` .. +M-1): ``recon.sim.simulate(scenario, seed=s)`` -> ``recon.pipeline.run_pass``
 (the whole pipeline, unknown initial attitude, self-calibrated) -> score the smoothed attitude
 against the truth. The final :class:`recon.mekf.Estimate` is captured (by wrapping the
 estimator entry point the pipeline calls) for its full smoothed 3x3 attitude covariance.
@@ -67,6 +68,24 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
 
     logging.getLogger("recon").setLevel(logging.ERROR)
     d = Path(root) / f"{scenario}-{seed}"
+
+    class Refinement(logging.Handler):  # what run_pass decided about the calibration refinement
+        verdict = "none"
+        rms_nT = None  # (scalar, refined) residual RMS it compared
+
+        def emit(self, record):
+            msg = record.getMessage()
+            for v in ("adopted", "rejected"):
+                if msg.startswith(f"refined calibration {v}"):
+                    Refinement.verdict = v
+                    if isinstance(record.args, tuple) and len(record.args) >= 2:
+                        a, b = float(record.args[0]), float(record.args[1])
+                        Refinement.rms_nT = (a, b) if v == "adopted" else (b, a)
+
+    pipe_log = logging.getLogger("recon.pipeline")
+    tally = Refinement(level=logging.INFO)
+    pipe_log.addHandler(tally)
+    pipe_log.setLevel(logging.INFO)
     t0 = time.perf_counter()
     write_simulation(simulate(scenario, seed=seed, duration_s=duration_s, rate_hz=rate_hz), d)
     if estimator:
@@ -88,6 +107,7 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
         return {"scenario": scenario, "seed": seed, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
     finally:
         pipeline.estimate_stage = real
+        pipe_log.removeHandler(tally)
     t2 = time.perf_counter()
     a = pq.read_table(res.attitude_path).to_pydict()
     tr = pq.read_table(d / "truth.parquet")
@@ -116,7 +136,7 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
         "nees_full": nees_full, "nees_diag": nees_diag, "bad_cov": int((~pd).sum()),
         "spin_axis_deg": axis_error_deg(q_est, q_true, spin),
         "converged_after_s": res.summary.get("converged_after_s"), "detected": det["detected"],
-        "false_alarm": det["false_alarm"],
+        "false_alarm": det["false_alarm"], "refinement": Refinement.verdict, "refinement_rms_nT": Refinement.rms_nT,
     }
 
 
@@ -176,7 +196,7 @@ def per_seed(r: dict) -> dict:
         "within_3sigma": float(np.mean(np.all(np.abs(e) <= 3 * r["sigma_deg"], 1))),
         "nees_full_mean": float(nf.mean()) if nf.size else None, "bad_cov_samples": r["bad_cov"],
         "detected": r["detected"], "false_alarm": r["false_alarm"], "converged_after_s": r["converged_after_s"],
-        "run_s": r["run_s"],
+        "run_s": r["run_s"], "refinement": r["refinement"], "refinement_rms_nT": r["refinement_rms_nT"],
     }
 
 
@@ -239,6 +259,9 @@ def report(scenario: str, rows: list[dict], failed: list[dict], show_seeds: bool
               f"{np.nanmin(det):>9.3f}   target >= 0.90")
     print(f"  {'false alarms (quiet samples), mean':<44} {np.nanmean(fa):>9.3f} {np.nanmedian(fa):>9.3f} "
           f"{np.nanmax(fa):>9.3f}   target <= 0.02")
+    verdicts = [r["refinement"] for r in rows]
+    print(f"  calibration refinement: adopted on {verdicts.count('adopted')}, rejected on {verdicts.count('rejected')}, "
+          f"not re-estimated on {verdicts.count('none')} of {len(rows)} seeds")
     conv = [r["converged_after_s"] for r in rows]
     print(f"  forward filter converged (sigma < 2 deg, pipeline's own test): {sum(c is not None for c in conv)}"
           f"/{len(rows)}; median {np.median([c for c in conv if c is not None]) if any(c is not None for c in conv) else float('nan'):.0f} s")
@@ -261,6 +284,7 @@ def report(scenario: str, rows: list[dict], failed: list[dict], show_seeds: bool
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Monte Carlo NEES / 3-sigma / RMS of recon run")
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=1, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--quick", action="store_true", help="5 seeds, shorter passes (smoke run)")
     ap.add_argument("--workers", type=int, default=1, help="processes (the machine has 2 shared cores)")
     ap.add_argument("--scenarios", default="freja,orsted")
@@ -269,12 +293,13 @@ def main(argv=None) -> int:
     ap.add_argument("--orsted-duration-s", type=float, default=23800.0)
     ap.add_argument("--per-seed", action="store_true", help="also print one line per seed")
     ap.add_argument("--json", type=Path, default=None, help="write the per-seed numbers to this JSON file")
-    for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "deweight_factor=16")):
+    for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "deweight_factor=16"),
+                    ("calibration", "refine_reject_ratio=1")):
         ap.add_argument(f"--{sec}", action="append", default=[], metavar="KEY=VALUE",
                         help=f"a [{sec}] key for every seed's mission file (TOML value; repeatable), e.g. {eg}")
     args = ap.parse_args(argv)
     est_lines: tuple = ()
-    for sec in ("estimator", "detector"):
+    for sec in ("estimator", "detector", "calibration"):
         kvs = getattr(args, sec)
         if any("=" not in kv for kv in kvs):
             ap.error(f"--{sec} takes KEY=VALUE")
@@ -293,7 +318,7 @@ def main(argv=None) -> int:
         for scen in args.scenarios.split(","):
             dur, rate = setup.get(scen, (None, None))
             print(f"{scen}: {seeds} seeds, duration {dur or 'default'} s, rate {rate or 'default'} Hz", flush=True)
-            jobs = [(scen, s, dur, rate, root, est_lines) for s in range(1, seeds + 1)]
+            jobs = [(scen, s, dur, rate, root, est_lines) for s in range(args.first_seed, args.first_seed + seeds)]
             if args.workers > 1:
                 with ProcessPoolExecutor(args.workers) as ex:
                     out = list(ex.map(_one, *zip(*jobs)))

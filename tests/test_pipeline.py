@@ -686,3 +686,55 @@ def test_cli_help_summaries_match_the_commands_and_import_nothing():
     assert out.splitlines()[0] == "[]", out.splitlines()[0]
     for name in COMMAND_MODULES:
         assert f"  {name} " in out
+
+
+@pytest.fixture(scope="module")
+def pointer_pass(tmp_path_factory) -> Path:
+    """orsted seed 1, one orbit at 1 Hz: the calibration refinement re-estimates on it."""
+    return _simulate(tmp_path_factory.mktemp("pointer") / "pass", scenario="orsted", seed=1, duration_s=6000.0,
+                     rate_hz=1.0)
+
+
+@pytest.mark.parametrize("factor, ratio, adopted", [(1.1, None, True), (1.1, 1.0, False), (1.4, None, False),
+                                                    (0.9, 1.0, True)])
+def test_refined_calibration_kept_unless_its_fit_is_clearly_worse(pointer_pass, tmp_path, factor, ratio, adopted,
+                                                                   caplog):
+    """``run_pass`` keeps the refined calibration unless the re-estimate with it fits the data worse
+    than the first estimate by more than ``[calibration] refine_reject_ratio`` (default 1.25) in
+    residual RMS.  The re-estimate's residuals are set to ``factor`` times the first estimate's,
+    so the comparison sees exactly that ratio."""
+    import recon.pipeline as pipeline
+
+    p = tmp_path / "pass"
+    shutil.copytree(pointer_pass, p)
+    if ratio is not None:
+        m = p / "mission.toml"
+        m.write_text(m.read_text() + f"\n[calibration]\nrefine_reject_ratio = {ratio}\n")
+    calls = []
+    real = pipeline.estimate_stage
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        if calls:  # the re-estimate with the refined calibration
+            est = dataclasses.replace(est, residual_body_nT=calls[0].residual_body_nT * factor)
+        calls.append(est)
+        return est
+
+    pipeline_log = logging.getLogger("recon.pipeline")
+    with pytest.MonkeyPatch.context() as mp, caplog.at_level(logging.INFO, logger=pipeline_log.name):
+        mp.setattr(pipeline, "estimate_stage", spy)
+        res = pipeline.run_pass(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml", tmp_path / "out")
+    assert len(calls) == 2
+    kind = json.loads(res.calibration_path.read_text())["kind"]
+    assert ("attitude-dependent" in kind) is adopted, kind
+    assert ("refined calibration adopted" in caplog.text) is adopted
+    assert ("refined calibration rejected" in caplog.text) is (not adopted)
+    assert ("within [calibration] refine_reject_ratio" in caplog.text) is (adopted and factor > 1)
+
+
+def test_refine_reject_ratio_must_be_positive():
+    from recon.calibrate import CalibrationOptions
+    from recon.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="refine_reject_ratio"):
+        CalibrationOptions(refine_reject_ratio=0.0)

@@ -114,6 +114,10 @@ class CalibrationOptions:
                                         # spin axis is the principal axis (thesis 7.2.1; spin_axis_correction)
     high_mlat_deg: float = 60.0         # |magnetic latitude| above which samples are down-weighted
     high_mlat_weight: float = 0.1       # their prior weight (auroral zone)
+    refine_reject_ratio: float = 1.25   # recon run: a refined calibration is kept unless its re-estimate's residual
+                                        # RMS exceeds the scalar calibration's estimate's by this factor (1: any
+                                        # increase rejects it; orsted, docs/validation.md: that comparison does not
+                                        # rank the two runs' attitudes below ~12 %)
     max_samples: int = 8000             # uniform decimation above this: the reference error is correlated over
                                         # minutes, so more samples add cost (FFT covariance per iteration), not information
     min_samples: int = 30
@@ -127,7 +131,8 @@ class CalibrationOptions:
             raise ConfigError(f"[calibration] ref_error_sigma_nT = {self.ref_error_sigma_nT} must be >= 0 and "
                               f"ref_error_tau_s = {self.ref_error_tau_s} > 0")
         for k in ("huber_k", "tukey_c", "ref_error_corr_time_s", "prior_offset_sigma_nT", "prior_gain_sigma_rel",
-                  "prior_nonorth_sigma_deg", "prior_temp_coeff_sigma_nT_per_C", "unobservable_ratio"):
+                  "prior_nonorth_sigma_deg", "prior_temp_coeff_sigma_nT_per_C", "unobservable_ratio",
+                  "refine_reject_ratio"):
             if not getattr(self, k) > 0:
                 raise ConfigError(f"[calibration] {k} = {getattr(self, k)}: must be > 0")
         if not 0 <= self.high_mlat_weight <= 1:

@@ -856,9 +856,12 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                                       field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
                 both = est.used & est2.used
                 r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
-                if est2.converged_ns is not None and r2 <= r1:
-                    log.info("refined calibration adopted: residual RMS %.2f -> %.2f nT on %d common samples",
-                             r1, r2, int(both.sum()))
+                ratio = _options(CalibrationOptions, inp.mission, "calibration").refine_reject_ratio
+                if est2.converged_ns is not None and r2 <= ratio * r1:
+                    log.info("refined calibration adopted: residual RMS %.2f -> %.2f nT on %d common samples%s",
+                             r1, r2, int(both.sum()),
+                             "" if r2 <= r1 else f" (higher, but within [calibration] refine_reject_ratio = {ratio:g}: "
+                             "the residual does not rank the two runs' attitudes this finely)")
                     # the re-estimate restarts from the first one's converged state with a wide
                     # covariance; when the attitude converged is the first estimate's answer
                     conv = min(est.converged_ns, est2.converged_ns)
@@ -869,8 +872,9 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                     est, cal, first_conv = est2, merged, (conv, note)
                 else:
                     log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
-                                "calibration) on %d common samples; keeping the scalar calibration", r2, r1,
-                                int(both.sum()))
+                                "calibration) on %d common samples%s; keeping the scalar calibration", r2, r1,
+                                int(both.sum()), "" if est2.converged_ns is not None
+                                else " (the re-estimate did not converge)")
     if isinstance(est, Estimate):  # the gyro path's GyroEstimate has no deferred terms
         est = est.with_covariance_terms()
     if first_conv is not None:  # (after the deferred terms: they rebuild the estimate)
