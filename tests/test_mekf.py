@@ -628,6 +628,50 @@ def test_pointer_starts_where_the_field_is_off_the_vertical():
         mekf.EstimatorOptions(pointer_start_field_deg=-1.0)
 
 
+def test_quiet_stretch_start_finds_the_first_long_quiet_stretch_after_an_index():
+    """``quiet_stretch_start``: the first usable sample of the first stretch outside the auroral
+    zone that begins at or after ``after_index``, lasts ``min_s`` and leaves ``init_window_s`` of
+    data; None when there is none."""
+    t = T0_NS + np.arange(6000, dtype=np.int64) * 1_000_000_000
+    t_s = np.arange(6000.0)
+    r = np.tile([7000.0, 0.0, 0.0], (t.size, 1))
+    b = np.tile([20000.0, 30000.0, 0.0], (t.size, 1))
+    zone = ((t_s >= 500.0) & (t_s < 900.0)) | ((t_s >= 2000.0) & (t_s < 2300.0)) | (t_s >= 5500.0)
+    mlat = np.where(zone, 80.0, 0.0)
+    use = np.ones(t.size, bool)
+    opts = mekf.EstimatorOptions(init_window_s=600.0)
+
+    def at(**kw):
+        k = mekf.quiet_stretch_start(t, b, r, use, opts, mlat, **kw)
+        return None if k is None else t_s[k]
+
+    assert at(after_index=0, min_s=400.0) == 0.0        # the pass starts in a long enough stretch
+    assert at(after_index=0, min_s=1000.0) == 900.0     # 900-2000 s is the first that long
+    assert at(after_index=950, min_s=1000.0) == 2300.0  # begins after the index: 2300-5500 s
+    assert at(after_index=2400, min_s=100.0) is None    # nothing begins after 2400 s
+    assert at(after_index=0, min_s=4000.0) is None
+    use[900:910] = False
+    assert at(after_index=0, min_s=1000.0) == 910.0     # its first usable sample
+    assert mekf.resolve_options(mekf.EstimatorOptions(), "gravity_gradient").restart_quiet_s == 1200.0
+    assert mekf.resolve_options(mekf.EstimatorOptions(), "spinner").restart_quiet_s == 600.0
+
+
+def test_estimate_started_inside_the_pass_covers_it_all():
+    """``estimate(start_at=k)`` initialises at sample ``k`` (no given state), filters forward to
+    the end and backward in time to the start: ``start_index`` is ``k`` and the attitude is finite
+    and accurate on both sides."""
+    d = synth_spinner(duration_s=240.0, rate_hz=4.0, seed=5)
+    k = 400
+    est = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5, start_at=k)
+    assert est.start_index == k
+    assert any("start_at" in m for m in est.log)
+    err = np.degrees(np.linalg.norm(quat_to_rotvec(quat_multiply(quat_conj(d["q"]), est.q_gcrs_from_body)), axis=1))
+    assert np.sqrt(np.mean(err[:k] ** 2)) < 0.1 and np.sqrt(np.mean(err[k:] ** 2)) < 0.1  # deg
+    with pytest.raises(InputError, match="start_at"):
+        mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5,
+                      start_at=len(d["t_ns"]))
+
+
 @pytest.mark.parametrize("kind", ["spinner", "free"])
 def test_mounting_sigma_enters_the_reported_covariance(kind):
     """``[estimator] mounting_sigma_deg``: its variance is added to the reported attitude covariance,

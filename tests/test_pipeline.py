@@ -738,3 +738,46 @@ def test_refine_reject_ratio_must_be_positive():
 
     with pytest.raises(ConfigError, match="refine_reject_ratio"):
         CalibrationOptions(refine_reject_ratio=0.0)
+
+
+@pytest.mark.parametrize("better", [True, False])
+def test_a_divergence_is_answered_by_a_restart_kept_if_it_fits_better(pointer_pass, tmp_path, better, caplog,
+                                                                      monkeypatch):
+    """When the first estimate reports a divergence (here an injected forced-resume event at
+    t0+100 s), ``run_pass`` estimates the pass again with the filter started at the first quiet
+    stretch of ``restart_quiet_s`` (1200 s for a pointer) after it, and keeps the run with the lower
+    whole-pass robust NLL (here set by a stand-in score)."""
+    import recon.pipeline as pipeline
+    from recon.mekf import Event, quiet_stretch_start, resolve_options
+
+    p = pointer_pass
+    calls = []
+    real = pipeline.estimate_stage
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        if not calls:
+            t0 = int(est.t_ns[0])
+            est = dataclasses.replace(est, events=est.events + (Event("resume", t0 + 100_000_000_000,
+                                                                      t0 + 100_000_000_000, "injected"),))
+        calls.append((k.get("start_at"), est))
+        return est
+
+    scores = iter([4.0, 3.0] if better else [3.0, 4.0])
+    monkeypatch.setattr(pipeline, "estimate_stage", spy)
+    monkeypatch.setattr(pipeline, "whole_pass_score", lambda fw: next(scores))
+    with caplog.at_level(logging.INFO, logger="recon.pipeline"):
+        pipeline.run_pass(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml", tmp_path / "out")
+    inp = pipeline.prepare(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml")
+    inp = pipeline.with_external_field(inp, pipeline.calibrate_stage(inp))  # as run_pass: its reference field
+    opt = resolve_options(pipeline._options(pipeline.EstimatorOptions, inp.mission, "estimator"), "gravity_gradient")
+    k = quiet_stretch_start(inp.t_ns, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt,
+                            pipeline.geomagnetic_latitude_deg(inp), after_index=100, min_s=1200.0,
+                            min_field_from_vertical_deg=opt.pointer_start_field_deg)
+    assert k is not None and calls[1][0] == k
+    assert calls[1][1].start_index == k
+    assert ("fits the whole pass better" in caplog.text) is better
+    assert ("fits the pass no better" in caplog.text) is (not better)
+    # the refinement then works on the estimate kept: its re-estimate starts where that one did
+    if len(calls) > 2:
+        assert calls[2][1].start_index == (k if better else calls[0][1].start_index)

@@ -150,6 +150,11 @@ class EstimatorOptions:
     init_hypotheses: bool = True              # score initial hypotheses by innovation likelihood
     quiet_start: bool = True                  # a pass that starts in the auroral zone: start the filter where it
                                               # leaves the zone and run backward in time from there to the start
+    restart_quiet_s: float = -1.0             # recon run, after a reported divergence (a forced resume, or persistent
+                                              # innovation inconsistency): also start the filter afresh where the first
+                                              # quiet stretch this long after it begins, and keep the run that fits
+                                              # the whole pass better (auto: gravity_gradient 1200 s, others 600 s;
+                                              # 0: off; recon.pipeline.restart_after_divergence)
     pointer_start_field_deg: float = 20.0     # gravity_gradient: ... and also where the field is at least this far
                                               # from the vertical (the boom-up/down TRIAD yaw is ill-conditioned
                                               # near the pole; orsted seed 25 started 60 deg off in yaw)
@@ -249,6 +254,11 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         kw["outage_att_noise_rad_rtHz"] = {"spinner": 0.0, "gravity_gradient": 1e-3}.get(kind, 5e-3)
     if options.auroral_field_sigma_nT < 0:
         kw["auroral_field_sigma_nT"] = 100.0 if kind == "gravity_gradient" else 0.0
+    if options.restart_quiet_s < 0:
+        # a pointer's TRIAD-bank start converges its yaw over ~600 s (orsted seed 58, restarted at
+        # the quiet stretch after the crossing where its first run lost the yaw: 16.7 -> 4.2 deg);
+        # a spinner's axis and phase come from the signal in minutes
+        kw["restart_quiet_s"] = 1200.0 if kind == "gravity_gradient" else 600.0
     if options.aero_torque_sigma_Nm < 0:
         kw["aero_torque_sigma_Nm"] = 0.0
     if options.auroral_consider_nT < 0:
@@ -1798,6 +1808,42 @@ def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOpt
     return k if rest >= min(opts.init_window_s, 0.25 * t_s[-1]) else 0
 
 
+def quiet_stretch_start(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOptions, mag_lat_deg=None, *,
+                        after_index: int = 0, min_s: float = 0.0,
+                        min_field_from_vertical_deg: float = 0.0) -> int | None:
+    """First usable sample of the first quiet stretch that begins at or after ``after_index`` and
+    lasts at least ``min_s`` seconds (quiet as in :func:`quiet_start_index`: outside the auroral
+    zone and, with ``min_field_from_vertical_deg``, the model field that far from the radial
+    direction), leaving at least ``init_window_s`` of data after it; None if there is none."""
+    w = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg)
+    calm = w < 0.5
+    if min_field_from_vertical_deg > 0:
+        b = np.asarray(b_ref_gcrs_nT, float)
+        r = np.asarray(r_gcrs_km, float)
+        cosv = np.abs(np.sum(b * r, axis=1)) / np.maximum(np.linalg.norm(b, axis=1) * np.linalg.norm(r, axis=1), 1e-30)
+        calm &= ~(cosv > math.cos(math.radians(min_field_from_vertical_deg)))
+    if calm.size == 0:
+        return None
+    use = np.asarray(usable, bool)
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    d = np.diff(np.r_[0, calm.astype(np.int8), 0])
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    for a, b in zip(starts, ends):
+        if a < after_index or t_s[b] - t_s[a] < min_s:
+            continue
+        k = a + np.flatnonzero(use[a:b + 1])
+        if k.size and t_s[-1] - t_s[k[0]] >= opts.init_window_s:
+            return int(k[0])
+    return None
+
+
+def whole_pass_score(fw: ForwardPass) -> float:
+    """Mean robust negative log-likelihood per scalar innovation of a whole-pass run ``fw`` over
+    every sample it had a measurement for (used or not; :func:`_robust_score`): lower fits better.
+    Two runs over the same data and calibration are compared with it."""
+    return _robust_score(fw, np.all(np.isfinite(fw.innov_nT), axis=1))
+
+
 def thread_map(fn, items) -> list:
     """``[fn(x) for x in items]``, on up to ``numba.config.NUMBA_NUM_THREADS`` threads (the
     compiled filter and smoother release the GIL, so independent runs overlap on the cores;
@@ -1965,7 +2011,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
              buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None,
-             quiet_flagged=None) -> Estimate:
+             quiet_flagged=None, start_at: int | None = None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -1995,6 +2041,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ``averaged``: ``(n (N,), rate_hz)`` when each input sample is the mean of ``n`` samples taken at
     ``rate_hz`` (:mod:`recon.blocks`): the white measurement variance of a step is ``1/n`` of
     the per-sample one at that rate.
+    ``start_at``: initialise at this sample (no ``q0``), run forward to the end and backward in
+    time from the smoothed state there to the start, as a quiet start does (a restart after a
+    divergence: :func:`recon.pipeline.restart_after_divergence`).
     """
     from . import init as _init
     from .smoother import rts
@@ -2026,7 +2075,13 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     # where the second pass looks for current-sheet edges (None: it does not)
     zone_all = auroral_weight(bref, r, options, mlat) > 0 if _step_edges_on(detector, kind) else None
     ks = 0
-    if q0 is not None and q0_index:
+    if start_at is not None and q0 is None:
+        ks = int(start_at)
+        if not 0 <= ks < t.size:
+            raise InputError(f"start_at must be a sample index in [0, {t.size}), got {start_at}")
+        msgs.append(f"the filter starts at t0+{(t[ks] - t[0]) * 1e-9:.0f} s (start_at), runs forward to the end, and then "
+                    "backward in time to the start from the smoothed state there")
+    elif q0 is not None and q0_index:
         ks = int(q0_index)  # a given state inside the pass (an earlier estimate's start)
         if not 0 <= ks < t.size:
             raise InputError(f"q0_index must be a sample index in [0, {t.size}), got {q0_index}")

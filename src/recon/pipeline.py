@@ -37,7 +37,7 @@ from .calibrate import (
 )
 from .config import Mission, load_mission, options_from_mapping
 from .detect import DetectorOptions
-from .errors import InputError
+from .errors import ConvergenceError, InputError
 from .field import field_model_id, igrf_itrs
 from .frames import apply, itrs_to_gcrs_matrix
 from .ingest import Flag, IngestOptions, RawTelemetry
@@ -45,7 +45,8 @@ from .init import PriorOptions
 from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
-from .mekf import Estimate, EstimatorOptions, adapt_field_error_sigma, estimate, resolve_options
+from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, estimate, quiet_stretch_start, resolve_options,
+                   whole_pass_score)
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
 from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm
@@ -453,7 +454,8 @@ def _expand_rows(obj, rows: _OwnTimeRows, t_full: np.ndarray):
 def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0=None,
                    w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
                    buffers=None, field_error_sigma_nT: float | None = None,
-                   reference_consider_nT: float | None = None, release=None, quiet_flagged=None) -> Estimate:
+                   reference_consider_nT: float | None = None, release=None, quiet_flagged=None,
+                   start_at: int | None = None) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
     ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
     ``release (N,)`` with it: the samples that estimate's second pass released
@@ -462,7 +464,8 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     ``covariance_terms=False`` defers the consider/mixture covariance terms
     (:meth:`recon.mekf.Estimate.with_covariance_terms`); ``buffers`` see :func:`recon.mekf.estimate`;
     ``field_error_sigma_nT`` replaces the mission's (see :func:`field_error_check`), as does
-    ``reference_consider_nT`` (:func:`reference_error_check`)."""
+    ``reference_consider_nT`` (:func:`reference_error_check`); ``start_at`` a sample to initialise
+    at (:func:`restart_after_divergence`; not with block means)."""
     m = inp.mission
     est_opt = _options(EstimatorOptions, m, "estimator")
     if field_error_sigma_nT is not None:
@@ -497,15 +500,66 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
         return None if a is None else np.asarray(a)[sel]
 
     k0 = q0_index if rows is None else int(rows.back[q0_index])
+    k_start = None if start_at is None else (int(start_at) if rows is None else int(rows.back[start_at]))
     est = estimate(tm.t_ns[sel], np.where(use[:, None], z, np.nan)[sel], inp.b_ref_gcrs_nT[sel],
                    inp.ephemeris.r_gcrs_km[sel], pick(inp.eclipse), use[sel], m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=pick(tm.dipole_Am2), q0=q0,
                    w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=lambda: modes()[:, sel],
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], exclude=pick(exclude), release=pick(release),
-                   quiet_flagged=pick(quiet_flagged),
+                   quiet_flagged=pick(quiet_flagged), start_at=k_start,
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
     if rows is not None:
         est = _expand_rows(est, rows, tm.t_ns)
+    return est
+
+
+def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *, detect: bool = True,
+                             field_error_sigma_nT: float | None = None,
+                             reference_consider_nT: float | None = None) -> Estimate:
+    """``est``, or a restart that fits the pass better.  When ``est`` reports a divergence (a
+    forced resume of updates, or persistent innovation inconsistency), the filter may have lost
+    the attitude and then converged on a wrong one with a small covariance, which the smoother
+    carries over the whole pass (orsted seed 58: the yaw lost in a crossing 1000 s after the start).
+    Then the pass is estimated again with the filter started afresh (initialisation as at a pass
+    start) at the first quiet stretch of at least ``[estimator] restart_quiet_s`` after the first
+    such event, forward to the end and backward in time to the start; the run with the lower
+    whole-pass robust innovation NLL (:func:`recon.mekf.whole_pass_score`) is kept and the choice
+    logged.  Not with a ``[prior]`` attitude, block means, or ``restart_quiet_s = 0``.  ``est``'s
+    covariance buffers are reused (its products stay valid).  Covariance terms deferred."""
+    m = inp.mission
+    opt = resolve_options(_options(EstimatorOptions, m, "estimator"), m.kind)
+    bad = sorted(e.start_ns for e in est.events if e.kind in ("divergence", "resume"))
+    if (not bad or opt.restart_quiet_s <= 0 or _options(PriorOptions, m, "prior").has_attitude
+            or block_plan(inp, opt, inp.usable) is not None):
+        return est
+    t = inp.t_ns
+    k_bad = int(np.searchsorted(t, bad[0]))
+    k = quiet_stretch_start(t, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt,
+                            geomagnetic_latitude_deg(inp), after_index=k_bad, min_s=opt.restart_quiet_s,
+                            min_field_from_vertical_deg=opt.pointer_start_field_deg if m.kind == "gravity_gradient"
+                            else 0.0)
+    at = f"t0+{(bad[0] - int(t[0])) * 1e-9:.0f} s"
+    if k is None:
+        log.warning("divergence reported from %s; no quiet stretch of >= %.0f s after it to restart the filter from",
+                    at, opt.restart_quiet_s)
+        return est
+    s0 = whole_pass_score(est.forward)
+    est, bufs = est.release_covariances()
+    where = f"t0+{(int(t[k]) - int(t[0])) * 1e-9:.0f} s"
+    try:
+        alt = estimate_stage(inp, cal, detect=detect, covariance_terms=False, buffers=bufs, start_at=k,
+                             field_error_sigma_nT=field_error_sigma_nT, reference_consider_nT=reference_consider_nT)
+    except ConvergenceError as e:  # no hypothesis survives there: the first estimate is the answer
+        log.warning("divergence reported from %s: the filter could not be restarted at %s (%s); the first estimate "
+                    "kept", at, where, str(e).splitlines()[0])
+        return est
+    s1 = whole_pass_score(alt.forward)
+    if s1 < s0:
+        log.warning("divergence reported from %s: the filter restarted at %s (a quiet stretch) fits the whole pass "
+                    "better (robust NLL %.3f vs %.3f per innovation); kept", at, where, s1, s0)
+        return alt
+    log.info("divergence reported from %s: a restart of the filter at %s fits the pass no better (robust NLL %.3f vs "
+             "%.3f per innovation); the first estimate kept", at, where, s1, s0)
     return est
 
 
@@ -829,6 +883,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
             est, bufs = est.release_covariances()
             est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False, buffers=bufs,
                                  field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
+        est = restart_after_divergence(inp, scalar, est, detect="detect" in stages, field_error_sigma_nT=sigma_e,
+                                       reference_consider_nT=ref_c)
     if "refine_calibration" in stages:
         tick(3, "calibration refinement")
         if est.converged_ns is None:
