@@ -1784,22 +1784,29 @@ def _backward_quiet(t, use, flagged, runs, backward, detector) -> np.ndarray:
     return quiet
 
 
+def _quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts: EstimatorOptions, mag_lat_deg=None,
+                min_field_from_vertical_deg: float = 0.0) -> np.ndarray:
+    """(N,) bool: outside the auroral zone (:func:`auroral_weight` < 0.5) and, with
+    ``min_field_from_vertical_deg``, the model field at least that far from the radial direction."""
+    calm = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg) < 0.5
+    if min_field_from_vertical_deg > 0:
+        b = np.asarray(b_ref_gcrs_nT, float)
+        r = np.asarray(r_gcrs_km, float)
+        cosv = np.abs(np.sum(b * r, axis=1)) / np.maximum(np.linalg.norm(b, axis=1) * np.linalg.norm(r, axis=1), 1e-30)
+        calm &= ~(cosv > math.cos(math.radians(min_field_from_vertical_deg)))
+    return calm
+
+
 def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOptions, mag_lat_deg=None,
                       min_field_from_vertical_deg: float = 0.0) -> int:
     """Index where the filter should start: 0, or, when the pass starts inside the auroral zone
     (:func:`auroral_weight` >= 0.5) or with the model field within ``min_field_from_vertical_deg``
     of the radial direction, the first usable sample outside both -- if that leaves at least
     ``init_window_s`` (or a quarter of the pass) of data after it."""
-    w = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg)
-    steep = np.zeros(w.size, bool)
-    if min_field_from_vertical_deg > 0:
-        b = np.asarray(b_ref_gcrs_nT, float)
-        r = np.asarray(r_gcrs_km, float)
-        cosv = np.abs(np.sum(b * r, axis=1)) / np.maximum(np.linalg.norm(b, axis=1) * np.linalg.norm(r, axis=1), 1e-30)
-        steep = cosv > math.cos(math.radians(min_field_from_vertical_deg))
-    if w.size == 0 or (w[0] < 0.5 and not steep[0]):
+    calm = _quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg, min_field_from_vertical_deg)
+    if calm.size == 0 or calm[0]:
         return 0
-    out = np.flatnonzero((w < 0.5) & ~steep & np.asarray(usable, bool))
+    out = np.flatnonzero(calm & np.asarray(usable, bool))
     if out.size == 0:
         return 0
     k = int(out[0])
@@ -1815,13 +1822,7 @@ def quiet_stretch_start(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorO
     lasts at least ``min_s`` seconds (quiet as in :func:`quiet_start_index`: outside the auroral
     zone and, with ``min_field_from_vertical_deg``, the model field that far from the radial
     direction), leaving at least ``init_window_s`` of data after it; None if there is none."""
-    w = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg)
-    calm = w < 0.5
-    if min_field_from_vertical_deg > 0:
-        b = np.asarray(b_ref_gcrs_nT, float)
-        r = np.asarray(r_gcrs_km, float)
-        cosv = np.abs(np.sum(b * r, axis=1)) / np.maximum(np.linalg.norm(b, axis=1) * np.linalg.norm(r, axis=1), 1e-30)
-        calm &= ~(cosv > math.cos(math.radians(min_field_from_vertical_deg)))
+    calm = _quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg, min_field_from_vertical_deg)
     if calm.size == 0:
         return None
     use = np.asarray(usable, bool)
