@@ -227,3 +227,28 @@ def test_settled_passes_are_not_rehashed_every_scan(tmp_path, pass_templates, mo
     (ib / "p2" / "mission.toml").write_text((ib / "p2" / "mission.toml").read_text() + "\n# edited\n")
     rep = watch(ib, tmp_path / "out", interval_s=0.02, max_cycles=2, runner=RUNNER)
     assert rep.processed == ["p2"]                         # a new process re-checks all, redoes the edited one
+
+
+def test_status_reads_records_still_in_the_write_ahead_log(tmp_path):
+    """``ledger_summary`` (``recon watch --status``) sees what a writer committed but has not yet
+    checkpointed into the database file (its connection still open, as a runner's can be right
+    after the watch stops; an immutable read printed an empty ledger then), and a cleanly closed
+    ledger is still read without writing anything."""
+    from recon.watch import ledger_summary
+
+    lp = ledger_path(tmp_path)
+    writer = Ledger(lp)
+    writer.db.execute("PRAGMA wal_autocheckpoint=0")  # keep every commit in the WAL
+    writer.enqueue("p1", "src", "k1", {"telemetry": "h"}, "r")
+    writer.start("p1")
+    writer.finish("p1", "pass=p1", {}, {})
+    wal = lp.with_name(lp.name + "-wal")
+    assert wal.stat().st_size > 0
+    try:
+        assert ledger_summary(tmp_path)["counts"]["done"] == 1
+    finally:
+        writer.close()
+    assert not wal.exists() or wal.stat().st_size == 0  # the last close checkpointed it
+    before = {p.name: p.stat().st_mtime_ns for p in lp.parent.iterdir()}
+    assert ledger_summary(tmp_path)["counts"]["done"] == 1
+    assert {p.name: p.stat().st_mtime_ns for p in lp.parent.iterdir()} == before

@@ -104,10 +104,15 @@ class Ledger:
         self.path = Path(path)
         self.readonly = readonly
         if readonly:
-            # immutable: no -wal/-shm files are created, nothing on disk changes. Only for a
-            # database closed cleanly (no WAL file) while the caller holds the output lock, so no
-            # writer is active; an uncheckpointed WAL left by a kill would not be seen.
-            uri = f"file:{self.path.resolve()}?mode=ro&immutable=1"
+            # a database closed cleanly has no WAL: read it immutably (no -wal/-shm files are
+            # created, nothing on disk changes). A WAL left by a writer still running, or killed,
+            # holds committed records an immutable read would not see (recon watch --status right
+            # after a SIGTERM once printed an empty ledger: the runner's connection outlived the
+            # watch's, so its close did not checkpoint): read through it (mode=ro; SQLite may add
+            # the -shm index), still without writing the database
+            wal = self.path.with_name(self.path.name + "-wal")
+            dirty = wal.exists() and wal.stat().st_size > 0
+            uri = f"file:{self.path.resolve()}?mode=ro" + ("" if dirty else "&immutable=1")
             self.db = sqlite3.connect(uri, uri=True, timeout=timeout_s, isolation_level=None)
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
