@@ -670,6 +670,9 @@ def test_estimate_started_inside_the_pass_covers_it_all():
     with pytest.raises(InputError, match="start_at"):
         mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5,
                       start_at=len(d["t_ns"]))
+    with pytest.raises(InputError, match="cannot be combined with q0"):
+        mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5,
+                      start_at=k, q0=d["q"][0])
 
 
 @pytest.mark.parametrize("kind", ["spinner", "free"])

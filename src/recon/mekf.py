@@ -2076,7 +2076,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     # where the second pass looks for current-sheet edges (None: it does not)
     zone_all = auroral_weight(bref, r, options, mlat) > 0 if _step_edges_on(detector, kind) else None
     ks = 0
-    if start_at is not None and q0 is None:
+    if start_at is not None and (q0 is not None or (prior is not None and prior.has_attitude)):
+        # both refer to a start: q0 / the prior to q0_index / the pass start, not to start_at
+        raise InputError("start_at initialises the filter from the data at that sample; it cannot be combined with "
+                         "q0 or a [prior] attitude (give q0 with q0_index instead)")
+    if start_at is not None:
         ks = int(start_at)
         if not 0 <= ks < t.size:
             raise InputError(f"start_at must be a sample index in [0, {t.size}), got {start_at}")
