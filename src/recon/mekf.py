@@ -242,11 +242,13 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
     outages, a gravity-gradient pointer's yaw does not)."""
     kw = {}
     if options.torque_noise_Nm_rtHz < 0:
-        # gravity_gradient 1e-4: orsted 6 seeds, within 3 sigma 73 -> 84 %, yaw 2.46 -> 2.36 deg
-        # (3e-5: 76 %, 3e-4: 69 % and twice the error).  With the pointer's inertia state 5e-5 was
-        # better at 1 Hz over 4 orbits (20 seeds: median yaw 1.41 -> 1.21 deg) but worse at 4 Hz
-        # over one orbit (orsted seed 3: 1.65 -> 2.67 deg), so 1e-4 stays
-        kw["torque_noise_Nm_rtHz"] = 1e-4 if kind in ("spinner", "gravity_gradient") else 1e-5
+        # gravity_gradient 7e-5 (2026-12-24, orsted 4 orbits at 1 Hz, seeds 1-30 / 31-60 against
+        # 1e-4: pooled 1.16 -> 0.93 / 2.04 -> 1.89 deg, yaw over 2 deg on 3 -> 0 / 9 -> 4 seeds,
+        # seeds under 95 % within 3 sigma 0 -> 0 / 2 -> 0; 5e-5 and 3e-5 lost orsted seed 58 and 41
+        # out of sample).  1e-4 had been kept since 5e-5 was worse at 4 Hz over one orbit, which it
+        # no longer is (seeds 1-3, 6000 s at 4 Hz: 1.13 / 2.41 / 1.24 -> 0.81 / 1.61 / 0.90 deg).
+        # Spinners 1e-4: their momentum carries the attitude, 1e-5 changed no freja seed
+        kw["torque_noise_Nm_rtHz"] = {"spinner": 1e-4, "gravity_gradient": 7e-5}.get(kind, 1e-5)
     if options.outage_att_noise_rad_rtHz < 0:
         # pointers 1e-3 since the second pass finds whole current crossings by their sheet edges
         # (5e-3 before: with 600-800 s crossings excluded, 7 deg of attitude sigma at the resume let
