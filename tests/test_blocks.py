@@ -128,7 +128,8 @@ def test_one_sample_blocks_reproduce_the_every_sample_estimate(pointer_pass):
 def test_block_means_stay_honest_at_every_sample(pointer_pass):
     """4 s means on the pointer pass: a product row at every sample, the truth inside 3 sigma, the
     residuals per sample.  What it costs (measured, docs/validation.md): sigmas ~25 % larger, the
-    error ~1.5x on roll/pitch of this pass -- the field-error states move faster than a mean."""
+    error ~1.5x on roll/pitch of this pass -- the field-error states move faster than a mean
+    (2026-12-24, pointer torque noise 7e-5: sigmas 30-50 % larger, roll/pitch 1.5-1.8x)."""
     import pyarrow.parquet as pq
 
     from recon import pipeline
@@ -151,8 +152,12 @@ def test_block_means_stay_honest_at_every_sample(pointer_pass):
     assert np.all(rms_a[:2] <= 2.0 * rms_b[:2] + 0.05), (rms_a, rms_b)  # roll, pitch (deg)
     ratio = np.median(sig(a), 0) / np.median(sig(b), 0)
     assert np.all((ratio > 0.9) & (ratio < 1.6)), ratio
-    # residuals are measured minus model at each sample's own time: the same RMS within 10 %
+    # residuals are measured minus model at each sample's own time, not a block's: their sample-to-
+    # sample scatter is the every-sample run's within 10 % (a block's residual repeated over its 4
+    # samples would halve it).  Not their RMS: that follows the attitude, which the blocks make
+    # worse (2026-12-24, torque noise 7e-5: 4.81 vs 3.82 nT; scatter 1.539 vs 1.531 nT)
     res = lambda df: df[["res_x_nT", "res_y_nT", "res_z_nT"]].to_numpy()
-    used = a["used"].to_numpy() & b["used"].to_numpy()
-    r_a, r_b = np.sqrt(np.nanmean(res(a)[used] ** 2)), np.sqrt(np.nanmean(res(b)[used] ** 2))
-    assert abs(r_a / r_b - 1) < 0.10, (r_a, r_b)
+    both = a["used"].to_numpy() & b["used"].to_numpy()
+    pairs = both[1:] & both[:-1]
+    s_a, s_b = (np.sqrt(np.nanmean(np.diff(res(df), axis=0)[pairs] ** 2)) for df in (a, b))
+    assert abs(s_a / s_b - 1) < 0.10, (s_a, s_b)
