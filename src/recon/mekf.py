@@ -88,8 +88,8 @@ class EstimatorOptions:
 
     # process noise (continuous PSDs, thesis 5.4.2)
     att_noise_rad_rtHz: float = 1e-6          # small stabilising noise on attitude
-    torque_noise_Nm_rtHz: float = -1.0        # unmodelled input torques; < 0: auto (spinner, gravity_gradient
-                                              # 1e-4, else 1e-5)
+    torque_noise_Nm_rtHz: float = -1.0        # unmodelled input torques; < 0: auto (spinner 1e-4,
+                                              # gravity_gradient 7e-5, else 1e-5)
     inertia_noise_kgm2_rtHz: float = 0.0      # random-constant inertia (thesis eq. 7.7)
     inertia_rel_sigma: float = 0.02           # 1-sigma relative error of the nominal principal moments,
                                               # mapped to torque noise (thesis 5.4.2)
