@@ -245,8 +245,9 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # gravity_gradient 7e-5 (2026-12-24, orsted 4 orbits at 1 Hz, seeds 1-30 / 31-60 against
         # 1e-4: pooled 1.16 -> 0.93 / 2.04 -> 1.89 deg, yaw over 2 deg on 3 -> 0 / 9 -> 4 seeds,
         # seeds under 95 % within 3 sigma 0 -> 0 / 2 -> 0; 5e-5 and 3e-5 made seeds 58 and 41 worse:
-        # 3.3-12.2 and 3.6-3.9 deg at 87-93 %).  1e-4 had been kept since 5e-5 was worse at 4 Hz over one orbit, which it
-        # no longer is (seeds 1-3, 6000 s at 4 Hz: 1.13 / 2.41 / 1.24 -> 0.81 / 1.61 / 0.90 deg).
+        # 3.3-12.2 and 3.6-3.9 deg at 87-93 %).  1e-4 had been kept since 5e-5 was worse at 4 Hz
+        # over one orbit, which it no longer is (seeds 1-3, 6000 s at 4 Hz: 1.13 / 2.41 / 1.24 ->
+        # 0.81 / 1.61 / 0.90 deg).
         # Spinners 1e-4: their momentum carries the attitude, 1e-5 changed no freja seed
         kw["torque_noise_Nm_rtHz"] = {"spinner": 1e-4, "gravity_gradient": 7e-5}.get(kind, 1e-5)
     if options.outage_att_noise_rad_rtHz < 0:
