@@ -148,9 +148,11 @@ def test_compiled_matches_reference_path(gap):
               detector=DetectorOptions(start_after_s=5.0, max_outage_s=8.0, gap_reset_s=2.0),
               # every noise path on: inertia-error torque, slow aero torque, an auroral zone entered
               # at ~1 deg latitude within the 40 s (field-error variance step), H1 updates
+              # and a boom-axis torque noise of its own from 12 s after the start
               options=mekf.EstimatorOptions(dipole_states="on", outage_att_noise_rad_rtHz=1e-3, inertia_rel_sigma=1e-4,
                                             aero_torque_sigma_Nm=1e-5, auroral_field_sigma_nT=50.0,
-                                            auroral_maglat_deg=(1.0, 60.0)),
+                                            auroral_maglat_deg=(1.0, 60.0), boom_torque_noise_Nm_rtHz=2e-5,
+                                            boom_torque_after_s=12.0),
               dipole_Am2=np.tile([0.5, -0.2, 1.0], (len(d["t_ns"]), 1)),
               # steps that are means of 1-4 samples (recon.blocks): R scaled per step
               r_scale=1.0 / np.random.default_rng(7).integers(1, 5, len(d["t_ns"])),
@@ -173,6 +175,37 @@ def test_compiled_matches_reference_path(gap):
     # released samples are used, untested: the CUSUM is 0 there and they never trip or gate
     assert np.all(a.used[rel]) and np.all(a.cusum_g[rel] == 0.0)
     assert not (a.tripped[rel] | a.gated[rel]).any()
+
+
+def test_boom_axis_torque_noise_applies_after_the_start_only():
+    """``boom_torque_noise_Nm_rtHz`` replaces the white torque PSD about the smallest-moment axis
+    only, and only ``boom_torque_after_s`` after the filter's start: the momentum-error variance
+    that one step adds about the boom axis is ``q dt`` with ``q`` the torque PSD (N^2 m^2 s)."""
+    inr = np.array([181.25, 181.78, 1.28])  # kg m^2, the boom along body z
+    o = mekf.EstimatorOptions(torque_noise_Nm_rtHz=7e-5, boom_torque_noise_Nm_rtHz=2e-5)
+    np.testing.assert_allclose(mekf._torque_psd(o, inr), [7e-5 ** 2, 7e-5 ** 2, 2e-5 ** 2], rtol=1e-15)
+    np.testing.assert_allclose(mekf._torque_psd(mekf.EstimatorOptions(torque_noise_Nm_rtHz=7e-5), inr),
+                               [7e-5 ** 2] * 3, rtol=1e-15)
+    w = mekf._converged_torque_weight.py_func
+    assert w(99.9, 100.0) == 0.0 and w(100.0, 100.0) == 1.0 and w(0.0, 0.0) == 1.0
+    # a free body at rest without the gravity-gradient torque and without measurements: P- - P+ of
+    # the momentum is the torque noise (nothing couples the attitude error into the momentum)
+    n = 40
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000_000
+    b = np.tile([2e4, 0.0, 3e4], (n, 1))
+    r = np.tile([7000.0, 0.0, 0.0], (n, 1))
+    kw = dict(q0=np.array([0.0, 0.0, 0.0, 1.0]), w0_body_rad_s=np.zeros(3), kind="free", noise_nT=1.0,
+              detector=DetectorOptions(enabled=False), usable=np.zeros(n, bool),
+              options=mekf.EstimatorOptions(torque_noise_Nm_rtHz=7e-5, boom_torque_noise_Nm_rtHz=2e-5,
+                                            boom_torque_after_s=20.0, field_error_states=False,
+                                            inertia_rel_sigma=0.0, dipole_states="off", inertia_state="off",
+                                            gravity_gradient=False))
+    fw = mekf.run_forward(t_ns, np.full((n, 3), np.nan), b, r, None, kw.pop("usable"), inr, **kw)
+    dq = fw.P_pred[1:, 3:6, 3:6] - fw.P_filt[:-1, 3:6, 3:6]  # N^2 m^2 s^2 added over 1 s
+    before, after = dq[:19], dq[21:]
+    np.testing.assert_allclose(np.diagonal(before, axis1=1, axis2=2), 7e-5 ** 2, rtol=1e-6)
+    np.testing.assert_allclose(np.diagonal(after, axis1=1, axis2=2)[:, :2], 7e-5 ** 2, rtol=1e-6)
+    np.testing.assert_allclose(np.diagonal(after, axis1=1, axis2=2)[:, 2], 2e-5 ** 2, rtol=1e-6)
 
 
 def test_released_samples_are_used_through_a_disturbance():

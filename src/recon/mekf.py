@@ -90,6 +90,12 @@ class EstimatorOptions:
     att_noise_rad_rtHz: float = 1e-6          # small stabilising noise on attitude
     torque_noise_Nm_rtHz: float = -1.0        # unmodelled input torques; < 0: auto (spinner 1e-4,
                                               # gravity_gradient 7e-5, else 1e-5)
+    boom_torque_noise_Nm_rtHz: float = -1.0   # the same about the smallest-moment (boom) axis; < 0: auto
+                                              # (gravity_gradient 2e-5: drag on a centre of pressure along the
+                                              # boom has no arm about it; others = torque_noise_Nm_rtHz)
+    boom_torque_after_s: float = -1.0         # ... used from this long after the filter's start (before it
+                                              # torque_noise_Nm_rtHz, while the start converges); < 0: auto
+                                              # (gravity_gradient 3000 s, others 0)
     inertia_noise_kgm2_rtHz: float = 0.0      # random-constant inertia (thesis eq. 7.7)
     inertia_rel_sigma: float = 0.02           # 1-sigma relative error of the nominal principal moments,
                                               # mapped to torque noise (thesis 5.4.2)
@@ -155,6 +161,12 @@ class EstimatorOptions:
                                               # quiet stretch this long after it begins, and keep the run that fits
                                               # the whole pass better (auto: gravity_gradient 1200 s, others 600 s;
                                               # 0: off; recon.pipeline.restart_after_divergence)
+    second_iteration: str = "auto"            # recon run: "on" re-estimates the pass once from the first estimate's
+                                              # smoothed state at its start also when the calibration refinement
+                                              # changes nothing (it always does when it adopts new offsets) and
+                                              # keeps it on the same residual test; "off"; "auto" (gravity_gradient
+                                              # and spinner on: the start of a pass converges again from the
+                                              # smoothed state, orsted seed 37 4.1 -> 0.6 deg; "free" off)
     pointer_start_field_deg: float = 20.0     # gravity_gradient: ... and also where the field is at least this far
                                               # from the vertical (the boom-up/down TRIAD yaw is ill-conditioned
                                               # near the pole; orsted seed 25 started 60 deg off in yaw)
@@ -212,6 +224,8 @@ class EstimatorOptions:
     def __post_init__(self) -> None:
         if self.inertia_state not in ("auto", "on", "off"):
             raise ValueError(f"inertia_state must be 'auto', 'on' or 'off', got {self.inertia_state!r}")
+        if self.second_iteration not in ("auto", "on", "off"):
+            raise ValueError(f"second_iteration must be 'auto', 'on' or 'off', got {self.second_iteration!r}")
         if self.dipole_states not in ("auto", "on", "off"):
             raise ValueError(f"dipole_states must be 'auto', 'on' or 'off', got {self.dipole_states!r}")
         for name in ("field_error_tau_s", "max_rot_per_substep_rad", "max_substep_s", "field_error_sigma_nT"):
@@ -228,7 +242,8 @@ class EstimatorOptions:
             raise ValueError(f"ref_white_rate_hz must be > 0 Hz, got {self.ref_white_rate_hz}")
         for name in ("att_noise_rad_rtHz", "inertia_noise_kgm2_rtHz", "ref_white_nT", "initial_auroral_sigma_nT",
                      "dipole_sigma_Am2", "dipole_noise_Am2_rtHz", "inertia_sigma_kgm2",
-                     "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg", "rate_sigma0_rad_s", "init_window_s",
+                     "inertia_reset_sigma_kgm2", "inertia_window_s", "inertia_rel_sigma", "inertia_noise_corr_s", "att_sigma0_deg",
+                     "rate_sigma0_rad_s", "init_window_s",
                      "linearisation_variance", "linearisation_cap_deg", "pointer_start_field_deg",
                      "mounting_sigma_deg", "block_max_s", "block_tol_nT", "field_error_sigma_max_nT",
                      "field_error_adapt_margin"):
@@ -250,6 +265,19 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
         # 0.81 / 1.61 / 0.90 deg).
         # Spinners 1e-4: their momentum carries the attitude, 1e-5 changed no freja seed
         kw["torque_noise_Nm_rtHz"] = {"spinner": 1e-4, "gravity_gradient": 7e-5}.get(kind, 1e-5)
+    if options.boom_torque_noise_Nm_rtHz < 0 and kind == "gravity_gradient":
+        # 2e-5 from 3000 s after the start, with the second iteration (2026-12-24, orsted 4 orbits
+        # at 1 Hz, seeds 1-30 / 31-60, against 7e-5 on every axis: pooled 0.93 -> 0.78 / 1.89 ->
+        # 1.45 deg, yaw over 2 deg on 0 -> 0 / 4 -> 1 seeds).  4e-5: 0.83 / 1.47; 1e-5 lost seed 58
+        # (10.8 deg, 92 % within 3 sigma); from the start, 2e-5 lost seed 42's first run.
+        kw["boom_torque_noise_Nm_rtHz"] = 2e-5
+    if options.boom_torque_after_s < 0:
+        kw["boom_torque_after_s"] = 3000.0 if kind == "gravity_gradient" else 0.0
+    if options.second_iteration == "auto":
+        # 2026-12-24, against off: orsted seeds 31-60 pooled 1.89 -> 1.58 deg (37: 4.1 -> 0.6);
+        # freja 1800 s seeds 13-24 pooled 0.68 -> 0.28 deg, worst seed within 3 sigma 1 -> 98 %;
+        # freja 600 s unchanged.  A tumbling body ("free") is not measured
+        kw["second_iteration"] = "on" if kind in ("gravity_gradient", "spinner") else "off"
     if options.outage_att_noise_rad_rtHz < 0:
         # pointers 1e-3 since the second pass finds whole current crossings by their sheet edges
         # (5e-3 before: with 600-800 s crossings excluded, 7 deg of attitude sigma at the resume let
@@ -350,6 +378,16 @@ def initial_auroral_variance_nT2(t_ns, b_ref_gcrs_nT, r_gcrs_km, opts: Estimator
     outside = np.flatnonzero((w < 0.5) | (t_s > opts.init_window_s))
     end = int(outside[0]) if outside.size else w.size
     out[:end] = w[:end] * opts.initial_auroral_sigma_nT**2
+    return out
+
+
+def _torque_psd(opts: EstimatorOptions, inertia: np.ndarray) -> np.ndarray:
+    """Per-axis PSD (N^2 m^2 s) of the white unmodelled torque: ``torque_noise_Nm_rtHz^2`` on
+    every body axis, ``boom_torque_noise_Nm_rtHz^2`` instead about the smallest-moment axis when
+    that is set (>= 0)."""
+    out = np.full(3, opts.torque_noise_Nm_rtHz ** 2)
+    if opts.boom_torque_noise_Nm_rtHz >= 0:
+        out[int(np.argmin(inertia))] = opts.boom_torque_noise_Nm_rtHz ** 2
     return out
 
 
@@ -484,6 +522,8 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         math.radians(opts.linearisation_cap_deg) ** 4,    # 33 its cap: the isotropic value at this sigma
         (white_reference_variance_nT2(opts, rate_hz) - opts.ref_white_nT ** 2) if kind == "spinner" else 0.0,  # 34 R above the per-sample
         # scatter (the rate-scaled white level): left out of the CUSUM's and the gate's innovation variance
+        *_torque_psd(opts, inertia),                      # 35-37 white torque PSD per body axis once converged
+        max(opts.boom_torque_after_s, 0.0),               # 38 ... from this long after the start
     ], dtype=np.float64)
     return p
 
@@ -558,6 +598,16 @@ def _kernel_order(layout):
     lay2[3] = im2
     lay2[4] = layout[4]
     return lay2, perm, m
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _converged_torque_weight(t_rel_s, after_s):
+    """Weight (0 or 1) of the converged per-axis torque PSD (``prm[35:38]``, e.g. a pointer's
+    boom axis) against ``torque_noise_Nm_rtHz^2``: 0 for the first ``after_s`` of filter time
+    ``t_rel_s``.  A filter still converging from a start tens of degrees off keeps the wider
+    torque noise its linearisation errors need (orsted seed 42: with the boom-axis value from the
+    start the first run lost the attitude)."""
+    return 0.0 if t_rel_s < after_s else 1.0
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -824,9 +874,10 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                 for i in range(3):
                     qc[i_e + i] = 2.0 * ve[k] / prm[5]
             qi0, qi1, qi2 = _inertia_torque_psd3(q, h, inertia, r_km[k - 1], use_gg, prm[22], prm[23], prm[26])
-            qc[3] = prm[1] + qi0 + prm[28]
-            qc[4] = prm[1] + qi1 + prm[29]
-            qc[5] = prm[1] + qi2 + prm[30]
+            wq = _converged_torque_weight(t_s[k - 1] - t_s[0], prm[38])
+            qc[3] = prm[1] + wq * (prm[35] - prm[1]) + qi0 + prm[28]
+            qc[4] = prm[1] + wq * (prm[36] - prm[1]) + qi1 + prm[29]
+            qc[5] = prm[1] + wq * (prm[37] - prm[1]) + qi2 + prm[30]
             # while the data are rejected the model alone carries the attitude: widen it
             qa = prm[0] + (prm[24] if rejecting or gap[k] else 0.0)
             if gap[k]:
@@ -1114,7 +1165,8 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                 qc[i_j] = prm[2] + jq[k]
             if i_e >= 0:
                 qc[i_e:i_e + 3] = 2.0 * ve[k] / prm[5]
-            qc[3:6] = prm[1] + nb_inertia_torque_psd.py_func(q, h, inertia, r_km[k - 1], prm[10] > 0.5, prm[22], prm[23],
+            wq = _converged_torque_weight.py_func(t_s[k - 1] - t_s[0], prm[38])
+            qc[3:6] = prm[1] + wq * (prm[35:38] - prm[1]) + nb_inertia_torque_psd.py_func(q, h, inertia, r_km[k - 1], prm[10] > 0.5, prm[22], prm[23],
                                                              prm[26]) + prm[28:31]
             qc[0:3] = prm[0] + (prm[24] if rejecting or gap[k] else 0.0)
             if gap[k]:
