@@ -75,12 +75,13 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
 
         def emit(self, record):
             msg = record.getMessage()
-            for v in ("adopted", "rejected"):
-                if msg.startswith(f"refined calibration {v}"):
-                    Refinement.verdict = v
-                    if isinstance(record.args, tuple) and len(record.args) >= 2:
-                        a, b = float(record.args[0]), float(record.args[1])
-                        Refinement.rms_nT = (a, b) if v == "adopted" else (b, a)
+            for what, tag in (("refined calibration", ""), ("second iteration", "iteration ")):
+                for v in ("adopted", "rejected"):
+                    if msg.startswith(what) and f" {v}: residual RMS" in msg:
+                        Refinement.verdict = tag + v
+                        if isinstance(record.args, tuple) and len(record.args) >= 2:
+                            a, b = float(record.args[0]), float(record.args[1])
+                            Refinement.rms_nT = (a, b) if v == "adopted" else (b, a)
 
     pipe_log = logging.getLogger("recon.pipeline")
     tally = Refinement(level=logging.INFO)
@@ -261,7 +262,9 @@ def report(scenario: str, rows: list[dict], failed: list[dict], show_seeds: bool
           f"{np.nanmax(fa):>9.3f}   target <= 0.02")
     verdicts = [r["refinement"] for r in rows]
     print(f"  calibration refinement: adopted on {verdicts.count('adopted')}, rejected on {verdicts.count('rejected')}, "
-          f"not re-estimated on {verdicts.count('none')} of {len(rows)} seeds")
+          f"not re-estimated on {verdicts.count('none')} of {len(rows)} seeds"
+          + (f"; second iteration (same calibration) adopted on {verdicts.count('iteration adopted')}, rejected on "
+             f"{verdicts.count('iteration rejected')}" if any(v.startswith("iteration") for v in verdicts) else ""))
     conv = [r["converged_after_s"] for r in rows]
     print(f"  forward filter converged (sigma < 2 deg, pipeline's own test): {sum(c is not None for c in conv)}"
           f"/{len(rows)}; median {np.median([c for c in conv if c is not None]) if any(c is not None for c in conv) else float('nan'):.0f} s")

@@ -732,6 +732,40 @@ def test_refined_calibration_kept_unless_its_fit_is_clearly_worse(pointer_pass, 
     assert ("within [calibration] refine_reject_ratio" in caplog.text) is (adopted and factor > 1)
 
 
+@pytest.mark.parametrize("setting", ["auto", "off"])
+def test_second_iteration_when_the_refinement_adopts_nothing(pointer_pass, tmp_path, setting, caplog):
+    """A pointer pass (``[estimator] second_iteration`` auto: on) is re-estimated once from the
+    first estimate's smoothed state at its start even when the calibration refinement adopts no
+    offset; the calibration stays the scalar one either way, and "off" runs one estimate."""
+    import recon.pipeline as pipeline
+
+    p = tmp_path / "pass"
+    shutil.copytree(pointer_pass, p)
+    if setting != "auto":
+        m = p / "mission.toml"
+        m.write_text(m.read_text() + f'\n[estimator]\nsecond_iteration = "{setting}"\n')
+    calls = []
+    real = pipeline.estimate_stage
+
+    def spy(*a, **k):
+        calls.append(k)
+        return real(*a, **k)
+
+    pipeline_log = logging.getLogger("recon.pipeline")
+    with pytest.MonkeyPatch.context() as mp, caplog.at_level(logging.INFO, logger=pipeline_log.name):
+        mp.setattr(pipeline, "estimate_stage", spy)
+        mp.setattr(pipeline, "merge_refinement", lambda scalar, vec: scalar)  # the refinement adopts nothing
+        res = pipeline.run_pass(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml", tmp_path / "out")
+    assert "attitude-dependent" not in json.loads(res.calibration_path.read_text())["kind"]
+    if setting == "off":
+        assert len(calls) == 1 and "second iteration" not in caplog.text
+        return
+    assert len(calls) == 2
+    assert calls[1]["q0"] is not None and calls[1]["exclude"] is not None  # from the first estimate's state and flags
+    assert "second iteration (same calibration) adopted" in caplog.text or \
+        "second iteration (same calibration) rejected" in caplog.text
+
+
 def test_refine_reject_ratio_must_be_positive():
     from recon.calibrate import CalibrationOptions
     from recon.errors import ConfigError

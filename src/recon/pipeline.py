@@ -843,6 +843,12 @@ def _stages(recipe) -> tuple[str, ...]:
     return tuple(recipe.stages) if recipe is not None else DEFAULT_STAGES
 
 
+# a re-estimate (refined calibration, second iteration) is kept only if it uses at least this
+# fraction of the first estimate's samples: its residual test compares the samples both used, and
+# one that tripped on most of the pass fits those few well (freja 600 s seed 22: 96 % flagged)
+REESTIMATE_MIN_USED = 0.9
+
+
 def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path, out_dir: str | Path, *,
              eop_path: str | Path | None = None, recipe=None, progress: ProgressFn | None = None,
              aem: bool = False, report: bool = False) -> PassResult:
@@ -885,6 +891,9 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                                  field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
         est = restart_after_divergence(inp, scalar, est, detect="detect" in stages, field_error_sigma_nT=sigma_e,
                                        reference_consider_nT=ref_c)
+    iterate = isinstance(est, Estimate) and resolve_options(
+        _options(EstimatorOptions, inp.mission, "estimator"), inp.mission.kind).second_iteration == "on"
+    merged = scalar
     if "refine_calibration" in stages:
         tick(3, "calibration refinement")
         if est.converged_ns is None:
@@ -896,41 +905,45 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
             if merged is scalar:
                 log.info("calibration refinement: no offset is better determined by the attitude-dependent fit "
                          "than by the scalar one; keeping the scalar calibration")
-            else:
-                # re-estimate with the refined calibration, starting from the converged state
-                # (the disturbance flags of the first estimate are kept: a calibration change of a
-                # fraction of a sigma does not move field-aligned currents)
-                k0 = est.start_index  # where the first estimate started (a quiet start inside the pass)
-                # the re-estimate overwrites the first one's covariance buffers (its products stay)
-                est, bufs = est.release_covariances()
-                est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
-                                      w0_body_rad_s=est.w_body_rad_s[k0],
-                                      exclude=est.disturbed if est.quiet_flagged is None
-                                      else est.disturbed | est.quiet_flagged,
-                                      release=est.released, quiet_flagged=est.quiet_flagged,
-                                      covariance_terms=False, q0_index=k0, buffers=bufs,
-                                      field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
-                both = est.used & est2.used
-                r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
-                ratio = _options(CalibrationOptions, inp.mission, "calibration").refine_reject_ratio
-                if est2.converged_ns is not None and r2 <= ratio * r1:
-                    log.info("refined calibration adopted: residual RMS %.2f -> %.2f nT on %d common samples%s",
-                             r1, r2, int(both.sum()),
-                             "" if r2 <= r1 else f" (higher, but within [calibration] refine_reject_ratio = {ratio:g}: "
-                             "the residual does not rank the two runs' attitudes this finely)")
-                    # the re-estimate restarts from the first one's converged state with a wide
-                    # covariance; when the attitude converged is the first estimate's answer
-                    conv = min(est.converged_ns, est2.converged_ns)
-                    note = (f"convergence reported from the first estimate: {(conv - int(inp.t_ns[0])) * 1e-9:.0f} s "
-                            "after the pass start (the re-estimate with the refined calibration starts from its "
-                            "converged state)")
-                    log.info(note)
-                    est, cal, first_conv = est2, merged, (conv, note)
-                else:
-                    log.warning("refined calibration rejected: residual RMS %.2f nT (refined) vs %.2f nT (scalar "
-                                "calibration) on %d common samples%s; keeping the scalar calibration", r2, r1,
-                                int(both.sum()), "" if est2.converged_ns is not None
-                                else " (the re-estimate did not converge)")
+    if est.converged_ns is not None and (merged is not scalar or iterate):
+        # re-estimate with the refined calibration (or, with [estimator] second_iteration, the same
+        # one), starting from the converged state (the disturbance flags of the first estimate are
+        # kept: a calibration change of a fraction of a sigma does not move field-aligned currents)
+        what = "refined calibration" if merged is not scalar else "second iteration (same calibration)"
+        k0 = est.start_index  # where the first estimate started (a quiet start inside the pass)
+        # the re-estimate overwrites the first one's covariance buffers (its products stay)
+        est, bufs = est.release_covariances()
+        est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
+                              w0_body_rad_s=est.w_body_rad_s[k0],
+                              exclude=est.disturbed if est.quiet_flagged is None
+                              else est.disturbed | est.quiet_flagged,
+                              release=est.released, quiet_flagged=est.quiet_flagged,
+                              covariance_terms=False, q0_index=k0, buffers=bufs,
+                              field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
+        both = est.used & est2.used
+        r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
+        ratio = _options(CalibrationOptions, inp.mission, "calibration").refine_reject_ratio
+        n1, n2 = int(est.used.sum()), int(est2.used.sum())
+        if est2.converged_ns is not None and r2 <= ratio * r1 and n2 >= REESTIMATE_MIN_USED * n1:
+            log.info(f"{what} adopted: residual RMS %.2f -> %.2f nT on %d common samples%s",
+                     r1, r2, int(both.sum()),
+                     "" if r2 <= r1 else f" (higher, but within [calibration] refine_reject_ratio = {ratio:g}: "
+                     "the residual does not rank the two runs' attitudes this finely)")
+            # the re-estimate restarts from the first one's converged state with a wide
+            # covariance; when the attitude converged is the first estimate's answer
+            conv = min(est.converged_ns, est2.converged_ns)
+            note = (f"convergence reported from the first estimate: {(conv - int(inp.t_ns[0])) * 1e-9:.0f} s "
+                    f"after the pass start (the re-estimate with the {what} starts from its "
+                    "converged state)")
+            log.info(note)
+            est, cal, first_conv = est2, merged, (conv, note)
+        else:
+            log.warning(f"{what} rejected: residual RMS %.2f nT (re-estimate) vs %.2f nT (first estimate) "
+                        "on %d common samples%s; keeping the first estimate%s", r2, r1,
+                        int(both.sum()), " (the re-estimate did not converge)" if est2.converged_ns is None
+                        else (f" (the re-estimate used {n2} samples, the first {n1})" if n2 < REESTIMATE_MIN_USED * n1
+                              else ""),
+                        " and the scalar calibration" if merged is not scalar else "")
     if isinstance(est, Estimate):  # the gyro path's GyroEstimate has no deferred terms
         est = est.with_covariance_terms()
     if first_conv is not None:  # (after the deferred terms: they rebuild the estimate)
