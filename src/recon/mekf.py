@@ -1166,8 +1166,9 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             if i_e >= 0:
                 qc[i_e:i_e + 3] = 2.0 * ve[k] / prm[5]
             wq = _converged_torque_weight.py_func(t_s[k - 1] - t_s[0], prm[38])
-            qc[3:6] = prm[1] + wq * (prm[35:38] - prm[1]) + nb_inertia_torque_psd.py_func(q, h, inertia, r_km[k - 1], prm[10] > 0.5, prm[22], prm[23],
-                                                             prm[26]) + prm[28:31]
+            qc[3:6] = (prm[1] + wq * (prm[35:38] - prm[1])
+                       + nb_inertia_torque_psd.py_func(q, h, inertia, r_km[k - 1], prm[10] > 0.5, prm[22], prm[23],
+                                                       prm[26]) + prm[28:31])
             qc[0:3] = prm[0] + (prm[24] if rejecting or gap[k] else 0.0)
             if gap[k]:
                 t_det0 = t_s[k]
