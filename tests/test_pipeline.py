@@ -766,6 +766,34 @@ def test_second_iteration_when_the_refinement_adopts_nothing(pointer_pass, tmp_p
         "second iteration (same calibration) rejected" in caplog.text
 
 
+def test_reestimate_that_drops_most_samples_is_rejected(pointer_pass, tmp_path, caplog):
+    """A re-estimate that uses fewer than ``REESTIMATE_MIN_USED`` (90 %) of the first estimate's
+    samples is not kept, however well it fits the few samples both used (a re-estimate that
+    tripped the test on most of the pass): here the re-estimate is made to use a third of them."""
+    import recon.pipeline as pipeline
+
+    p = tmp_path / "pass"
+    shutil.copytree(pointer_pass, p)
+    calls = []
+    real = pipeline.estimate_stage
+
+    def spy(*a, **k):
+        est = real(*a, **k)
+        if calls:
+            used = est.used & (np.arange(est.used.size) % 3 == 0)
+            est = dataclasses.replace(est, used=used, residual_body_nT=calls[0].residual_body_nT * 0.5)
+        calls.append(est)
+        return est
+
+    with pytest.MonkeyPatch.context() as mp, caplog.at_level(logging.INFO, logger="recon.pipeline"):
+        mp.setattr(pipeline, "estimate_stage", spy)
+        res = pipeline.run_pass(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml", tmp_path / "out")
+    assert len(calls) == 2
+    assert "the re-estimate used" in caplog.text and " rejected: residual RMS" in caplog.text
+    assert "attitude-dependent" not in json.loads(res.calibration_path.read_text())["kind"]
+    assert res.summary["fraction_used"] == pytest.approx(float(calls[0].used.mean()), rel=1e-12)  # the first kept
+
+
 def test_refine_reject_ratio_must_be_positive():
     from recon.calibrate import CalibrationOptions
     from recon.errors import ConfigError

@@ -905,7 +905,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
             if merged is scalar:
                 log.info("calibration refinement: no offset is better determined by the attitude-dependent fit "
                          "than by the scalar one; keeping the scalar calibration")
-    if est.converged_ns is not None and (merged is not scalar or iterate):
+    if (merged is not scalar or iterate) and est.converged_ns is not None:
         # re-estimate with the refined calibration (or, with [estimator] second_iteration, the same
         # one), starting from the converged state (the disturbance flags of the first estimate are
         # kept: a calibration change of a fraction of a sigma does not move field-aligned currents)
