@@ -933,8 +933,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
             # covariance; when the attitude converged is the first estimate's answer
             conv = min(est.converged_ns, est2.converged_ns)
             note = (f"convergence reported from the first estimate: {(conv - int(inp.t_ns[0])) * 1e-9:.0f} s "
-                    f"after the pass start (the re-estimate with the {what} starts from its "
-                    "converged state)")
+                    f"after the pass start (the re-estimate{' with the refined calibration' if merged is not scalar else ''} "
+                    "starts from its converged state)")
             log.info(note)
             est, cal, first_conv = est2, merged, (conv, note)
         else:
