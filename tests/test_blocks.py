@@ -154,7 +154,7 @@ def test_block_means_stay_honest_at_every_sample(pointer_pass):
     assert np.all((ratio > 0.9) & (ratio < 1.6)), ratio
     # residuals are measured minus model at each sample's own time, not a block's: their sample-to-
     # sample scatter is the every-sample run's within 10 % (a block's residual repeated over its 4
-    # samples would cut it to about a quarter).  Not their RMS: that follows the attitude, which the blocks make
+    # samples would cut it to about half).  Not their RMS: that follows the attitude, which the blocks make
     # worse (2026-12-24, torque noise 7e-5: 4.81 vs 3.82 nT; scatter 1.539 vs 1.531 nT)
     res = lambda df: df[["res_x_nT", "res_y_nT", "res_z_nT"]].to_numpy()
     both = a["used"].to_numpy() & b["used"].to_numpy()

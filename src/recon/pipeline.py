@@ -105,6 +105,11 @@ def _options(cls, mission: Mission, section: str):
     return options_from_mapping(cls, mission.section(section), section)
 
 
+def _estimator_options(mission: Mission) -> EstimatorOptions:
+    """The mission's ``[estimator]`` section with its auto values resolved for its kind."""
+    return resolve_options(_options(EstimatorOptions, mission, "estimator"), mission.kind)
+
+
 def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path | Mission, *,
             eop_path: str | Path | None = None, recipe=None) -> PassInputs:
     """Ingest, orbit, reference field and eclipse for one pass (stages 1-2)."""
@@ -527,7 +532,7 @@ def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *
     logged.  Not with a ``[prior]`` attitude, block means, or ``restart_quiet_s = 0``.  ``est``'s
     covariance buffers are reused (its products stay valid).  Covariance terms deferred."""
     m = inp.mission
-    opt = resolve_options(_options(EstimatorOptions, m, "estimator"), m.kind)
+    opt = _estimator_options(m)
     bad = sorted(e.start_ns for e in est.events if e.kind in ("divergence", "resume"))
     if (not bad or opt.restart_quiet_s <= 0 or _options(PriorOptions, m, "prior").has_attitude
             or block_plan(inp, opt, inp.usable) is not None):
@@ -572,7 +577,7 @@ def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
     spinner's vector residuals that carry its spin-phase error) exceeds
     ``reference_consider_trigger_nT``: the reference is then worse than the field-error states
     model, and a spinner's axis, fitted to it, is off by more than its filter sigma says."""
-    opt = resolve_options(_options(EstimatorOptions, inp.mission, "estimator"), inp.mission.kind)
+    opt = _estimator_options(inp.mission)
     if opt.reference_consider_nT > 0:
         return float(opt.reference_consider_nT)
     c = float(scalar.residual_rms_after_nT)
@@ -592,7 +597,7 @@ def field_error_check(inp: PassInputs, est: Estimate) -> float | None:
     (:func:`recon.mekf.adapt_field_error_sigma`; logged), else None.  "Outside": geomagnetic
     latitude 5 deg below the zone's lower edge, so field-aligned currents the detector missed do
     not count as reference-field error."""
-    opt = resolve_options(_options(EstimatorOptions, inp.mission, "estimator"), inp.mission.kind)
+    opt = _estimator_options(inp.mission)
     quiet = est.used & ~est.disturbed & (np.abs(geomagnetic_latitude_deg(inp)) < opt.auroral_maglat_deg[0] - 5.0)
     sigma, r = adapt_field_error_sigma(est.residual_body_nT, quiet, opt)
     if sigma is not None:
@@ -891,8 +896,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                                  field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
         est = restart_after_divergence(inp, scalar, est, detect="detect" in stages, field_error_sigma_nT=sigma_e,
                                        reference_consider_nT=ref_c)
-    iterate = isinstance(est, Estimate) and resolve_options(
-        _options(EstimatorOptions, inp.mission, "estimator"), inp.mission.kind).second_iteration == "on"
+    iterate = isinstance(est, Estimate) and _estimator_options(inp.mission).second_iteration == "on"
     merged = scalar
     if "refine_calibration" in stages:
         tick(3, "calibration refinement")
@@ -938,11 +942,10 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
             log.info(note)
             est, cal, first_conv = est2, merged, (conv, note)
         else:
+            why = (" (the re-estimate did not converge)" if est2.converged_ns is None
+                   else f" (the re-estimate used {n2} samples, the first {n1})" if n2 < REESTIMATE_MIN_USED * n1 else "")
             log.warning(f"{what} rejected: residual RMS %.2f nT (re-estimate) vs %.2f nT (first estimate) "
-                        "on %d common samples%s; keeping the first estimate%s", r2, r1,
-                        int(both.sum()), " (the re-estimate did not converge)" if est2.converged_ns is None
-                        else (f" (the re-estimate used {n2} samples, the first {n1})" if n2 < REESTIMATE_MIN_USED * n1
-                              else ""),
+                        "on %d common samples%s; keeping the first estimate%s", r2, r1, int(both.sum()), why,
                         " and the scalar calibration" if merged is not scalar else "")
     if isinstance(est, Estimate):  # the gyro path's GyroEstimate has no deferred terms
         est = est.with_covariance_terms()
