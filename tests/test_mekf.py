@@ -550,7 +550,8 @@ def test_smoother_filter_split_leaves_a_consistent_pair_alone():
     q_s = quat_multiply(q_f, rotvec_to_quat(d))
     out, k = mekf.smoother_filter_split(q_f, P_f, q_s, P_s)
     assert k <= 0.01 * n  # expected ~0.0027 n, chi-square(3) beyond 14.16
-    m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(P_f[0]), d)
+    S = P_f[0] - P_s[0] + mekf.SPLIT_FLOOR * P_f[0]
+    m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(S), d)
     np.testing.assert_array_equal(np.any(out != P_s, axis=(1, 2)), m2 > mekf.SPLIT_CHI2)
 
 
@@ -568,6 +569,54 @@ def test_smoother_filter_split_covers_a_smoother_gone_wrong():
     assert k == 1
     np.testing.assert_allclose(out[0], P_s[0] + np.outer(d[0], d[0]), rtol=1e-9)
     assert float(d[0] @ np.linalg.solve(out[0], d[0])) < 1.0
+
+
+def test_smoother_filter_split_tests_against_what_the_smoother_added():
+    """Where the smoother adds little (``P_s = 0.95 P_f``), a smoothed phase 2 filtered sigmas
+    (0.2 deg at 0.1 deg) from the filtered one is a model failure: with a right model ``d`` has
+    covariance ``P_f - P_s``, and 2 sigma of ``P_f`` is 8.9 sigma of that (freja 1800 s seed 17
+    before an eclipse entry).  A test against ``P_f`` alone (chi-square 4 < 14.16) let it pass."""
+    q_f = np.array([[0.0, 0.0, 0.0, 1.0]])
+    P_f = np.eye(3)[None] * math.radians(0.1) ** 2
+    P_s = 0.95 * P_f
+    d = np.array([[0.0, 0.0, math.radians(0.2)]])
+    assert float(d[0] @ np.linalg.solve(P_f[0], d[0])) < mekf.SPLIT_CHI2  # the old test's verdict
+    out, k = mekf.smoother_filter_split(q_f, P_f, quat_multiply(q_f, rotvec_to_quat(d)), P_s)
+    assert k == 1
+    np.testing.assert_allclose(out[0], P_s[0] + np.outer(d[0], d[0]), rtol=1e-9)
+    # half a sigma of P_f - P_s there is no failure
+    d_ok = d * 0.5 * math.sqrt(0.05) / 2.0
+    _, k_ok = mekf.smoother_filter_split(q_f, P_f, quat_multiply(q_f, rotvec_to_quat(d_ok)), P_s)
+    assert k_ok == 0
+
+
+def test_spinner_second_pass_anomaly_takes_out_the_smoothed_field_error():
+    """A spinner (1 rad/s about body z) in a fixed GCRS field with an 80 nT reference error
+    perpendicular to it, which the smoother's field-error states estimated.  In the body frame
+    that error turns at the spin rate, so the 300 s high-pass of the residual against the attitude
+    alone keeps all of it (80 nT: above a 30 nT floor, a false alarm on quiet data); against the
+    attitude and field-error states nothing is left (< 1e-6 nT), while a 10 s, 150 nT current the
+    states did not absorb still reads 150 nT +- 5 %.  A pointer's anomaly stays on the residual
+    against the attitude alone (its body frame turns once an orbit)."""
+    n = 2400
+    t = np.arange(n, dtype=np.int64) * 250_000_000  # 4 Hz, 600 s
+    ang = 1.0 * (t * 1e-9)
+    q = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], axis=1)
+    b = np.tile([0.0, 20000.0, 30000.0], (n, 1))
+    e = np.tile([80.0, 0.0, 0.0], (n, 1))  # perpendicular to b
+    cur = np.zeros((n, 3))
+    cur[1200:1240] = [0.0, 150.0 * 0.8320503, -150.0 * 0.5547002]  # 10 s, perpendicular to b and e
+    z = quat_rotate(quat_conj(q), b + e + cur)
+    use = np.ones(n, bool)
+    fe = e.copy()
+    an_s, res, res_e, bmod = mekf.second_pass_anomaly_nT(t, z, b, use, q, fe, "spinner", 300.0)
+    an_p, *_ = mekf.second_pass_anomaly_nT(t, z, b, use, q, fe, "gravity_gradient", 300.0)
+    quiet = np.r_[0:560, 1880:n]  # beyond the high-pass window (150 s a side) of the current
+    assert an_s[quiet].max() < 1e-6
+    assert an_p[quiet].min() > 75.0
+    np.testing.assert_allclose(an_s[1200:1240], 150.0, rtol=0.05)
+    np.testing.assert_allclose(np.linalg.norm(res_e[quiet], axis=1), 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(res[quiet], axis=1), 80.0, rtol=1e-9)
 
 
 def test_mahalanobis3_matches_a_pseudo_inverse_also_where_singular():

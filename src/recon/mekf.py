@@ -1584,6 +1584,8 @@ def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_
 
 # chi-square(3) 99.73 % point (the 3-sigma probability of one Gaussian coordinate)
 SPLIT_CHI2 = 14.16
+# ... of d against P_f - P_s + SPLIT_FLOOR P_f (smoother_filter_split): a floor where P_s ~ P_f
+SPLIT_FLOOR = 0.01
 
 
 def _mahalanobis3(S: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -1612,15 +1614,20 @@ def smoother_filter_split(q_filt: np.ndarray, P_filt_att: np.ndarray, q_smooth: 
                           P_smooth_att: np.ndarray) -> tuple[np.ndarray, int]:
     """Consistency of the smoothed with the filtered attitude, and the covariance that covers a
     failure.  With a right model the smoothed-minus-filtered error ``d = rotvec(q_f^-1 q_s)`` (body,
-    rad) has covariance ``P_f - P_s <= P_f``, so ``d^T P_f^-1 d`` beyond the chi-square(3) 99.73 %
-    point (:data:`SPLIT_CHI2`) says the model is wrong there (measured: freja 1800 s seed 10, a
-    rate the smoother bent by 80 urad/s before an eclipse exit put the phase 0.75 deg off at a
-    0.10 deg sigma, while the filter was right to 0.03 deg).  At those samples ``d d^T`` is added
+    rad) has covariance ``P_f - P_s``, so ``d^T (P_f - P_s + f P_f)^-1 d`` beyond the chi-square(3)
+    99.73 % point (:data:`SPLIT_CHI2`; ``f`` = :data:`SPLIT_FLOOR` where the smoother adds almost
+    nothing) says the model is wrong there (measured: freja 1800 s seed 10, a rate the smoother bent
+    by 80 urad/s before an eclipse exit put the phase 0.75 deg off at a 0.10 deg sigma, while the
+    filter was right to 0.03 deg).  Against ``P_f`` alone (before 2026-12-24) a smoother that moved
+    far where it adds little went unnoticed: freja 1800 s seed 17, the phase 0.16-0.36 deg off at
+    a 0.05-0.14 deg sigma before an eclipse entry, 1.6-2.5 filtered sigmas from a filter right to
+    0.05 deg (83 % within 3 sigma; 96 % with this test).  At those samples ``d d^T`` is added
     to the smoothed attitude covariance (the second moment of the two estimates about the
     smoothed one, as for the hypothesis mixture).  ``q_* (N,4)``, ``P_*_att (N,3,3)`` rad^2.
     Returns ``(covariance (N,3,3), number of samples changed)``."""
     d = quat_to_rotvec(quat_multiply(quat_conj(np.asarray(q_filt, float)), np.asarray(q_smooth, float)))
-    P = np.ascontiguousarray(P_filt_att, float)  # once: it is usually a strided view of (N, n, n)
+    P_f = np.ascontiguousarray(P_filt_att, float)  # once: it is usually a strided view of (N, n, n)
+    P = (1.0 + SPLIT_FLOOR) * P_f - np.asarray(P_smooth_att, float)
     ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(P.reshape(-1, 9)), axis=1)
     if ok.all():
         m2 = _mahalanobis3(0.5 * (P + np.swapaxes(P, 1, 2)), d)
@@ -1697,6 +1704,30 @@ def perpendicular_attitude_variance_nT2(P_att_rad2: np.ndarray, b_body_nT: np.nd
     return np.maximum(bn2 * np.trace(P, axis1=1, axis2=2) - np.einsum("ni,nij,nj->n", b, P, b), 0.0)
 
 
+def second_pass_anomaly_nT(t_ns, z_body_nT, b_ref_gcrs_nT, use, q_gcrs_from_body, field_error_gcrs_nT, kind: str,
+                           window_s: float) -> tuple:
+    """The second pass's anomaly: ``(an (N,), res (N,3), res_e (N,3), b_model (N,3))``, nT, body.
+
+    ``res = z - A^T b_ref`` against the smoothed attitude ``A`` (``q_gcrs_from_body (N,4)``),
+    ``res_e = z - A^T (b_ref + e)`` against the smoothed attitude and field-error states ``e
+    (N,3)`` GCRS, ``b_model = A^T b_ref``; ``an`` the magnitude of the high-passed part of one of
+    them perpendicular to the field (:func:`recon.detect.perpendicular_anomaly_nT`, ``window_s``)
+    over the ``use (N,)`` samples.  A pointer's is of ``res``: it turns once an orbit, so a slow
+    reference error is slow in its body frame too and the high-pass removes it.  A spinner's is of
+    ``res_e``: a reference error slow in GCRS turns at the spin rate in the body frame and passes
+    the high-pass, so the error the smoother estimated is taken out first (freja 600 s seed 22: the
+    field within 5-10 deg of the spin axis at the start, phase and field error hard to tell apart,
+    80-100 nT of smoothed field error against an 85 nT limit flagged the first 62 quiet seconds;
+    the re-run without them ended 2.3 deg off, 32 % within 3 sigma; with ``res_e`` 0.49 deg, 100 %)."""
+    q_c = quat_conj(np.asarray(q_gcrs_from_body, float))
+    b_model = quat_rotate(q_c, b_ref_gcrs_nT)
+    res = z_body_nT - b_model
+    res_e = z_body_nT - quat_rotate(q_c, np.asarray(b_ref_gcrs_nT, float) + field_error_gcrs_nT)
+    x = res_e if kind == "spinner" else res
+    an = _detect.perpendicular_anomaly_nT(t_ns, np.where(np.asarray(use, bool)[:, None], x, np.nan), b_model, window_s)
+    return an, res, res_e, b_model
+
+
 def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None, r_scale=None, rate_hz=None,
                        kind="free", backward=None):
     """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
@@ -1719,9 +1750,8 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
     weight (freja 1800 s seed 10: 0.127 -> 0.180 deg and 83 % within 3 sigma when they were
     released); where the re-run does not use them, they are not reported disturbed."""
     rs = np.ones(t.size) if r_scale is None else np.asarray(r_scale, float)
-    bmod = quat_rotate(quat_conj(sm.q_gcrs_from_body), bref)
-    res = z - bmod
-    an = _detect.perpendicular_anomaly_nT(t, np.where(use[:, None], res, np.nan), bmod, detector.anomaly_window_s)
+    an, res, res_e, bmod = second_pass_anomaly_nT(t, z, bref, use, sm.q_gcrs_from_body, sm.field_error_gcrs_nT, kind,
+                                                  detector.anomaly_window_s)
     # expected scatter of the high-passed perpendicular residual: sensor + white reference error
     # (two perpendicular components) and the smoothed attitude error's part perpendicular to the
     # field, var(dtheta x b) summed over both = |b|^2 (tr P - u^T P u), u = b/|b|: a rotation about
@@ -1761,7 +1791,6 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         # smoothed attitude is uncertain the limit is large and a current fits it (freja 600 s seed
         # 16: 124 nT at the pass start).  After a long crossing the forward state (a spinner's held
         # axis) can stay off and keep the test tripped for minutes (freja 1800 s seed 6: 250 s)
-        res_e = z - quat_rotate(quat_conj(sm.q_gcrs_from_body), bref + sm.field_error_gcrs_nT)
         perp = np.linalg.norm(_detect.perpendicular_part_nT(res_e, bmod), axis=1)
         loud = hit | ~(perp <= detector.release_floor_nT)
         released = _detect.run_tails(cus, _detect.dilate(t, loud, detector.dilate_s)) & use
@@ -2546,8 +2575,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     cov_s, n_split = smoother_filter_split(fw.q_filt, fw.P_filt[:, 0:3, 0:3], q_s, cov_s)
     if n_split:
         sig_s = np.degrees(np.sqrt(np.maximum(np.stack([cov_s[:, i, i] for i in range(3)], 1), 0.0)))
-        msgs.append(f"WARNING: at {n_split} samples the smoothed attitude lies beyond the 3-sigma ellipsoid of the "
-                    "filtered one (a model mismatch, e.g. an inertia change the random walk follows poorly): their "
+        msgs.append(f"WARNING: at {n_split} samples the smoothed attitude lies further from the filtered one than "
+                    "their covariances allow (3 sigma; a model mismatch, e.g. an inertia change the random walk follows poorly): their "
                     "difference is added to the reported covariance")
     lost = ~(np.all(np.isfinite(q_s), axis=1) & np.all(np.isfinite(sig_s), axis=1) & np.all(np.isfinite(w_s), axis=1))
     if lost.any():
