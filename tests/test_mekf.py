@@ -619,6 +619,40 @@ def test_spinner_second_pass_anomaly_takes_out_the_smoothed_field_error():
     np.testing.assert_allclose(np.linalg.norm(res[quiet], axis=1), 80.0, rtol=1e-9)
 
 
+def test_spinner_sheet_edges_are_found_in_gcrs():
+    """``[detector] step_edges`` on a spinner (1 rad/s, 4 Hz, 600 s, all of it in the auroral
+    zone): a 300 nT current from 250 to 350 s with sharp edges, on top of an 80 nT reference error
+    fixed in GCRS.  In GCRS the error is constant and the current a plateau: its crossing is flagged
+    from edge to edge and no quiet sample is (the step statistic removes a constant).  In the
+    body frame (a pointer's, ``kind="free"`` here) both turn at the spin rate and the 10 s window
+    means of that rotating structure read as steps on quiet samples too (the reason step edges are
+    off by default for spinners)."""
+    from types import SimpleNamespace
+
+    n = 2400
+    t = np.arange(n, dtype=np.int64) * 250_000_000
+    ts = t * 1e-9
+    ang = 1.0 * ts
+    q = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], axis=1)
+    b = np.tile([0.0, 20000.0, 30000.0], (n, 1))
+    e = np.tile([80.0, 0.0, 0.0], (n, 1))
+    cur = np.zeros((n, 3))
+    inside = (ts >= 250.0) & (ts < 350.0)
+    cur[inside] = [0.0, 300.0 * 0.8320503, -300.0 * 0.5547002]
+    z = quat_rotate(quat_conj(q), b + e + cur)
+    use = np.ones(n, bool)
+    det = DetectorOptions(step_edges="on", release_quiet="off")
+    fw = SimpleNamespace(cusum_g=np.zeros((n, 3)), tripped=np.zeros(n, bool))
+    sm = SimpleNamespace(q_gcrs_from_body=q, field_error_gcrs_nT=np.zeros((n, 3)), P=np.zeros((n, 13, 13)))
+    opts = mekf.resolve_options(mekf.EstimatorOptions(), "spinner")
+    quiet = (ts < 100.0) | (ts > 500.0)  # beyond the anomaly test's 150 s half-window
+    f_s, _, _ = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool), kind="spinner")
+    f_b, _, _ = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool), kind="free")
+    assert f_s[inside].all()
+    assert not f_s[quiet].any()
+    assert f_b[quiet].mean() > 0.2
+
+
 def test_mahalanobis3_matches_a_pseudo_inverse_also_where_singular():
     """The closed-form 3x3 ``d^T S^-1 d`` against numpy's SVD pseudo-inverse (independent path),
     on well-conditioned covariances of 1e-6..1 rad^2 and on rank-2 ones (a direction the filter

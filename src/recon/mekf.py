@@ -1766,7 +1766,10 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         if (b - a) * 1e-9 > detector.max_outage_s:
             flagged[(t >= a) & (t <= b)] = False
     if zone is not None and np.any(zone):
-        perp = _detect.perpendicular_part_nT(res, bmod)
+        # a spinner's in GCRS: there a slow field or phase error is slow, a sheet edge a step; in its
+        # body frame both turn at the spin rate and the window means read that structure as steps
+        perp = (_detect.perpendicular_part_nT(quat_rotate(sm.q_gcrs_from_body, res), bref) if kind == "spinner"
+                else _detect.perpendicular_part_nT(res, bmod))
         dt = max(abs(float(np.median(np.diff(t))) * 1e-9), 1e-9) if t.size > 1 else 1.0
         # at least 3 samples a side at 1 Hz; 2 when a window holds only 2-3 steps (block means)
         step = _detect.step_statistic_nT(t, perp, use, detector.step_window_s,
