@@ -92,9 +92,11 @@ class DetectorOptions:
                                    # after a current while the pulled phase recovers (freja 1800 s, 12 seeds:
                                    # false alarms 4.3 -> 1.4 %, the attitude unchanged)
     step_edges: str = "auto"       # second pass: find whole current crossings by their sheet edges:
-                                   # "on" | "off" | "auto" (gravity-gradient pointers: a spinner's
-                                   # residual has structure at the spin period that reads as steps,
-                                   # freja 600 s false alarms 1.4 -> 11.5 %)
+                                   # "on" | "off" | "auto" (gravity-gradient pointers). A spinner's
+                                   # are looked for in GCRS (its body-frame residual turns at the spin
+                                   # rate: freja 600 s false alarms 1.4 -> 11.5 % there); "on" meets 90 %
+                                   # detection on freja but whole crossings without data cost spin phase
+                                   # (12 x 1800 s median 0.120 -> 0.172 deg; docs/validation.md)
     step_window_s: float = 10.0    # ... edges as steps of the perpendicular residual between the
                                    # means of this many seconds before and after a sample, inside the
                                    # auroral zone
