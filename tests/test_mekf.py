@@ -574,8 +574,8 @@ def test_smoother_filter_split_covers_a_smoother_gone_wrong():
 def test_smoother_filter_split_tests_against_what_the_smoother_added():
     """Where the smoother adds little (``P_s = 0.95 P_f``), a smoothed phase 2 filtered sigmas
     (0.2 deg at 0.1 deg) from the filtered one is a model failure: with a right model ``d`` has
-    covariance ``P_f - P_s``, and 2 sigma of ``P_f`` is 8.9 sigma of that (freja 1800 s seed 17
-    before an eclipse entry).  A test against ``P_f`` alone (chi-square 4 < 14.16) let it pass."""
+    covariance ``P_f - P_s``, and 2 sigma of ``P_f`` is 8.9 sigma of that (8.2 with the 1 % floor;
+    freja 1800 s seed 17 before an eclipse entry).  A test against ``P_f`` alone (chi-square 4 < 14.16) let it pass."""
     q_f = np.array([[0.0, 0.0, 0.0, 1.0]])
     P_f = np.eye(3)[None] * math.radians(0.1) ** 2
     P_s = 0.95 * P_f
@@ -620,13 +620,14 @@ def test_spinner_second_pass_anomaly_takes_out_the_smoothed_field_error():
 
 
 def test_spinner_sheet_edges_are_found_in_gcrs():
-    """``[detector] step_edges`` on a spinner (1 rad/s, 4 Hz, 600 s, all of it in the auroral
-    zone): a 300 nT current from 250 to 350 s with sharp edges, on top of an 80 nT reference error
-    fixed in GCRS.  In GCRS the error is constant and the current a plateau: its crossing is flagged
-    from edge to edge and no quiet sample is (the step statistic removes a constant).  In the
-    body frame (a pointer's, ``kind="free"`` here) both turn at the spin rate and the 10 s window
-    means of that rotating structure read as steps on quiet samples too (the reason step edges are
-    off by default for spinners)."""
+    """The sheet-edge search (``[detector] step_edges``: the caller passes the auroral ``zone``; the
+    anomaly test is turned off here, so only steps flag) on a spinner (1 rad/s, 4 Hz, 600 s, all
+    of it in the zone): a 300 nT current from 250 to 350 s with sharp edges, on top of an 80 nT
+    reference error fixed in GCRS.  In GCRS the error is constant and the current a plateau: the
+    crossing is flagged from edge to edge and no quiet sample is (the step statistic removes a
+    constant).  In the body frame (a pointer's, ``kind="free"`` here) both turn at the spin rate
+    and the 10 s window means of that rotating structure read as steps on most quiet samples (the
+    reason step edges are off by default for spinners)."""
     from types import SimpleNamespace
 
     n = 2400
@@ -641,16 +642,16 @@ def test_spinner_sheet_edges_are_found_in_gcrs():
     cur[inside] = [0.0, 300.0 * 0.8320503, -300.0 * 0.5547002]
     z = quat_rotate(quat_conj(q), b + e + cur)
     use = np.ones(n, bool)
-    det = DetectorOptions(step_edges="on", release_quiet="off")
+    det = DetectorOptions(step_edges="on", release_quiet="off", anomaly_floor_nT=1e9)
     fw = SimpleNamespace(cusum_g=np.zeros((n, 3)), tripped=np.zeros(n, bool))
     sm = SimpleNamespace(q_gcrs_from_body=q, field_error_gcrs_nT=np.zeros((n, 3)), P=np.zeros((n, 13, 13)))
     opts = mekf.resolve_options(mekf.EstimatorOptions(), "spinner")
-    quiet = (ts < 100.0) | (ts > 500.0)  # beyond the anomaly test's 150 s half-window
+    quiet = (ts < 100.0) | (ts > 500.0)
     f_s, _, _ = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool), kind="spinner")
     f_b, _, _ = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool), kind="free")
     assert f_s[inside].all()
     assert not f_s[quiet].any()
-    assert f_b[quiet].mean() > 0.2
+    assert f_b[quiet].mean() > 0.5
 
 
 def test_mahalanobis3_matches_a_pseudo_inverse_also_where_singular():

@@ -1730,11 +1730,12 @@ def second_pass_anomaly_nT(t_ns, z_body_nT, b_ref_gcrs_nT, use, q_gcrs_from_body
 
 def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zone=None, r_scale=None, rate_hz=None,
                        kind="free", backward=None):
-    """Anomalies against the smoothed attitude (perpendicular, high-passed) and CUSUM runs
+    """Anomalies against the smoothed attitude (perpendicular, high-passed; a spinner's against the
+    smoothed attitude and field-error states: :func:`second_pass_anomaly_nT`) and CUSUM runs
     extended to their change points; stretches longer than ``max_outage_s`` are not excluded (a
     first pass that lost lock is no basis for excluding data).  Then, inside ``zone (N,)`` (the
     auroral zone), crossings found by their current-sheet edges (:func:`recon.detect.step_crossings`
-    on the perpendicular residual): bounded by the edges seen, they may be longer.
+    on the perpendicular residual, a spinner's in GCRS): bounded by the edges seen, they may be longer.
     ``r_scale (N,)``/``rate_hz``: as in :func:`run_forward` (steps that are means of samples).
     Returns ``(flagged, released, quiet) (N,)`` bool: ``released`` the samples of this run's alarms
     (CUSUM runs) that the smoothed state explains: the tail of each run after its last sample with
@@ -2579,8 +2580,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     if n_split:
         sig_s = np.degrees(np.sqrt(np.maximum(np.stack([cov_s[:, i, i] for i in range(3)], 1), 0.0)))
         msgs.append(f"WARNING: at {n_split} samples the smoothed attitude lies further from the filtered one than "
-                    "their covariances allow (3 sigma; a model mismatch, e.g. an inertia change the random walk follows poorly): their "
-                    "difference is added to the reported covariance")
+                    "their covariances allow (3 sigma; a model mismatch, e.g. an inertia change the random walk "
+                    "follows poorly): their difference is added to the reported covariance")
     lost = ~(np.all(np.isfinite(q_s), axis=1) & np.all(np.isfinite(sig_s), axis=1) & np.all(np.isfinite(w_s), axis=1))
     if lost.any():
         # a numerical failure at some samples is a flag, not NaN in the product: the filtered
