@@ -1620,8 +1620,9 @@ def smoother_filter_split(q_filt: np.ndarray, P_filt_att: np.ndarray, q_smooth: 
     by 80 urad/s before an eclipse exit put the phase 0.75 deg off at a 0.10 deg sigma, while the
     filter was right to 0.03 deg).  Against ``P_f`` alone (before 2026-12-24) a smoother that moved
     far where it adds little went unnoticed: freja 1800 s seed 17, the phase 0.16-0.36 deg off at
-    a 0.05-0.14 deg sigma before an eclipse entry, 1.6-2.5 filtered sigmas from a filter right to
-    0.05 deg (83 % within 3 sigma; 96 % with this test).  At those samples ``d d^T`` is added
+    a 0.05-0.14 deg sigma before an eclipse entry, from a filter right to 0.05 deg: a Mahalanobis
+    distance of 2.0-3.6 against ``P_f``, 4.4-10.3 against ``P_f - P_s`` (medians per 100 s; 83 %
+    within 3 sigma before, 96 % with this test).  At those samples ``d d^T`` is added
     to the smoothed attitude covariance (the second moment of the two estimates about the
     smoothed one, as for the hypothesis mixture).  ``q_* (N,4)``, ``P_*_att (N,3,3)`` rad^2.
     Returns ``(covariance (N,3,3), number of samples changed)``."""
