@@ -123,9 +123,12 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     est = (kept[-1] if kept else captured[-1]).with_covariance_terms()
     # the reported attitude covariance (smoothed block + hypothesis-mixture and consider terms)
     P = np.asarray(est.attitude_cov_rad2 if est.attitude_cov_rad2 is not None else est.smoothed.P[:, :3, :3])
-    # a covariance block that is not finite and positive definite gives no NEES (counted)
+    # a covariance block that is not finite and positive definite gives no NEES (counted); positive
+    # relative to its largest eigenvalue (an eigenvalue of 1e-300 still made solve() raise: freja
+    # 1800 s with --detector deweight_factor=400)
     pd = np.all(np.isfinite(P.reshape(len(P), -1)), axis=1)
-    pd[pd] = np.linalg.eigvalsh(P[pd]).min(axis=1) > 0
+    ev = np.linalg.eigvalsh(P[pd])
+    pd[pd] = ev.min(axis=1) > 1e-12 * np.maximum(ev.max(axis=1), 1e-300)
     nees_full = np.full(len(P), np.nan)
     nees_full[pd] = np.einsum("ni,ni->n", e[pd], np.linalg.solve(P[pd], e[pd][:, :, None])[:, :, 0])
     nees_diag = np.sum((err_deg / sig) ** 2, axis=1)
