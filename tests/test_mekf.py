@@ -590,6 +590,22 @@ def test_smoother_filter_split_tests_against_what_the_smoother_added():
     assert k_ok == 0
 
 
+def _spinner_in_a_current(current_nT: float, start_s: float, stop_s: float):
+    """A spinner (1 rad/s about body z, 4 Hz, 600 s) in a fixed GCRS field ``b`` with an 80 nT
+    reference error ``e`` perpendicular to it and a current of ``current_nT`` from ``start_s`` to
+    ``stop_s``, perpendicular to both.  Returns ``(t_ns, q_gcrs_from_body, b, e, z_body, inside)``."""
+    n = 2400
+    t = np.arange(n, dtype=np.int64) * 250_000_000
+    ts = t * 1e-9
+    q = np.stack([np.zeros(n), np.zeros(n), np.sin(ts / 2), np.cos(ts / 2)], axis=1)
+    b = np.tile([0.0, 20000.0, 30000.0], (n, 1))
+    e = np.tile([80.0, 0.0, 0.0], (n, 1))
+    inside = (ts >= start_s) & (ts < stop_s)
+    cur = np.zeros((n, 3))
+    cur[inside] = [0.0, current_nT * 0.8320503, -current_nT * 0.5547002]
+    return t, q, b, e, quat_rotate(quat_conj(q), b + e + cur), inside
+
+
 def test_spinner_second_pass_anomaly_takes_out_the_smoothed_field_error():
     """A spinner (1 rad/s about body z) in a fixed GCRS field with an 80 nT reference error
     perpendicular to it, which the smoother's field-error states estimated.  In the body frame
@@ -598,23 +614,15 @@ def test_spinner_second_pass_anomaly_takes_out_the_smoothed_field_error():
     attitude and field-error states nothing is left (< 1e-6 nT), while a 10 s, 150 nT current the
     states did not absorb still reads 150 nT +- 5 %.  A pointer's anomaly stays on the residual
     against the attitude alone (its body frame turns once an orbit)."""
-    n = 2400
-    t = np.arange(n, dtype=np.int64) * 250_000_000  # 4 Hz, 600 s
-    ang = 1.0 * (t * 1e-9)
-    q = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], axis=1)
-    b = np.tile([0.0, 20000.0, 30000.0], (n, 1))
-    e = np.tile([80.0, 0.0, 0.0], (n, 1))  # perpendicular to b
-    cur = np.zeros((n, 3))
-    cur[1200:1240] = [0.0, 150.0 * 0.8320503, -150.0 * 0.5547002]  # 10 s, perpendicular to b and e
-    z = quat_rotate(quat_conj(q), b + e + cur)
-    use = np.ones(n, bool)
-    fe = e.copy()
-    an_s, res, res_e, bmod = mekf.second_pass_anomaly_nT(t, z, b, use, q, fe, "spinner", 300.0)
-    an_p, *_ = mekf.second_pass_anomaly_nT(t, z, b, use, q, fe, "gravity_gradient", 300.0)
-    quiet = np.r_[0:560, 1880:n]  # beyond the high-pass window (150 s a side) of the current
+    t, q, b, e, z, inside = _spinner_in_a_current(150.0, 300.0, 310.0)
+    use = np.ones(t.size, bool)
+    an_s, res, res_e, bmod = mekf.second_pass_anomaly_nT(t, z, b, use, q, e, "spinner", 300.0)
+    an_p, *_ = mekf.second_pass_anomaly_nT(t, z, b, use, q, e, "gravity_gradient", 300.0)
+    ts = t * 1e-9
+    quiet = (ts < 140.0) | (ts > 470.0)  # beyond the high-pass window (150 s a side) of the current
     assert an_s[quiet].max() < 1e-6
     assert an_p[quiet].min() > 75.0
-    np.testing.assert_allclose(an_s[1200:1240], 150.0, rtol=0.05)
+    np.testing.assert_allclose(an_s[inside], 150.0, rtol=0.05)
     np.testing.assert_allclose(np.linalg.norm(res_e[quiet], axis=1), 0.0, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(res[quiet], axis=1), 80.0, rtol=1e-9)
 
@@ -630,17 +638,8 @@ def test_spinner_sheet_edges_are_found_in_gcrs():
     reason step edges are off by default for spinners)."""
     from types import SimpleNamespace
 
-    n = 2400
-    t = np.arange(n, dtype=np.int64) * 250_000_000
-    ts = t * 1e-9
-    ang = 1.0 * ts
-    q = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], axis=1)
-    b = np.tile([0.0, 20000.0, 30000.0], (n, 1))
-    e = np.tile([80.0, 0.0, 0.0], (n, 1))
-    cur = np.zeros((n, 3))
-    inside = (ts >= 250.0) & (ts < 350.0)
-    cur[inside] = [0.0, 300.0 * 0.8320503, -300.0 * 0.5547002]
-    z = quat_rotate(quat_conj(q), b + e + cur)
+    t, q, b, e, z, inside = _spinner_in_a_current(300.0, 250.0, 350.0)
+    n, ts = t.size, t * 1e-9
     use = np.ones(n, bool)
     det = DetectorOptions(step_edges="on", release_quiet="off", anomaly_floor_nT=1e9)
     fw = SimpleNamespace(cusum_g=np.zeros((n, 3)), tripped=np.zeros(n, bool))
