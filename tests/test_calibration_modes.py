@@ -194,3 +194,34 @@ def test_estimate_evaluates_callable_modes_only_for_its_covariance_terms():
     bad = mekf.estimate(*args, field_bias_modes_body_nT=lambda: np.zeros((1, n - 1, 3)), covariance_terms=False)
     with pytest.raises(InputError, match="field_bias_modes_body_nT"):
         bad.with_covariance_terms()
+
+
+def test_reference_modes_enter_the_covariance_as_the_attitude_they_move():
+    """``estimate(reference_modes_gcrs_nT=...)`` (the fitted ring current of the reference): a
+    pattern of zeros changes nothing; a 200 nT GCRS pattern adds to the reported covariance what
+    it moves the attitude by; a pattern of the wrong shape is refused when the terms are computed."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_mekf import INERTIA, synth_spinner
+
+    from recon import mekf
+    from recon.errors import InputError
+
+    d = synth_spinner(duration_s=200.0, rate_hz=4.0, seed=3)
+    n = d["t_ns"].size
+    args = (d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    base = mekf.estimate(*args)
+    zero = mekf.estimate(*args, reference_modes_gcrs_nT=np.zeros((1, n, 3)))
+    np.testing.assert_array_equal(zero.sigma_body_deg, base.sigma_body_deg)
+    u = np.cross(d["b"], d["r"])
+    u *= 200.0 / np.linalg.norm(u, axis=1, keepdims=True)  # perpendicular to the field: it moves the attitude
+    more = mekf.estimate(*args, reference_modes_gcrs_nT=lambda: u[None])
+    var_add = more.sigma_body_deg ** 2 - base.sigma_body_deg ** 2  # deg^2
+    assert np.all(var_add >= -1e-12)
+    assert np.median(np.sqrt(np.sum(var_add, axis=1))) > 0.05  # deg; 200 nT of 40,000 nT is ~0.3 deg
+    assert any("fitted external field of the reference" in m for m in more.log)
+    bad = mekf.estimate(*args, reference_modes_gcrs_nT=lambda: np.zeros((1, n - 1, 3)), covariance_terms=False)
+    with pytest.raises(InputError, match="reference_modes_gcrs_nT"):
+        bad.with_covariance_terms()

@@ -710,3 +710,56 @@ def test_deferred_covariance_terms_equal_immediate_ones(spin_pass):
     np.testing.assert_allclose(done.sigma_body_deg, now.sigma_body_deg, rtol=0, atol=1e-12)
     np.testing.assert_allclose(done.attitude_cov_rad2, now.attitude_cov_rad2, rtol=0, atol=1e-18)
     assert done.with_covariance_terms() is done
+
+
+def _scored_pass(innov_nT, s_pred_nT2, used):
+    """The fields of a ForwardPass the whole-pass weighing reads."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(innov_nT=np.asarray(innov_nT, float), s_pred_nT2=np.asarray(s_pred_nT2, float),
+                           used=np.asarray(used, bool))
+
+
+def test_whole_pass_weights_count_only_gross_misfits_where_every_run_rejected():
+    """Two runs (two starts) that fit the quiet samples alike and differ only inside a stretch both
+    rejected, by how closely their H1 updates follow a current (200 vs 350 nT innovations), weigh
+    about the same; counted in full, one would look ~1000 times likelier.  A run off by degrees
+    there (5000 nT) still loses; and where only one run rejects the field and its innovations are
+    large (it lost the lock), those samples count against it in full."""
+    n = 2000
+    rng = np.random.default_rng(7)
+    S = np.full((n, 3), 100.0)  # nT^2
+    cur = slice(800, 1200)
+    S[cur] = 20000.0  # the predicted variance grows while the field is not used
+    quiet = rng.normal(0.0, 10.0, (n, 3))  # the same innovations of both runs outside the current
+    a, b, c = quiet.copy(), quiet.copy(), quiet.copy()
+    a[cur] = rng.normal(0.0, 200.0, (400, 3))
+    b[cur] = rng.normal(0.0, 350.0, (400, 3))
+    c[cur] = rng.normal(0.0, 5000.0, (400, 3))
+    used = np.ones(n, bool)
+    used[cur] = False  # every run flagged the current
+    usable = np.ones(n, bool)
+    span_s, corr_s = 1800.0, 300.0
+    pa, pb, pc = (_scored_pass(x, S, used) for x in (a, b, c))
+    np.testing.assert_array_equal(mekf.shared_rejections([pa, pb, pc], usable), ~used)
+    w = mekf.whole_pass_weights([pa, pb], usable, span_s, corr_s)
+    assert abs(w[0] - 0.5) < 0.05, w
+    # counted in full (the weighing before 2026-12-24): the run that followed the current more
+    # closely wins by orders of magnitude
+    w_all = mekf.hypothesis_weights([mekf._robust_score(p, usable) for p in (pa, pb)], span_s, corr_s)
+    assert w_all[0] / w_all[1] > 300.0
+    # degrees off inside the current: still told apart
+    w = mekf.whole_pass_weights([pa, pc], usable, span_s, corr_s)
+    assert w[0] > 0.999
+    # run b lost the lock after the current: it rejects what run a uses, with innovations of 300 nT
+    b2 = b.copy()
+    b2[1200:1600] = 300.0
+    used_b = used.copy()
+    used_b[1200:1600] = False
+    w = mekf.whole_pass_weights([pa, _scored_pass(b2, S, used_b)], usable, span_s, corr_s)
+    assert w[0] > 0.999
+    # nothing rejected anywhere: every sample counts as before
+    all_used = np.ones(n, bool)
+    w = mekf.whole_pass_weights([_scored_pass(a, S, all_used), _scored_pass(b, S, all_used)], usable,
+                                span_s, corr_s)
+    np.testing.assert_allclose(w, w_all, rtol=1e-12)

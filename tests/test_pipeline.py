@@ -667,6 +667,23 @@ def test_reference_field_unchanged_where_the_ring_current_is_not_determined(good
                                pipeline.with_external_field(inp, cal).b_ref_gcrs_nT, atol=0)
 
 
+def test_external_field_modes_are_the_fitted_ring_currents_sigma_along_the_dipole_axis(good):
+    """The covariance pattern of the ring current added to the reference
+    (``external_field_modes_gcrs``): its 1-sigma (5 nT here) along the same GCRS dipole direction
+    ``with_external_field`` adds it along, at every sample; none where no term was added."""
+    import recon.pipeline as pipeline
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    scalar = pipeline.calibrate_stage(inp)
+    cal = _with_ring(scalar, -30.0, True)
+    modes = pipeline.external_field_modes_gcrs(inp, cal)
+    assert modes.shape == (1, inp.t_ns.size, 3)
+    added = pipeline.with_external_field(inp, cal).b_ref_gcrs_nT - inp.b_ref_gcrs_nT  # -30 nT along m_hat
+    np.testing.assert_allclose(modes[0], added * (5.0 / -30.0), atol=1e-9)  # nT
+    np.testing.assert_allclose(np.linalg.norm(modes[0], axis=1), 5.0, rtol=1e-12)
+    assert pipeline.external_field_modes_gcrs(inp, _with_ring(scalar, -30.0, False)) is None
+
+
 def test_cli_help_summaries_match_the_commands_and_import_nothing():
     """``recon --help`` lists every sub-command from COMMAND_SUMMARY without importing its module;
     each summary must equal the command's own short help (the docstring is the source)."""

@@ -452,6 +452,32 @@ def test_nutating_spinner_is_started_on_its_cone(tmp_path, caplog):
     assert rms_deg <= 1.0, (rms_deg, within)  # 37 deg from the pure-spin starts
 
 
+def test_spinner_consider_runs_follow_the_estimate_through_its_crossing(tmp_path, caplog):
+    """freja seed 16, 1800 s at 8 Hz: a 14-minute auroral crossing, 31 % of the samples flagged.
+    The consider runs (covariance sensitivities) used to leave the flagged samples out; bridging
+    minutes of them on the dynamics, both runs lost the spin phase (20-100 deg off the truth) and
+    their difference put 23-41 deg into the median reported sigma of a 0.3 deg estimate
+    (measured 2026-12-24).  They now process those samples with H1 updates as the estimate did
+    (``[estimator] consider_h1``): 0.10-0.26 deg.  The ring current the scalar calibration added
+    to the reference enters the covariance too (81 nT off here, 3.4 sigma: 90.5 % of the samples
+    within 3 sigma, not asserted)."""
+    import logging
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+
+    write_simulation(simulate("freja", seed=16, duration_s=1800.0, rate_hz=8.0), tmp_path)
+    with caplog.at_level(logging.INFO, logger="recon"):
+        res = pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                                tmp_path / "out")
+    assert any("fitted external field of the reference" in r.getMessage() for r in caplog.records)
+    att, truth = _columns(res.attitude_path), _columns(tmp_path / "truth.parquet")
+    err = attitude_error_body_deg(_q(att), _q(truth))
+    sig = _sigma(att)
+    assert float(np.sqrt(np.mean(np.sum(err**2, axis=1)))) <= 0.5  # deg; 0.30 measured
+    assert np.all(np.median(sig, axis=0) <= 1.0), np.median(sig, axis=0)  # deg; 23-41 before
+
+
 @pytest.mark.parametrize("duration_s, decimated", [(120.0, False), (400.0, True)])
 def test_short_pointer_pass_weighs_its_yaw_bank_and_stays_honest(tmp_path, caplog, duration_s, decimated):
     """orsted seed 3, 2-7 minutes at 1 Hz: the yaw bank's alternatives are weighed on decimated

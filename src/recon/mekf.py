@@ -178,6 +178,8 @@ class EstimatorOptions:
                                               # unflagged disturbances) that tempers the hypothesis likelihood:
                                               # the bank's weights count one independent innovation per axis
                                               # per this many seconds, not one per sample
+    consider_h1: bool = True                  # consider runs process what the estimate did not take at full
+                                              # weight as it did (H1 updates) instead of leaving it out
     hypothesis_min_weight: float = 0.01       # alternatives above this posterior weight are run to the end and
                                               # their spread added to the reported covariance (mixture)
     auroral_consider_nT: float = -1.0         # undetected field-aligned current amplitude in the auroral zone
@@ -1656,14 +1658,51 @@ def _score(fw: ForwardPass) -> float:
     return float(np.mean(r * r / S + np.log(S)))
 
 
-def _robust_score(fw: ForwardPass, usable: np.ndarray, cap: float = 25.0) -> float:
+def _robust_score(fw: ForwardPass, usable: np.ndarray, cap: float = 25.0, extra_var_nT2=None) -> float:
     """Mean robust NLL per scalar innovation over every usable sample of a pass (used or not):
-    ``min(r^2/S, cap) + ln S``; inf when fewer than 10 finite samples (a diverged run)."""
+    ``min(r^2/S, cap) + ln S``, with ``S`` raised by ``extra_var_nT2 (N,)`` where given; inf when
+    fewer than 10 finite samples (a diverged run)."""
     S, r = fw.s_pred_nT2, fw.innov_nT
+    if extra_var_nT2 is not None:
+        S = S + np.asarray(extra_var_nT2, float)[:, None]
     ok = np.asarray(usable, bool) & np.all(np.isfinite(S), axis=1) & np.all(np.isfinite(r), axis=1) & np.all(S > 0, axis=1)
     if ok.sum() < 10:
         return math.inf
     return float(np.mean(np.minimum(r[ok] ** 2 / S[ok], cap) + np.log(S[ok])))
+
+
+# the innovation sigma (nT) the whole-pass weighing adds where every run rejected the field: far
+# above a field-aligned current (tens to hundreds of nT), far below a start degrees off (1 deg of a
+# 40,000 nT field is 700 nT)
+SHARED_REJECTION_SIGMA_NT = 1000.0
+
+
+def shared_rejections(passes, usable: np.ndarray) -> np.ndarray:
+    """(N,) bool: the usable samples that every forward pass of ``passes`` (runs of the same
+    samples from different initial hypotheses) left out of its full-weight updates (flagged
+    disturbed, tripped or gated).  There every run treats the field as disturbed, and how closely
+    its H1 updates follow a current says little about its start (freja 1800 s seed 24 with every
+    > 50 nT sample flagged: two spin axes 2.6 deg apart fitted the quiet samples equally, 0.04-0.08
+    in ``r^2/S``, and the crossing's 2.4 against 3.5 gave them weights 0.992 / 0.008, the wrong one
+    kept at 0 % within 3 sigma), so :func:`whole_pass_weights` counts only gross misfits there.  A
+    sample that only some runs reject counts in full, so a run that rejects data is not rewarded."""
+    u = np.asarray(usable, bool)
+    rej = u.copy()
+    for fw in passes:
+        rej &= ~np.asarray(fw.used, bool)
+    return rej
+
+
+def whole_pass_weights(passes, usable: np.ndarray, span_s: float, corr_s: float, log_prior=None) -> np.ndarray:
+    """Posterior weights (:func:`hypothesis_weights`) of the initial hypotheses whose whole-pass
+    forward runs are ``passes``, from the robust NLL (:func:`_robust_score`) over every ``usable
+    (N,)`` sample, where every run rejected the field (:func:`shared_rejections`) with
+    :data:`SHARED_REJECTION_SIGMA_NT` added to the innovation sigma: there a run's state counts
+    only when it is off by far more than a current."""
+    u = np.asarray(usable, bool)
+    extra = np.where(shared_rejections(passes, u), SHARED_REJECTION_SIGMA_NT**2, 0.0)
+    return hypothesis_weights([_robust_score(fw, u, extra_var_nT2=extra) for fw in passes], span_s, corr_s,
+                              log_prior)
 
 
 def _scored_span_s(t_ns) -> float:
@@ -2102,7 +2141,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
              buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None,
-             quiet_flagged=None, start_at: int | None = None) -> Estimate:
+             quiet_flagged=None, start_at: int | None = None, reference_modes_gcrs_nT=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -2135,6 +2174,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ``start_at``: initialise at this sample (no ``q0``), run forward to the end and backward in
     time from the smoothed state there to the start, as a quiet start does (a restart after a
     divergence: :func:`recon.pipeline.restart_after_divergence`).
+    ``reference_modes_gcrs_nT (K,N,3)``: 1-sigma patterns of an error of the reference field
+    itself (GCRS; e.g. the fitted ring current added to it), or a callable returning them; each
+    is propagated into the covariance like the calibration modes.
     """
     from . import init as _init
     from .smoother import rts
@@ -2154,6 +2196,16 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
 
     if not callable(field_bias_modes_body_nT):
         bias_modes()  # an array given: its shape is checked before any work
+
+    def reference_modes() -> np.ndarray | None:
+        mo = reference_modes_gcrs_nT() if callable(reference_modes_gcrs_nT) else reference_modes_gcrs_nT
+        if mo is not None and (np.ndim(mo) != 3 or np.shape(mo)[1:] != z.shape):
+            raise InputError(f"reference_modes_gcrs_nT must have shape (K, {z.shape[0]}, 3) (one pattern per mode "
+                             f"at every sample), got {np.shape(mo)}")
+        return None if mo is None else np.asarray(mo, float)
+
+    if not callable(reference_modes_gcrs_nT):
+        reference_modes()
     msgs: list[str] = []
     options = resolve_options(options, kind)
     lay = choose_layout(kind, inr, options)
@@ -2382,9 +2434,20 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
 
     def sensitivity(dz, nodet):
         """Attitude change (N,3) rad, body, per unit of the constant-or-slow measurement perturbation
-        ``dz (N,3)`` nT: central difference of two consider runs, interpolated to every sample."""
+        ``dz (N,3)`` nT: central difference of two consider runs, interpolated to every sample.
+        The runs use the samples the estimate took at full weight; with H1 updates (spinners) the
+        ones it did not take are processed as flagged, with H1 updates, as the estimate did, and
+        no test of their own (``consider_h1``: without them a spinner's runs bridge minutes of
+        crossing on the dynamics, lose the phase and difference two wrong attitudes)."""
+        if options.consider_h1 and _deweight_on(detector, kind):
+            u_c, fl_c = use, use & ~fw.used
+            det_c = replace(detector, enabled=True, threshold=1e300, g_max_factor=1.0, gate_sigma=1e300,
+                            second_pass=False, rewind=False)
+        else:
+            u_c, fl_c, det_c = fw.used, None, nodet
         (_, qp, _, kept), (_, qn, _, _) = thread_map(
-            lambda sgn: solve(hy, fw.used, z + sgn * dz, nodet, second=False, step=c_step, joined=False, reuse=sgn),
+            lambda sgn: solve(hy, u_c, z + sgn * dz, det_c, second=False, flags=fl_c, step=c_step, joined=False,
+                              reuse=sgn),
             (1.0, -1.0))
         d = 0.5 * quat_to_rotvec(quat_multiply(quat_conj(qn), qp))
         if kept.size == t.size:
@@ -2467,8 +2530,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         fw, sm, flagged = detect_and_rerun(hy)
     if alts and not scout:
         runs = [(hy, (fw, sm, flagged))] + [(hyp, detect_and_rerun(hyp)) for hyp, _ in alts]
-        w_full = hypothesis_weights([_robust_score(r_[0], use) for _, r_ in runs], span, corr_full,
-                                    [h_.log_prior for h_, _ in runs])
+        w_full = whole_pass_weights([r_[0] for _, r_ in runs], use, span, corr_full, [h_.log_prior for h_, _ in runs])
         b = int(np.argmax(w_full))
         if b > 0:
             kept_instead(runs[b][0], w_full[b], w_full[0])
@@ -2532,6 +2594,23 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             notes.append(f"reference-field error ({options.reference_consider_nT:.0f} nT RMS along each GCRS axis, "
                          f"constant and drifting over the pass) moves the attitude by {', '.join(moved)} deg RMS: "
                          "added to the reported covariance")
+        ref_modes = reference_modes()
+        if ref_modes is not None and ref_modes.shape[0] and use.any():
+            # the reference's own fitted parts (the ring current along the dipole axis, from the scalar
+            # calibration): freja 1800 s seed 16 had it 81 nT off (3.4 sigma), its tilt 0.2 deg off at a
+            # 0.1 deg sigma without this term
+            nodet = replace(detector, enabled=False)
+            moved = []
+            for mode in ref_modes:
+                sd = float(np.sqrt(np.mean(np.sum(mode[use] ** 2, axis=1))))
+                if not np.isfinite(sd) or sd <= 0:
+                    continue
+                d = sensitivity(quat_rotate(quat_conj(sm.q_gcrs_from_body), mode), nodet)
+                extra += d[:, :, None] * d[:, None, :]
+                moved.append(f"{sd:.1f} nT RMS: {_rms_deg(d):.3f}")
+            if moved:
+                notes.append(f"fitted external field of the reference (1-sigma patterns; {', '.join(moved)} deg RMS) "
+                             "moves the attitude: added to the reported covariance")
         if options.mounting_sigma_deg > 0:
             v = math.radians(options.mounting_sigma_deg) ** 2
             m = np.eye(3) * v

@@ -275,6 +275,28 @@ def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
                                b_ref_gcrs_nT=inp.b_ref_gcrs_nT + b_ext_gcrs)
 
 
+def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray | None:
+    """(K, N, 3) nT, GCRS: 1-sigma patterns of the error of the external field
+    :func:`with_external_field` added to the reference, one per term it added (``sigma_k f_k(t)
+    m_hat``, the calibration's marginal sigma of each term), for the estimate's covariance; None
+    when it added none.  The reference's time shift is not included."""
+    opt = _options(CalibrationOptions, inp.mission, "calibration")
+    ex = cal.extra or {}
+    seen = ex.get("external_field_observable") or {}
+    sig = ex.get("external_field_sigma_nT") or {}
+    coef = {k: v for k, v in (ex.get("external_field_nT") or {}).items() if seen.get(k, False) and k != TIME_SHIFT}
+    ok = inp.usable
+    if not (opt.external_field_reference and coef and ok.any()):
+        return None
+    t = inp.t_ns
+    t_ok = t[ok]
+    m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
+    rot = itrs_to_gcrs_matrix(t, eop=inp.eop)
+    modes = [float(sig[n]) * f[:, i][:, None] * apply(rot, np.broadcast_to(m_hat, (t.size, 3)))
+             for i, n in enumerate(names) if n in coef and np.isfinite(float(sig.get(n, np.nan)))]
+    return np.stack(modes) if modes else None
+
+
 def calibrate_stage(inp: PassInputs) -> Calibration:
     """Attitude-independent scalar calibration against |IGRF| along the orbit (thesis 7.2.1).
 
@@ -504,6 +526,9 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     def pick(a):
         return None if a is None else np.asarray(a)[sel]
 
+    def pick_modes(a):
+        return None if a is None else np.asarray(a)[:, sel]
+
     k0 = q0_index if rows is None else int(rows.back[q0_index])
     k_start = None if start_at is None else (int(start_at) if rows is None else int(rows.back[start_at]))
     est = estimate(tm.t_ns[sel], np.where(use[:, None], z, np.nan)[sel], inp.b_ref_gcrs_nT[sel],
@@ -512,6 +537,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=lambda: modes()[:, sel],
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], exclude=pick(exclude), release=pick(release),
                    quiet_flagged=pick(quiet_flagged), start_at=k_start,
+                   reference_modes_gcrs_nT=lambda: pick_modes(external_field_modes_gcrs(inp, cal)),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
     if rows is not None:
         est = _expand_rows(est, rows, tm.t_ns)
