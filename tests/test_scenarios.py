@@ -458,7 +458,7 @@ def test_spinner_consider_runs_follow_the_estimate_through_its_crossing(tmp_path
     minutes of them on the dynamics, both runs lost the spin phase (20-100 deg off the truth) and
     their difference put 23-41 deg into the median reported sigma of a 0.3 deg estimate
     (measured 2026-12-24).  They now process those samples with H1 updates as the estimate did
-    (``[estimator] consider_h1``): 0.10-0.26 deg.  The ring current the scalar calibration added
+    (``[estimator] consider_h1``): 0.12-0.26 deg.  The ring current the scalar calibration added
     to the reference enters the covariance too (81 nT off here, 3.4 sigma: 90.5 % of the samples
     within 3 sigma, not asserted)."""
     import logging
