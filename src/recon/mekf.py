@@ -2185,27 +2185,22 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                                       usable, inertia_kgm2, dipole_Am2)
     if kind not in ("spinner", "gravity_gradient", "free"):
         raise InputError(f"kind must be 'spinner', 'gravity_gradient' or 'free', got {kind!r}")
-    def bias_modes() -> np.ndarray | None:
-        """The calibration error modes, evaluated (when given as a callable) only where the
-        covariance terms are computed: an estimate a re-estimate replaces never needs them."""
-        mo = field_bias_modes_body_nT() if callable(field_bias_modes_body_nT) else field_bias_modes_body_nT
-        if mo is not None and (np.ndim(mo) != 3 or np.shape(mo)[1:] != z.shape):
-            raise InputError(f"field_bias_modes_body_nT must have shape (K, {z.shape[0]}, 3) (one pattern per mode "
-                             f"at every sample), got {np.shape(mo)}")
-        return None if mo is None else np.asarray(mo, float)
+    def patterns(arg, name: str):
+        """Mode patterns (K, N, 3) given as an array or a callable, evaluated (a callable) only where
+        the covariance terms are computed: an estimate a re-estimate replaces never needs them."""
+        def get() -> np.ndarray | None:
+            mo = arg() if callable(arg) else arg
+            if mo is not None and (np.ndim(mo) != 3 or np.shape(mo)[1:] != z.shape):
+                raise InputError(f"{name} must have shape (K, {z.shape[0]}, 3) (one pattern per mode "
+                                 f"at every sample), got {np.shape(mo)}")
+            return None if mo is None else np.asarray(mo, float)
 
-    if not callable(field_bias_modes_body_nT):
-        bias_modes()  # an array given: its shape is checked before any work
+        if not callable(arg):
+            get()  # an array given: its shape is checked before any work
+        return get
 
-    def reference_modes() -> np.ndarray | None:
-        mo = reference_modes_gcrs_nT() if callable(reference_modes_gcrs_nT) else reference_modes_gcrs_nT
-        if mo is not None and (np.ndim(mo) != 3 or np.shape(mo)[1:] != z.shape):
-            raise InputError(f"reference_modes_gcrs_nT must have shape (K, {z.shape[0]}, 3) (one pattern per mode "
-                             f"at every sample), got {np.shape(mo)}")
-        return None if mo is None else np.asarray(mo, float)
-
-    if not callable(reference_modes_gcrs_nT):
-        reference_modes()
+    bias_modes = patterns(field_bias_modes_body_nT, "field_bias_modes_body_nT")
+    reference_modes = patterns(reference_modes_gcrs_nT, "reference_modes_gcrs_nT")
     msgs: list[str] = []
     options = resolve_options(options, kind)
     lay = choose_layout(kind, inr, options)

@@ -237,6 +237,20 @@ def _rate_along_orbit(t_ns: np.ndarray, x: np.ndarray) -> np.ndarray:
     return d[np.cumsum(keep) - 1]
 
 
+def _added_external_terms(inp: PassInputs, cal: Calibration) -> dict | None:
+    """The external-field terms (name -> value) :func:`with_external_field` adds to the reference,
+    the time shift included; None when it adds none."""
+    opt = _options(CalibrationOptions, inp.mission, "calibration")
+    ex = cal.extra or {}
+    seen = ex.get("external_field_observable") or {}
+    # only the terms the field magnitude determined: a 10-minute pass leaves the ring current at
+    # nearly its prior sigma, and its estimate then takes up other reference errors
+    coef = {k: v for k, v in (ex.get("external_field_nT") or {}).items() if seen.get(k, False)}
+    if not (opt.external_field_reference and coef and inp.usable.any()):
+        return None
+    return coef
+
+
 def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
     """``inp`` with the external field the scalar calibration fitted (``cal.extra
     ["external_field_nT"]``, the ring current of :func:`external_field_regressors`) added to the
@@ -246,17 +260,11 @@ def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
     a pass, which a 300 s Gauss-Markov field-error state cannot hold at the ends of a pass).  ``inp``
     unchanged when the calibration has no such term or ``[calibration] external_field_reference`` is
     off."""
-    opt = _options(CalibrationOptions, inp.mission, "calibration")
-    ex = cal.extra or {}
-    seen = ex.get("external_field_observable") or {}
-    # only the terms the field magnitude determined: a 10-minute pass leaves the ring current at
-    # nearly its prior sigma, and its estimate then takes up other reference errors
-    coef = {k: v for k, v in (ex.get("external_field_nT") or {}).items() if seen.get(k, False)}
-    ok = inp.usable
-    if not (opt.external_field_reference and coef and ok.any()):
+    coef = _added_external_terms(inp, cal)
+    if coef is None:
         return inp
     t = inp.t_ns
-    t_ok = t[ok]
+    t_ok = t[inp.usable]
     m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
     shift_s = float(coef.pop(TIME_SHIFT, 0.0))
     if not set(coef) <= set(names):
@@ -280,16 +288,12 @@ def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray |
     :func:`with_external_field` added to the reference, one per term it added (``sigma_k f_k(t)
     m_hat``, the calibration's marginal sigma of each term), for the estimate's covariance; None
     when it added none.  The reference's time shift is not included."""
-    opt = _options(CalibrationOptions, inp.mission, "calibration")
-    ex = cal.extra or {}
-    seen = ex.get("external_field_observable") or {}
-    sig = ex.get("external_field_sigma_nT") or {}
-    coef = {k: v for k, v in (ex.get("external_field_nT") or {}).items() if seen.get(k, False) and k != TIME_SHIFT}
-    ok = inp.usable
-    if not (opt.external_field_reference and coef and ok.any()):
+    coef = _added_external_terms(inp, cal)
+    if coef is None:
         return None
+    sig = (cal.extra or {}).get("external_field_sigma_nT") or {}
     t = inp.t_ns
-    t_ok = t[ok]
+    t_ok = t[inp.usable]
     m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
     rot = itrs_to_gcrs_matrix(t, eop=inp.eop)
     modes = [float(sig[n]) * f[:, i][:, None] * apply(rot, np.broadcast_to(m_hat, (t.size, 3)))
