@@ -523,7 +523,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
         return _estimate_on_blocks(inp, plan, z, use, est_opt, det_opt, prior, noise,
                                    bias_modes=modes, q0=q0, w0_body_rad_s=w0_body_rad_s,
                                    exclude=exclude, covariance_terms=covariance_terms, q0_index=q0_index,
-                                   buffers=buffers)
+                                   buffers=buffers, reference_modes=lambda: external_field_modes_gcrs(inp, cal))
     rows = _own_time_rows(inp)
     sel = slice(None) if rows is None else rows.sel
 
@@ -657,9 +657,10 @@ def block_plan(inp: PassInputs, opt: EstimatorOptions, use: np.ndarray) -> _bloc
 
 
 def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, noise, *, bias_modes, q0, w0_body_rad_s,
-                        exclude, covariance_terms, q0_index, buffers) -> Estimate:
+                        exclude, covariance_terms, q0_index, buffers, reference_modes=None) -> Estimate:
     """:func:`recon.mekf.estimate` on the block means of ``plan``, expanded to every sample
-    (``bias_modes``: a callable returning the per-sample calibration error modes)."""
+    (``bias_modes`` / ``reference_modes``: callables returning the per-sample calibration error
+    modes / reference-field error modes, or None)."""
     m = inp.mission
     tm = inp.telemetry
     B = _blocks
@@ -683,11 +684,17 @@ def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, 
                    options=est_opt, detector=det_opt, dipole_Am2=dip, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
                    field_bias_modes_body_nT=lambda: B.block_mean(
                        np.where(use[:, None, None], bias_modes().transpose(1, 0, 2), 0.0), plan).transpose(1, 0, 2),
+                   reference_modes_gcrs_nT=None if reference_modes is None else lambda: _block_modes(reference_modes(), plan),
                    mag_lat_deg=B.block_mean(geomagnetic_latitude_deg(inp), plan),
                    exclude=None if exclude is None else B.block_any(exclude, plan),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers,
                    averaged=(plan.count, plan.rate_hz))
     return expand_blocks(est, plan, inp.t_ns, z, inp.b_ref_gcrs_nT, use, note=msg)
+
+
+def _block_modes(modes, plan):
+    """(K, N, 3) per-sample patterns -> (K, blocks, 3) block means; None stays None."""
+    return None if modes is None else _blocks.block_mean(modes.transpose(1, 0, 2), plan).transpose(1, 0, 2)
 
 
 def expand_blocks(est: Estimate, plan, t_ns: np.ndarray, z: np.ndarray, b_ref_gcrs_nT: np.ndarray,
