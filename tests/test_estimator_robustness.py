@@ -744,6 +744,9 @@ def test_whole_pass_weights_count_only_gross_misfits_where_every_run_rejected():
     np.testing.assert_array_equal(mekf.shared_rejections([pa, pb, pc], usable), ~used)
     w = mekf.whole_pass_weights([pa, pb], usable, span_s, corr_s)
     assert abs(w[0] - 0.5) < 0.05, w
+    # the same scores compare a restart with the first estimate (recon.pipeline.restart_after_divergence)
+    s_a, s_b = mekf.whole_pass_scores([pa, pb])
+    assert abs(s_a - s_b) < 0.05 < 0.5 < abs(mekf._robust_score(pa, usable) - mekf._robust_score(pb, usable))
     # counted in full (the weighing before 2026-12-24): the run that followed the current more
     # closely wins by orders of magnitude
     w_all = mekf.hypothesis_weights([mekf._robust_score(p, usable) for p in (pa, pb)], span_s, corr_s)

@@ -842,9 +842,8 @@ def test_a_divergence_is_answered_by_a_restart_kept_if_it_fits_better(pointer_pa
         calls.append((k.get("start_at"), est))
         return est
 
-    scores = iter([4.0, 3.0] if better else [3.0, 4.0])
     monkeypatch.setattr(pipeline, "estimate_stage", spy)
-    monkeypatch.setattr(pipeline, "whole_pass_score", lambda fw: next(scores))
+    monkeypatch.setattr(pipeline, "whole_pass_scores", lambda passes: [4.0, 3.0] if better else [3.0, 4.0])
     with caplog.at_level(logging.INFO, logger="recon.pipeline"):
         pipeline.run_pass(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml", tmp_path / "out")
     inp = pipeline.prepare(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml")

@@ -1967,11 +1967,16 @@ def quiet_stretch_start(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorO
     return None
 
 
-def whole_pass_score(fw: ForwardPass) -> float:
-    """Mean robust negative log-likelihood per scalar innovation of a whole-pass run ``fw`` over
-    every sample it had a measurement for (used or not; :func:`_robust_score`): lower fits better.
-    Two runs over the same data and calibration are compared with it."""
-    return _robust_score(fw, np.all(np.isfinite(fw.innov_nT), axis=1))
+def whole_pass_scores(passes) -> list[float]:
+    """Mean robust negative log-likelihood per scalar innovation of whole-pass runs ``passes`` of
+    the same samples and calibration (:func:`_robust_score`), over every sample each of them had a
+    measurement for (used or not), with :data:`SHARED_REJECTION_SIGMA_NT` added to the innovation
+    sigma where every run rejected the field (as :func:`whole_pass_weights`): lower fits better."""
+    u = np.ones(passes[0].innov_nT.shape[0], bool)
+    for fw in passes:
+        u &= np.all(np.isfinite(fw.innov_nT), axis=1)
+    extra = np.where(shared_rejections(passes, u), SHARED_REJECTION_SIGMA_NT**2, 0.0)
+    return [_robust_score(fw, u, extra_var_nT2=extra) for fw in passes]
 
 
 def thread_map(fn, items) -> list:

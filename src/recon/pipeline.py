@@ -46,7 +46,7 @@ from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
 from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, estimate, quiet_stretch_start, resolve_options,
-                   whole_pass_score)
+                   whole_pass_scores)
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
 from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm
@@ -558,7 +558,7 @@ def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *
     Then the pass is estimated again with the filter started afresh (initialisation as at a pass
     start) at the first quiet stretch of at least ``[estimator] restart_quiet_s`` after the first
     such event, forward to the end and backward in time to the start; the run with the lower
-    whole-pass robust innovation NLL (:func:`recon.mekf.whole_pass_score`) is kept and the choice
+    whole-pass robust innovation NLL (:func:`recon.mekf.whole_pass_scores`) is kept and the choice
     logged.  Not with a ``[prior]`` attitude, block means, or ``restart_quiet_s = 0``.  ``est``'s
     covariance buffers are reused (its products stay valid).  Covariance terms deferred."""
     m = inp.mission
@@ -578,7 +578,6 @@ def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *
         log.warning("divergence reported from %s; no quiet stretch of >= %.0f s after it to restart the filter from",
                     at, opt.restart_quiet_s)
         return est
-    s0 = whole_pass_score(est.forward)
     est, bufs = est.release_covariances()
     where = f"t0+{(int(t[k]) - int(t[0])) * 1e-9:.0f} s"
     try:
@@ -588,7 +587,7 @@ def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *
         log.warning("divergence reported from %s: the filter could not be restarted at %s (%s); the first estimate "
                     "kept", at, where, str(e).splitlines()[0])
         return est
-    s1 = whole_pass_score(alt.forward)
+    s0, s1 = whole_pass_scores([est.forward, alt.forward])
     if s1 < s0:
         log.warning("divergence reported from %s: the filter restarted at %s (a quiet stretch) fits the whole pass "
                     "better (robust NLL %.3f vs %.3f per innovation); kept", at, where, s1, s0)
