@@ -1695,14 +1695,10 @@ def shared_rejections(passes, usable: np.ndarray) -> np.ndarray:
 
 def whole_pass_weights(passes, usable: np.ndarray, span_s: float, corr_s: float, log_prior=None) -> np.ndarray:
     """Posterior weights (:func:`hypothesis_weights`) of the initial hypotheses whose whole-pass
-    forward runs are ``passes``, from the robust NLL (:func:`_robust_score`) over every ``usable
-    (N,)`` sample, where every run rejected the field (:func:`shared_rejections`) with
-    :data:`SHARED_REJECTION_SIGMA_NT` added to the innovation sigma: there a run's state counts
-    only when it is off by far more than a current."""
-    u = np.asarray(usable, bool)
-    extra = np.where(shared_rejections(passes, u), SHARED_REJECTION_SIGMA_NT**2, 0.0)
-    return hypothesis_weights([_robust_score(fw, u, extra_var_nT2=extra) for fw in passes], span_s, corr_s,
-                              log_prior)
+    forward runs are ``passes``, from :func:`whole_pass_scores` over the ``usable (N,)`` samples:
+    where every run rejected the field a run's state counts only when it is off by far more than a
+    current."""
+    return hypothesis_weights(whole_pass_scores(passes, usable), span_s, corr_s, log_prior)
 
 
 def _scored_span_s(t_ns) -> float:
@@ -1967,14 +1963,18 @@ def quiet_stretch_start(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorO
     return None
 
 
-def whole_pass_scores(passes) -> list[float]:
+def whole_pass_scores(passes, usable=None) -> list[float]:
     """Mean robust negative log-likelihood per scalar innovation of whole-pass runs ``passes`` of
-    the same samples and calibration (:func:`_robust_score`), over every sample each of them had a
-    measurement for (used or not), with :data:`SHARED_REJECTION_SIGMA_NT` added to the innovation
-    sigma where every run rejected the field (as :func:`whole_pass_weights`): lower fits better."""
-    u = np.ones(passes[0].innov_nT.shape[0], bool)
-    for fw in passes:
-        u &= np.all(np.isfinite(fw.innov_nT), axis=1)
+    the same samples and calibration (:func:`_robust_score`), over the ``usable (N,)`` samples
+    (default: every sample each run had a measurement for, used or not), with
+    :data:`SHARED_REJECTION_SIGMA_NT` added to the innovation sigma where every run rejected the
+    field (:func:`shared_rejections`): lower fits better."""
+    if usable is None:
+        u = np.ones(passes[0].innov_nT.shape[0], bool)
+        for fw in passes:
+            u &= np.all(np.isfinite(fw.innov_nT), axis=1)
+    else:
+        u = np.asarray(usable, bool)
     extra = np.where(shared_rejections(passes, u), SHARED_REJECTION_SIGMA_NT**2, 0.0)
     return [_robust_score(fw, u, extra_var_nT2=extra) for fw in passes]
 
@@ -2432,7 +2432,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     dt_med = float(np.median(np.diff(t))) * 1e-9 if t.size > 1 else 1.0
     c_step = 1 if w_spin > 0.01 else max(1, int(10.0 / max(dt_med, 1e-9)))
 
-    def sensitivity(dz, nodet):
+    def sensitivity(dz):
         """Attitude change (N,3) rad, body, per unit of the constant-or-slow measurement perturbation
         ``dz (N,3)`` nT: central difference of two consider runs, interpolated to every sample.
         The runs use the samples the estimate took at full weight; with H1 updates (spinners) the
@@ -2444,7 +2444,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             det_c = replace(detector, enabled=True, threshold=1e300, g_max_factor=1.0, gate_sigma=1e300,
                             second_pass=False, rewind=False)
         else:
-            u_c, fl_c, det_c = fw.used, None, nodet
+            u_c, fl_c, det_c = fw.used, None, replace(detector, enabled=False)
         (_, qp, _, kept), (_, qn, _, _) = thread_map(
             lambda sgn: solve(hy, u_c, z + sgn * dz, det_c, second=False, flags=fl_c, step=c_step, joined=False,
                               reuse=sgn),
@@ -2566,11 +2566,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 east = np.cross(bref, r)
                 east /= np.maximum(np.linalg.norm(east, axis=1, keepdims=True), 1e-9)
                 north = np.cross(east, bref / np.maximum(np.linalg.norm(bref, axis=1, keepdims=True), 1e-9))
-                nodet = replace(detector, enabled=False)
                 moved = []
                 for lab, u in (("east-west", east), ("north-south", north)):  # both directions perpendicular to B
                     dz = (options.auroral_consider_nT * w_aur)[:, None] * quat_rotate(quat_conj(sm.q_gcrs_from_body), u)
-                    d = sensitivity(dz, nodet)
+                    d = sensitivity(dz)
                     extra += d[:, :, None] * d[:, None, :]
                     moved.append(f"{lab} {_rms_deg(d):.2f}")
                 notes.append(f"undetected field-aligned currents ({options.auroral_consider_nT:.0f} nT perpendicular to B "
@@ -2580,7 +2579,6 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             # a reference field worse than the field-error states model: along each GCRS axis a
             # constant error and one drifting linearly over the pass (the constant alone left freja
             # seed 1's growing tilt error uncovered), through consider runs like the currents above
-            nodet = replace(detector, enabled=False)
             moved = []
             tf = (t - t[0]) * 1e-9
             ramp = (2.0 * tf / max(float(tf[-1]), 1e-9) - 1.0) * math.sqrt(3.0)  # unit RMS over the pass
@@ -2588,7 +2586,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 for i, lab in enumerate("xyz"):
                     u = np.zeros((t.size, 3))
                     u[:, i] = options.reference_consider_nT * shape
-                    d = sensitivity(quat_rotate(quat_conj(sm.q_gcrs_from_body), u), nodet)
+                    d = sensitivity(quat_rotate(quat_conj(sm.q_gcrs_from_body), u))
                     extra += d[:, :, None] * d[:, None, :]
                     moved.append(f"{lab0} {lab} {_rms_deg(d):.3f}")
             notes.append(f"reference-field error ({options.reference_consider_nT:.0f} nT RMS along each GCRS axis, "
@@ -2599,13 +2597,12 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             # the reference's own fitted parts (the ring current along the dipole axis, from the scalar
             # calibration): freja 1800 s seed 16 had it 81 nT off (3.4 sigma), its tilt 0.2 deg off at a
             # 0.1 deg sigma without this term
-            nodet = replace(detector, enabled=False)
             moved = []
             for mode in ref_modes:
                 sd = float(np.sqrt(np.mean(np.sum(mode[use] ** 2, axis=1))))
                 if not np.isfinite(sd) or sd <= 0:
                     continue
-                d = sensitivity(quat_rotate(quat_conj(sm.q_gcrs_from_body), mode), nodet)
+                d = sensitivity(quat_rotate(quat_conj(sm.q_gcrs_from_body), mode))
                 extra += d[:, :, None] * d[:, None, :]
                 moved.append(f"{sd:.1f} nT RMS: {_rms_deg(d):.3f}")
             if moved:
@@ -2627,7 +2624,6 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             lam, vec = np.linalg.eigh(0.5 * (cb + cb.T))
             modes = (vec * np.sqrt(np.maximum(lam, 0.0))).T[:, None, :] * np.ones((1, t.size, 1))
         if modes is not None and modes.shape[0] and use.any():
-            nodet = replace(detector, enabled=False)
             # a direction matters when its field-equivalent angle is not small against the attitude
             # sigma (a spin-axis offset on a narrow sweep moves the axis ~20x that angle; 5 nT on a
             # 40,000 nT pointer does nothing the covariance would show)
@@ -2637,7 +2633,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 sd = float(np.sqrt(np.mean(np.sum(mode[use] ** 2, axis=1))))
                 if not np.isfinite(sd) or sd < options.consider_bias_min_nT or sd / bmed < 0.25 * sig_med:
                     continue
-                d = sensitivity(mode, nodet)
+                d = sensitivity(mode)
                 extra += d[:, :, None] * d[:, None, :]
                 mean_dir = np.mean(mode[use], axis=0)
                 steady = float(np.linalg.norm(mean_dir)) >= 0.99 * sd
