@@ -168,3 +168,19 @@ def test_step_crossings_flag_the_crossing_between_its_edges():
     assert g[1000] and g[1400] and not g[(t_s >= 1030) & (t_s <= 1170)].any() and not g[1300]
     # outside the zone nothing is flagged
     assert not detect.step_crossings(t_ns, s, np.zeros(t_s.size, bool), 25.0, 250.0).any()
+
+
+@pytest.mark.parametrize("width_s", [0.0, 3.0])
+def test_step_crossings_from_edge_peak_to_edge_peak(width_s):
+    """With ``peak_margin_s`` a crossing runs from its first edge's peak less the margin to its
+    last edge's peak plus it (edges at 1000 and 1600 s, margin 5 s: 995-1605 s, one sample of
+    slack).  Without it, from the first sample above the threshold: the side lobe of the 120 nT
+    edge's statistic (half its size a window, 10 s, before it) starts it at 984 s, 16 s early; the
+    side lobe is no edge because a larger statistic lies within ``peak_radius_s``."""
+    t_ns, t_s, x, zone = _sheet_crossing(width_s=width_s)
+    s = detect.step_statistic_nT(t_ns, x, np.ones(t_s.size, bool), 10.0)
+    wide = detect.step_crossings(t_ns, s, zone, 25.0, 250.0)
+    assert t_s[wide][0] < 990.0
+    f = detect.step_crossings(t_ns, s, zone, 25.0, 250.0, peak_margin_s=5.0, peak_radius_s=12.5)
+    assert 994.0 <= t_s[f][0] <= 996.0 and 1604.0 <= t_s[f][-1] <= 1606.0
+    assert f[(t_s >= 996) & (t_s <= 1604)].all()

@@ -2,6 +2,7 @@
 (a torque-free Freja-like spinner at 10 rpm in a dipole field along a circular orbit,
 integrated independently with scipy's DOP853), compiled vs reference path, input errors."""
 
+import dataclasses
 import math
 
 import numba
@@ -635,7 +636,9 @@ def test_spinner_sheet_edges_are_found_in_gcrs():
     crossing is flagged from edge to edge and no quiet sample is (the step statistic removes a
     constant).  In the body frame (a pointer's, ``kind="free"`` here) both turn at the spin rate
     and the 10 s window means of that rotating structure read as steps on most quiet samples (the
-    reason step edges are off by default for spinners)."""
+    reason a spinner's are looked for in GCRS).  With ``step_edges = "report"`` (a spinner's
+    default) the same crossing is reported, edge peak to edge peak plus ``dilate_s``, and not
+    flagged for the re-run."""
     from types import SimpleNamespace
 
     t, q, b, e, z, inside = _spinner_in_a_current(300.0, 250.0, 350.0)
@@ -646,11 +649,19 @@ def test_spinner_sheet_edges_are_found_in_gcrs():
     sm = SimpleNamespace(q_gcrs_from_body=q, field_error_gcrs_nT=np.zeros((n, 3)), P=np.zeros((n, 13, 13)))
     opts = mekf.resolve_options(mekf.EstimatorOptions(), "spinner")
     quiet = (ts < 100.0) | (ts > 500.0)
-    f_s, _, _ = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool), kind="spinner")
-    f_b, _, _ = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool), kind="free")
+    f_s, _, _, r_s = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool),
+                                             kind="spinner")
+    f_b, _, _, _ = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, det, zone=np.ones(n, bool), kind="free")
     assert f_s[inside].all()
-    assert not f_s[quiet].any()
+    assert not f_s[quiet].any() and not r_s.any()
     assert f_b[quiet].mean() > 0.5
+    rep = dataclasses.replace(det, step_edges="report")
+    f_r, _, _, r_r = mekf._second_pass_flags(t, z, b, use, fw, sm, 1.5, opts, rep, zone=np.ones(n, bool),
+                                             kind="spinner")
+    assert not f_r.any()
+    assert r_r[inside].all()
+    assert not r_r[(ts < 250.0 - rep.dilate_s - 0.5) | (ts > 350.0 + rep.dilate_s + 0.5)].any()
+    assert f_s[(ts > 250.0 - 9.0) & (ts < 250.0 - rep.dilate_s - 0.5)].any()  # "on" starts a window early
 
 
 def test_mahalanobis3_matches_a_pseudo_inverse_also_where_singular():
@@ -858,7 +869,7 @@ def test_second_pass_releases_the_quiet_tail_of_an_alarm(kind, release):
     t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=500.0)
     use = np.ones(t.size, bool)
     det = DetectorOptions()
-    flagged, released, quiet = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
+    flagged, released, quiet, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
                                                        kind=kind)
     assert not quiet.any()  # no backward test without the backward run
     assert np.all(flagged[cur]) and not released[cur].any()
@@ -873,7 +884,7 @@ def test_second_pass_releases_the_quiet_tail_of_an_alarm(kind, release):
     assert not off[1].any() and np.all(off[0][run])
     # no release where the current lasts to the end of the alarm
     t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=601.0)
-    flagged, released, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
+    flagged, released, _, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det,
                                                    kind=kind)
     assert not released.any() and np.all(flagged[run])
 
@@ -889,10 +900,10 @@ def test_second_pass_keeps_a_tail_of_few_samples_flagged():
     use = np.ones(t.size, bool)
     tail = run & (t_s > 500.0 + 4.0)
     assert tail.sum() == 6
-    flagged, released, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(),
+    flagged, released, _, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(),
                                                    DetectorOptions(), kind="spinner")
     assert not released.any() and np.all(flagged[run])
-    flagged, released, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(),
+    flagged, released, _, _ = mekf._second_pass_flags(t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(),
                                                    DetectorOptions(release_min_samples=4), kind="spinner")
     np.testing.assert_array_equal(released, tail)
 
@@ -907,7 +918,7 @@ def test_second_pass_backward_test_reports_the_tail_after_a_current(kind, second
     t, t_s, z, bref, fw, sm, cur, run = _second_pass_case(current_until_s=500.0)
     use = np.ones(t.size, bool)
     det = DetectorOptions(backward_test_s=seconds, release_floor_nT=0.01)
-    flagged, released, quiet = mekf._second_pass_flags(
+    flagged, released, quiet, _ = mekf._second_pass_flags(
         t, z, bref, use, fw, sm, 1.5, mekf.EstimatorOptions(), det, kind=kind,
         backward=lambda k, lo: t_s[lo:k + 1] <= 500.0)
     assert not released.any() and np.all(flagged[run])

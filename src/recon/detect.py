@@ -92,11 +92,14 @@ class DetectorOptions:
                                    # after a current while the pulled phase recovers (freja 1800 s, 12 seeds:
                                    # false alarms 4.3 -> 1.4 %, the attitude unchanged)
     step_edges: str = "auto"       # second pass: find whole current crossings by their sheet edges:
-                                   # "on" | "off" | "auto" (gravity-gradient pointers). A spinner's
-                                   # are looked for in GCRS (its body-frame residual turns at the spin
-                                   # rate: freja 600 s false alarms 1.4 -> 11.5 % there); "on" meets 90 %
-                                   # detection on freja but whole crossings without data cost spin phase
-                                   # (12 x 1800 s median 0.120 -> 0.172 deg; docs/validation.md)
+                                   # "on" (flagged for the re-run) | "report" (reported disturbed only,
+                                   # processed as without the flag) | "off" | "auto" (gravity-gradient
+                                   # pointers "on", spinners "report"). A spinner's are looked for in GCRS
+                                   # (its body-frame residual turns at the spin rate: freja 600 s false
+                                   # alarms 1.4 -> 11.5 % there); "on" meets 90 % detection on freja but
+                                   # whole crossings without data cost spin phase (12 x 1800 s median
+                                   # 0.120 -> 0.172 deg); "report" meets it with the attitude as "off"
+                                   # (docs/validation.md, twenty-third session)
     step_window_s: float = 10.0    # ... edges as steps of the perpendicular residual between the
                                    # means of this many seconds before and after a sample, inside the
                                    # auroral zone
@@ -123,8 +126,8 @@ class DetectorOptions:
             raise ValueError(f"deweight must be 'auto', 'on' or 'off', got {self.deweight!r}")
         if self.release_quiet not in ("auto", "on", "off"):
             raise ValueError(f"release_quiet must be 'auto', 'on' or 'off', got {self.release_quiet!r}")
-        if self.step_edges not in ("auto", "on", "off"):
-            raise ValueError(f"step_edges must be 'auto', 'on' or 'off', got {self.step_edges!r}")
+        if self.step_edges not in ("auto", "on", "off", "report"):
+            raise ValueError(f"step_edges must be 'auto', 'on', 'off' or 'report', got {self.step_edges!r}")
         if self.g_max_factor < 1.0:
             raise ValueError(f"g_max_factor must be >= 1, got {self.g_max_factor}")
 
@@ -366,16 +369,20 @@ def step_statistic_nT(t_ns: np.ndarray, x_nT: np.ndarray, ok: np.ndarray, window
 
 
 def step_crossings(t_ns: np.ndarray, step_nT: np.ndarray, zone: np.ndarray, threshold_nT: float,
-                   group_gap_s: float) -> np.ndarray:
+                   group_gap_s: float, peak_margin_s: float | None = None,
+                   peak_radius_s: float = 12.5) -> np.ndarray:
     """(N,) bool: inside each contiguous stretch of ``zone`` (e.g. the auroral zone), the samples
     whose step statistic exceeds ``threshold_nT`` are grouped (consecutive ones less than
     ``group_gap_s`` apart) and each group is flagged from its first to its last step: a
     field-aligned-current crossing is a run of sheet edges with the perturbation on between them
     (Luehr 1997; thesis figs. 7.4-7.7), which the attitude absorbs slowly but cannot follow at an
-    edge."""
+    edge.  ``peak_margin_s``: each group is flagged instead from its first edge's peak (the largest
+    statistic of the first run above the threshold) less this margin to its last edge's peak plus it:
+    the statistic of an edge exceeds the threshold up to a window before and after the edge."""
     t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
     z = np.asarray(zone, bool)
-    hit = z & (np.nan_to_num(np.asarray(step_nT, float)) > threshold_nT)
+    st = np.nan_to_num(np.asarray(step_nT, float))
+    hit = z & (st > threshold_nT)
     out = np.zeros(t_s.size, bool)
     if not hit.any():
         return out
@@ -384,6 +391,19 @@ def step_crossings(t_ns: np.ndarray, step_nT: np.ndarray, zone: np.ndarray, thre
     new_group = np.concatenate([[True], (np.diff(t_s[ev]) > group_gap_s) | (zid[ev][1:] != zid[ev][:-1])])
     starts = ev[new_group]
     ends = ev[np.concatenate([new_group[1:], [True]])]
+    if peak_margin_s is not None:
+        # edges: steps that are the largest statistic within peak_radius_s (an edge's statistic has
+        # side lobes of half its size a window before and after it)
+        lo = np.searchsorted(t_s, t_s[ev] - peak_radius_s, side="left")
+        hi = np.searchsorted(t_s, t_s[ev] + peak_radius_s, side="right")
+        peak = np.zeros(t_s.size, bool)
+        for j, k in enumerate(ev):
+            peak[k] = st[k] >= np.max(st[lo[j]:hi[j]])
     for a, b in zip(starts, ends):
+        if peak_margin_s is not None:
+            pk = a + np.flatnonzero(peak[a:b + 1])
+            if pk.size:
+                a = int(np.searchsorted(t_s, t_s[pk[0]] - peak_margin_s, side="left"))
+                b = int(np.searchsorted(t_s, t_s[pk[-1]] + peak_margin_s, side="right")) - 1
         out[a:b + 1] = True
     return out

@@ -404,7 +404,14 @@ def _aero_psd(opts: EstimatorOptions, inertia: np.ndarray) -> np.ndarray:
 
 def _step_edges_on(det: DetectorOptions, kind: str) -> bool:
     """Whether the second pass looks for current crossings by their sheet edges."""
-    return det.step_edges == "on" or (det.step_edges == "auto" and kind == "gravity_gradient")
+    return det.step_edges in ("on", "report") or (det.step_edges == "auto" and kind in ("gravity_gradient", "spinner"))
+
+
+def _step_edges_report_only(det: DetectorOptions, kind: str) -> bool:
+    """Whether the sheet-edge crossings are reported disturbed only, not flagged for the re-run: a
+    spinner's (auto) keep the samples the filter's own test passes, because a whole crossing
+    without full-weight updates loses spin phase (docs/validation.md)."""
+    return det.step_edges == "report" or (det.step_edges == "auto" and kind == "spinner")
 
 
 def _release_on(det: DetectorOptions, kind: str) -> bool:
@@ -526,6 +533,8 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         # scatter (the rate-scaled white level): left out of the CUSUM's and the gate's innovation variance
         *_torque_psd(opts, inertia),                      # 35-37 white torque PSD per body axis once converged
         max(opts.boom_torque_after_s, 0.0),               # 38 ... from this long after the start
+
+
     ], dtype=np.float64)
     return p
 
@@ -1455,6 +1464,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
         if rs.shape != (t.size,) or not np.all(rs > 0):
             raise InputError(f"r_scale must be ({t.size},) positive numbers (1/samples averaged per step)")
     prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind, rate_hz)
+
     kern = _reference_kernel if reference else _forward_kernel
     use_code = use.astype(np.int8)  # 0 unusable, 1 usable, 2 usable but flagged disturbed, 3 known quiet
     if released is not None:
@@ -1543,6 +1553,9 @@ class Estimate:
     # takes them with the flags (exclude=disturbed | quiet_flagged, quiet_flagged=...)
     released: np.ndarray | None = field(default=None, repr=False)  # (N,) bool: samples of first-pass alarms
     # the second pass found quiet and used untested (DetectorOptions.release_quiet); pass to a re-estimate
+    reported: np.ndarray | None = field(default=None, repr=False)  # (N,) bool: samples in ``disturbed`` for
+    # the sheet edges around them only (DetectorOptions.step_edges = "report"), processed as without the
+    # flag; a re-estimate takes them out of ``exclude`` and reports them again (reported=...)
 
     def with_covariance_terms(self) -> "Estimate":
         """This estimate with the covariance terms the filter does not carry (hypothesis mixture,
@@ -1787,6 +1800,7 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
     weight (freja 1800 s seed 10: 0.127 -> 0.180 deg and 83 % within 3 sigma when they were
     released); where the re-run does not use them, they are not reported disturbed."""
     rs = np.ones(t.size) if r_scale is None else np.asarray(r_scale, float)
+    reported = np.zeros(t.size, bool)
     an, res, res_e, bmod = second_pass_anomaly_nT(t, z, bref, use, sm.q_gcrs_from_body, sm.field_error_gcrs_nT, kind,
                                                   detector.anomaly_window_s)
     # expected scatter of the high-passed perpendicular residual: sensor + white reference error
@@ -1818,9 +1832,15 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         s_step = math.sqrt(10.0 * (noise_nT**2 + white_reference_variance_nT2(options, rate)) * float(np.median(rs))
                            / n_side)
         lim = max(detector.step_threshold_nT, 8.0 * s_step)
-        steps = _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s) & use
-        flagged |= steps
-        hit |= steps
+        report_only = _step_edges_report_only(detector, kind)
+        steps = _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s,
+                                       peak_margin_s=detector.dilate_s if report_only else None,
+                                       peak_radius_s=1.25 * detector.step_window_s) & use
+        if report_only:
+            reported = steps
+        else:
+            flagged |= steps
+            hit |= steps
     released = np.zeros(t.size, bool)
     quiet = np.zeros(t.size, bool)
     if _release_on(detector, kind):
@@ -1844,11 +1864,11 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
         if backward is not None and detector.backward_test_s > 0:
             quiet = _backward_quiet(t, use, flagged, cus, backward, detector) & use & ~released
         flagged &= ~released
-    return flagged, released, quiet
+    return flagged, released, quiet, reported
 
 
-# the codes of the per-sample flags estimate's solve returns
-FLAG_DISTURBED, FLAG_QUIET = 1, 2
+# the codes of the per-sample flags estimate's solve returns (FLAG_REPORTED: reported disturbed only)
+FLAG_DISTURBED, FLAG_QUIET, FLAG_REPORTED = 1, 2, 3
 
 # an anchor of the backward test must open this many seconds of data with no flag and no alarm (an
 # anchor between the alarms of one crossing sits in a current the filter absorbed: freja 1800 s seed
@@ -2146,7 +2166,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
              buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None,
-             quiet_flagged=None, start_at: int | None = None, reference_modes_gcrs_nT=None) -> Estimate:
+             quiet_flagged=None, start_at: int | None = None, reference_modes_gcrs_nT=None,
+             reported=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -2167,7 +2188,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     disturbed, and the second detection pass is skipped; ``release (N,)`` with it: the samples that
     estimate's second pass released (``Estimate.released``), used untested again; ``quiet_flagged
     (N,)`` with it: that estimate's ``Estimate.quiet_flagged`` (to be flagged, i.e. in ``exclude``
-    too, as that estimate processed them), reported as not disturbed.  ``q0_index``: the sample ``q0`` /
+    too, as that estimate processed them), reported as not disturbed; ``reported (N,)`` with it: that
+    estimate's ``Estimate.reported`` (not in ``exclude``), reported disturbed again.  ``q0_index``: the sample ``q0`` /
     ``w0_body_rad_s`` refer to (default 0); a state inside the pass is filtered forward from there
     and backward in time to the start (see ``Estimate.start_index``).  ``buffers``: the
     ``(P_pred, P_filt, phi, P_smoothed)`` whole-pass arrays of an earlier estimate of the same pass
@@ -2368,12 +2390,15 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         fw, sm = once(u0, None if flags is None else flags[idx], rel)
         fl = np.zeros(idx.size, np.int8)
         if smooth and second and det.enabled and det.second_pass:
-            flg, rel, qh = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
-                                              zone=None if zone_all is None else zone_all[idx], r_scale=rs_all[idx],
-                                              rate_hz=rate_in, kind=kind, backward=backward)
+            flg, rel, qh, rep = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
+                                                   zone=None if zone_all is None else zone_all[idx],
+                                                   r_scale=rs_all[idx], rate_hz=rate_in, kind=kind,
+                                                   backward=backward)
             fw, sm = once(u0, flg, rel)
             fl = flg.astype(np.int8)
             fl[qh] = FLAG_QUIET  # found quiet by the backward test: processed as above, not reported disturbed
+            # inside sheet edges (report only): reported disturbed however the re-run processed them
+            fl[rep & (fl == 0)] = FLAG_REPORTED
         return fw, sm, fl
 
     scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
@@ -2465,6 +2490,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             codes = excl.astype(np.int8)
             if quiet_flagged is not None:
                 codes[np.asarray(quiet_flagged, bool) & use] = FLAG_QUIET
+            if reported is not None:
+                codes[np.asarray(reported, bool) & use & ~excl] = FLAG_REPORTED
             return fw, sm, codes
         fw, sm, flagged, _ = solve(hyp)
         if hyp is hy and detector.enabled and detector.second_pass:
@@ -2472,6 +2499,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                         "(perpendicular anomaly or CUSUM run); re-running without them"
                         + (f"; {int(np.count_nonzero(flagged == FLAG_QUIET))} samples of alarms a detection run "
                            "backward in time found quiet (not reported disturbed)" if np.any(flagged == FLAG_QUIET)
+                           else "")
+                        + (f"; {int(np.count_nonzero(flagged == FLAG_REPORTED))} more samples between current-sheet "
+                           "edges reported disturbed, processed as without the flag" if np.any(flagged == FLAG_REPORTED)
                            else ""))
         return fw, sm, flagged
 
@@ -2652,7 +2682,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
 
     # not used, but found quiet by the backward test: reported as not disturbed
     quiet_held = (np.asarray(flagged) == FLAG_QUIET) & use & ~fw.used
-    disturbed = ((use & ~fw.used) | (np.asarray(flagged) == FLAG_DISTURBED)) & ~quiet_held
+    # reported disturbed for the sheet edges around them only, processed as without the flag
+    reported_only = (np.asarray(flagged) == FLAG_REPORTED) & use
+    disturbed = (((use & ~fw.used) | (np.asarray(flagged) == FLAG_DISTURBED)) & ~quiet_held) | reported_only
     q_s = sm.q_gcrs_from_body
     sig_s = sm.sigma_body_deg
     w_s = sm.w_body_rad_s
@@ -2687,7 +2719,11 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     res[~np.all(np.isfinite(np.asarray(b_body_meas_nT, float)), axis=1)] = np.nan
     events: list[Event] = []
     for a, b in _detect.intervals(t, disturbed):
-        events.append(Event("disturbance", a, b, "field disturbed: measurements not used"))
+        sel = (t >= a) & (t <= b)
+        n_used = int(np.count_nonzero(fw.used[sel] & reported_only[sel]))
+        events.append(Event("disturbance", a, b, "field disturbed: measurements not used" if n_used == 0 else
+                            f"field disturbed (a current crossing between sheet edges): {n_used} of "
+                            f"{int(np.count_nonzero(sel & use))} measurements used, those the filter's test passed"))
     for a, b in _detect.intervals(t, quiet_held):
         events.append(Event("note", a, b, "quiet field after a disturbance (a detection run backward in time "
                                           "found no current): measurements not used, as the filter was not yet "
@@ -2735,7 +2771,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
                     attitude_cov_rad2=cov_s, start_index=int(ks), released=fw.released,
-                    quiet_flagged=quiet_held)
+                    quiet_flagged=quiet_held, reported=reported_only)
 
     def finish():
         extra, notes = covariance_extra()

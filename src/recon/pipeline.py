@@ -476,7 +476,7 @@ def _expand_rows(obj, rows: _OwnTimeRows, t_full: np.ndarray):
             kw[f.name] = t_full
         elif isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == rows.sel.size:
             v = v[rows.back]
-            if f.name in ("used", "disturbed", "released", "quiet_flagged"):
+            if f.name in ("used", "disturbed", "released", "quiet_flagged", "reported"):
                 v = v & ~rows.dup
             elif f.name == "residual_body_nT":
                 v = np.where(rows.dup[:, None], np.nan, v)
@@ -493,12 +493,13 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
                    buffers=None, field_error_sigma_nT: float | None = None,
                    reference_consider_nT: float | None = None, release=None, quiet_flagged=None,
-                   start_at: int | None = None) -> Estimate:
+                   start_at: int | None = None, reported=None) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
     ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
     ``release (N,)`` with it: the samples that estimate's second pass released
     (:attr:`recon.mekf.Estimate.released`), and ``quiet_flagged (N,)`` those it kept flagged but
-    found quiet (:attr:`recon.mekf.Estimate.quiet_flagged`);
+    found quiet (:attr:`recon.mekf.Estimate.quiet_flagged`), ``reported (N,)`` those it reported
+    disturbed only (:attr:`recon.mekf.Estimate.reported`; not in ``exclude``);
     ``covariance_terms=False`` defers the consider/mixture covariance terms
     (:meth:`recon.mekf.Estimate.with_covariance_terms`); ``buffers`` see :func:`recon.mekf.estimate`;
     ``field_error_sigma_nT`` replaces the mission's (see :func:`field_error_check`), as does
@@ -547,12 +548,24 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    options=est_opt, detector=det_opt, dipole_Am2=pick(tm.dipole_Am2), q0=q0,
                    w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=lambda: modes()[:, sel],
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], exclude=pick(exclude), release=pick(release),
-                   quiet_flagged=pick(quiet_flagged), start_at=k_start,
+                   quiet_flagged=pick(quiet_flagged), start_at=k_start, reported=pick(reported),
                    reference_modes_gcrs_nT=lambda: pick_modes(external_field_modes_gcrs(inp, cal)),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
     if rows is not None:
         est = _expand_rows(est, rows, tm.t_ns)
     return est
+
+
+def reestimate_exclude(est: Estimate) -> np.ndarray:
+    """(N,) bool: the samples a re-estimate of the same pass processes as flagged, as ``est`` did:
+    its disturbed samples, without those it reported disturbed only (:attr:`recon.mekf.Estimate.reported`),
+    and those it held flagged but found quiet (:attr:`recon.mekf.Estimate.quiet_flagged`)."""
+    out = np.asarray(est.disturbed, bool).copy()
+    if est.reported is not None:
+        out &= ~np.asarray(est.reported, bool)
+    if est.quiet_flagged is not None:
+        out |= np.asarray(est.quiet_flagged, bool)
+    return out
 
 
 def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *, detect: bool = True,
@@ -733,6 +746,7 @@ def expand_blocks(est: Estimate, plan, t_ns: np.ndarray, z: np.ndarray, b_ref_gc
     kw["released"] = None if est.released is None else B.members_value(est.released, plan, False).astype(bool)
     kw["quiet_flagged"] = (None if est.quiet_flagged is None
                            else B.members_value(est.quiet_flagged, plan, False).astype(bool))
+    kw["reported"] = None if est.reported is None else B.members_value(est.reported, plan, False).astype(bool)
     kw["used"] = B.members_value(est.used, plan, False).astype(bool) & use
     kw["innov_nT"] = B.members_value(est.innov_nT, plan)
     kw["nu"] = B.members_value(est.nu, plan)
@@ -962,9 +976,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         est, bufs = est.release_covariances()
         est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
                               w0_body_rad_s=est.w_body_rad_s[k0],
-                              exclude=est.disturbed if est.quiet_flagged is None
-                              else est.disturbed | est.quiet_flagged,
-                              release=est.released, quiet_flagged=est.quiet_flagged,
+                              exclude=reestimate_exclude(est),
+                              release=est.released, quiet_flagged=est.quiet_flagged, reported=est.reported,
                               covariance_terms=False, q0_index=k0, buffers=bufs,
                               field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
         both = est.used & est2.used
