@@ -178,6 +178,65 @@ def test_compiled_matches_reference_path(gap):
     assert not (a.tripped[rel] | a.gated[rel]).any()
 
 
+def test_bound_state_scales_only_what_exceeds_its_cap():
+    """``nb_bound_state``: the momentum clamped to ``rate_cap * inertia`` per axis; a diagonal
+    element over its cap (attitude rad^2; momentum ``(rate_cap I)^2``) brought to the cap by
+    scaling its row and column, so the covariance stays symmetric and positive semi-definite and
+    the correlations are kept; a state inside every cap is left bit for bit."""
+    rng = np.random.default_rng(3)
+    inr = np.array([184.5, 178.87, 1.27])
+    A = 0.3 * rng.standard_normal((9, 9))
+    P = A @ A.T       # every variance under 3 (rad^2 / (N m s)^2)
+    P[0, :] *= 40.0
+    P[:, 0] *= 40.0   # attitude x variance far above pi^2
+    P[5, :] *= 1e3
+    P[:, 5] *= 1e3    # boom-axis momentum far above (0.2 * 1.27)^2
+    h = np.array([0.01, -50.0, 3.0])  # N m s: y at -0.28 rad/s, z at 2.4 rad/s
+    P1, h1 = P.copy(), h.copy()
+    assert mekf.nb_bound_state(h1, P1, inr, math.pi ** 2, 0.2)
+    np.testing.assert_allclose(h1, [0.01, -0.2 * 178.87, 0.2 * 1.27], rtol=1e-15)
+    np.testing.assert_allclose(P1[0, 0], math.pi ** 2, rtol=1e-12)
+    np.testing.assert_allclose(P1[5, 5], (0.2 * 1.27) ** 2, rtol=1e-12)
+    np.testing.assert_array_equal(P1, P1.T)
+    assert np.linalg.eigvalsh(P1).min() > -1e-9 * np.abs(P1).max()
+    corr = lambda M: M / np.sqrt(np.outer(np.diag(M), np.diag(M)))  # noqa: E731
+    np.testing.assert_allclose(corr(P1), corr(P), atol=1e-12)
+    keep = np.ones(9, bool)
+    keep[[0, 5]] = False
+    np.testing.assert_array_equal(P1[np.ix_(keep, keep)], P[np.ix_(keep, keep)])
+    # inside the caps: nothing moves
+    Q = np.eye(9) * 1e-4
+    h2 = np.array([0.1, 0.1, 0.1])
+    assert not mekf.nb_bound_state(h2, Q, inr, math.pi ** 2, 0.2)
+    np.testing.assert_array_equal(Q, np.eye(9) * 1e-4)
+    np.testing.assert_array_equal(h2, [0.1, 0.1, 0.1])
+
+
+def test_rate_bound_binds_alike_in_both_paths(monkeypatch):
+    """With the body-rate cap forced below the spin rate (1 rad/s against 0.5 rad/s) the bound acts
+    on every step: the compiled and the reference forward pass still agree (1e-9 of scale), stay
+    finite, and no filtered rate exceeds the cap.  (On a filter that tracks it never binds: the cap
+    is 5x the initial rate and at least 0.2 rad/s; the Monte Carlo sets are unchanged by it except
+    orsted seed 58, whose lost filter had run to NaN: 10.8 -> 0.91 deg.)"""
+    monkeypatch.setattr(mekf, "RATE_CAP_FACTOR", 0.0)
+    monkeypatch.setattr(mekf, "RATE_CAP_MIN_RAD_S", 0.5)
+    d = synth_spinner(duration_s=20.0, rate_hz=4.0, seed=4)
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0], kind="spinner", noise_nT=1.5,
+              detector=DetectorOptions(enabled=False))
+    a = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, **kw)
+    b = mekf.run_forward_reference(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, **kw)
+    assert np.abs(d["w"]).max() > 0.9
+    for name in ("q_filt", "h_filt", "P_pred", "P_filt"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert np.all(np.isfinite(x))
+        scale = max(np.nanmax(np.abs(y)), 1e-300)
+        np.testing.assert_allclose(x / scale, y / scale, atol=1e-9, err_msg=name)
+    # the momentum is bounded against the step's inertia; the spin-axis inertia state the update
+    # moves (a few %) sets the rate it is reported at
+    w = a.h_filt / a.inertia_series("filt")
+    assert 0.45 < np.abs(w).max() < 0.5 * 1.05
+
+
 def test_boom_axis_torque_noise_applies_after_the_start_only():
     """``boom_torque_noise_Nm_rtHz`` replaces the white torque PSD about the smallest-moment axis
     only, and only ``boom_torque_after_s`` after the filter's start: the momentum-error variance

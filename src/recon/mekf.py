@@ -533,8 +533,8 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         # scatter (the rate-scaled white level): left out of the CUSUM's and the gate's innovation variance
         *_torque_psd(opts, inertia),                      # 35-37 white torque PSD per body axis once converged
         max(opts.boom_torque_after_s, 0.0),               # 38 ... from this long after the start
-
-
+        ATT_VAR_CAP_RAD2,                                 # 39 attitude variance cap (nb_bound_state)
+        RATE_CAP_MIN_RAD_S,                               # 40 body-rate cap (run_forward: from the initial rate)
     ], dtype=np.float64)
     return p
 
@@ -569,6 +569,46 @@ def linearisation_variance_nT2(zhat, P, out):
                 mba = 0.5 * ((ua if b == i else 0.0) + zhat[b] * P[i, a]) - zi * P[b, a]
                 tr += mab * mba
         out[i] = 0.5 * tr
+
+
+# a lost filter kept finite (orsted seed 58 on numpy 2.4 / numba 0.68: its yaw lost, the boom-axis rate
+# ran to 2.3 rad/s through the linearised gravity-gradient torque, the covariance to 1e21 and NaN,
+# and the whole pass with it): no body rate beyond RATE_CAP_FACTOR times the initial rate (at least
+# RATE_CAP_MIN_RAD_S; a spinner's 1 rad/s, a tumbler's 3 deg/s, a pointer's orbit rate never come
+# near it) and no attitude variance beyond ATT_VAR_CAP_RAD2 (a 180 deg sigma: nothing is known)
+RATE_CAP_FACTOR = 5.0
+RATE_CAP_MIN_RAD_S = 0.2
+ATT_VAR_CAP_RAD2 = math.pi ** 2
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def nb_bound_state(h, P, inertia, att_var_cap, rate_cap):
+    """Clamp the momentum ``h (3,)`` N m s to ``+-rate_cap * inertia`` per body axis and bound the
+    error covariance ``P (n, n)`` (attitude in rows 0-2, momentum 3-5): a diagonal element above
+    its cap (``att_var_cap`` rad^2; ``(rate_cap * inertia)^2``) has its row and column scaled so
+    that it equals the cap, which keeps ``P`` symmetric and positive semi-definite (``D P D``).
+    In place; returns whether anything was bounded.  Never binds on a filter that tracks."""
+    n = P.shape[0]
+    hit = False
+    for i in range(3):
+        hmax = rate_cap * inertia[i]
+        if h[i] > hmax:
+            h[i] = hmax
+            hit = True
+        elif h[i] < -hmax:
+            h[i] = -hmax
+            hit = True
+    for a in range(6):
+        cap = att_var_cap if a < 3 else (rate_cap * inertia[a - 3]) ** 2
+        d = P[a, a]
+        if d > cap:
+            f = np.sqrt(cap / d)
+            for b in range(n):
+                P[a, b] *= f
+            for b in range(n):
+                P[b, a] *= f
+            hit = True
+    return hit
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -913,6 +953,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                 # entering a zone of larger field error: its variance at once, not after tau
                 for i in range(3):
                     P[i_e + i, i_e + i] += ve[k] - ve[k - 1]
+            nb_bound_state(h, P, inertia, prm[39], prm[40])
             _store_perm(phi[k - 1], Phi, ip, ident)
         for i in range(4):
             q_pred[k, i] = q[i]
@@ -1107,6 +1148,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                 if i_m >= 0:
                     for i in range(3):
                         par[_PM + i] += dx[i_m + i]
+                nb_bound_state(h, P, inertia, prm[39], prm[40])
         else:
             for i in range(3):
                 gout[k, i] = g[i]
@@ -1199,6 +1241,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             if i_e >= 0 and ve[k] > ve[k - 1]:
                 P[i_e:i_e + 3, i_e:i_e + 3] += (ve[k] - ve[k - 1]) * np.eye(3)
             P = 0.5 * (P + P.T)
+            nb_bound_state.py_func(h, P, inertia, prm[39], prm[40])
             phis[k - 1] = Phi
         out["qp"].append(q.copy()); out["hp"].append(h.copy()); out["pp"].append(par.copy()); out["Pp"].append(P.copy())
         res = np.full(3, np.nan)
@@ -1282,6 +1325,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                     par[_PE:_PE + 3] += dx[i_e:i_e + 3]
                 if i_m >= 0:
                     par[_PM:_PM + 3] += dx[i_m:i_m + 3]
+                nb_bound_state.py_func(h, P, inertia, prm[39], prm[40])
         for key, val in (("innov", res), ("S", S), ("g", g.copy()), ("used", used), ("trip", trip),
                          ("gate", gate), ("forced", frc), ("held", held), ("qf", q.copy()), ("hf", h.copy()),
                          ("pf", par.copy()), ("Pf", P.copy())):
@@ -1464,7 +1508,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
         if rs.shape != (t.size,) or not np.all(rs > 0):
             raise InputError(f"r_scale must be ({t.size},) positive numbers (1/samples averaged per step)")
     prm = _params(options, detector, noise_nT, options.gravity_gradient, inr, lay.spin_axis, kind, rate_hz)
-
+    prm[40] = max(RATE_CAP_FACTOR * float(np.max(np.abs(np.asarray(w0_body_rad_s, float)))), RATE_CAP_MIN_RAD_S)
     kern = _reference_kernel if reference else _forward_kernel
     use_code = use.astype(np.int8)  # 0 unusable, 1 usable, 2 usable but flagged disturbed, 3 known quiet
     if released is not None:
