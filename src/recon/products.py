@@ -6,7 +6,9 @@
     qx, qy, qz, qw            float64   body orientation in GCRS, R.apply(v_body) = v_gcrs, qw >= 0
     wx, wy, wz                float64   body rates w.r.t. inertial space, body frame, rad/s
     sigma_x/y/z_deg           float64   1-sigma attitude uncertainty about the body axes, deg
-    disturbed                 bool      field-disturbed sample, not used in the update
+    disturbed                 bool      field-disturbed sample, not used in the update -- except inside a
+                                        spinner's current crossing found by its sheet edges, processed as
+                                        without the flag (the extra column ``used``: used at full weight)
     eclipse                   bool
     res_x/y/z_nT              float64   measured minus modelled field, body frame, nT
     spin_inertia_kgm2         float64   estimated spin-axis moment of inertia, kg m^2
