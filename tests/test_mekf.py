@@ -1034,14 +1034,29 @@ def test_backward_quiet_needs_a_long_alarm_and_a_quiet_anchor(case, why):
 
 
 def test_backward_quiet_is_no_evidence_without_a_backward_alarm():
-    """A backward run that raises no alarm may have absorbed the current: nothing is quiet; nor when
-    the backward run cannot reach back to the alarm's start."""
+    """A backward run that raises no alarm may have absorbed the current: nothing is quiet."""
     t, t_s, use, flagged, runs = _backward_case()
     none = mekf._backward_quiet(t, use, flagged, runs, lambda k, lo: np.zeros(k - lo + 1, bool), DetectorOptions())
     assert not none.any()
-    short = mekf._backward_quiet(t, use, flagged, runs, lambda k, lo: np.ones(k - lo + 1, bool),
-                                 DetectorOptions(backward_test_s=60.0))
-    assert not short.any()
+
+
+def test_backward_quiet_reaches_back_over_an_alarm_longer_than_backward_test_s():
+    """The backward run reaches ``backward_test_s`` back, and at least ``dilate_s`` before the alarm's
+    start: an alarm of 1400 s (a spinner's test kept tripped for as long after a long crossing, freja
+    5400 s seed 8 at 4 Hz) whose current ended at 1000 s is quiet from 1005 s (it had stayed
+    reported disturbed: 1100 s of false alarms)."""
+    t, t_s, use, flagged, runs = _backward_case(run_s=(400.0, 1800.0), duration_s=2400.0)
+    calls = []
+
+    def backward(k, lo):
+        calls.append((k, lo))
+        return t_s[lo:k + 1] <= 1000.0
+
+    det = DetectorOptions()
+    quiet = mekf._backward_quiet(t, use, flagged, runs, backward, det)
+    (k, lo), = calls
+    assert t_s[lo] == pytest.approx(400.0 - det.dilate_s, abs=0.25)
+    np.testing.assert_array_equal(quiet, runs & (t_s > 1000.0 + det.dilate_s))
 
 
 def test_reestimate_reports_the_quiet_samples_it_is_given():

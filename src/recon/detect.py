@@ -87,7 +87,8 @@ class DetectorOptions:
                                    # hold 24)
     backward_test_s: float = 300.0 # second pass, where it releases (release_quiet): an alarm's samples that a
                                    # detection run backward in time from the quiet data after the alarm
-                                   # (reaching this far back; 0: off) finds quiet are not reported disturbed
+                                   # (reaching this far back, and at least to the alarm's start; 0: off)
+                                   # finds quiet are not reported disturbed
                                    # (still processed as flagged): a spinner's test stays tripped for 1-2 min
                                    # after a current while the pulled phase recovers (freja 1800 s, 12 seeds:
                                    # false alarms 4.3 -> 1.4 %, the attitude unchanged)

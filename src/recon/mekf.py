@@ -1962,9 +1962,10 @@ def _backward_quiet(t, use, flagged, runs, backward, detector) -> np.ndarray:
         nxt = k + int(np.argmax(~ok[k:])) if (~ok[k:]).any() else t.size
         if nxt < t.size and t_s[nxt] - t_s[k] < ANCHOR_QUIET_S:
             continue
-        lo = int(np.searchsorted(t_s, t_s[k] - detector.backward_test_s))
-        if lo >= a:
-            continue  # the backward run would not reach the run's start: no evidence of where it begins
+        # reaching back backward_test_s, and at least to dilate_s before the run's start: the current
+        # ends somewhere in the run (a spinner's H1 updates keep the test tripped after a long crossing
+        # for as long again: freja 5400 s seed 8 at 4 Hz, an 1860 s run of which 1100 s quiet)
+        lo = int(np.searchsorted(t_s, t_s[k] - max(detector.backward_test_s, t_s[k] - t_s[a] + detector.dilate_s)))
         alarm = backward(k, lo)
         if not alarm.any():
             continue
