@@ -226,6 +226,17 @@ def test_freja_false_alarms(freja):
     assert r["false_alarm"] <= 0.02, r
 
 
+def test_freja_alarm_after_a_crossing_to_the_pass_end_is_found_quiet(tmp_path):
+    """freja seed 9, 1800 s at the scenario's 32 Hz: the first run's alarm lasts from the crossing
+    (450-1100 s) to the pass end, so its backward test has no quiet data to start from; the re-run
+    recovers at 1384 s, and its own alarm is tested backward from there.  Measured 2026-12-24:
+    24.7 % of the quiet samples flagged before, 0.4 % after, 99.4 % of the > 50 nT samples
+    flagged, the attitude unchanged (0.175 deg)."""
+    sc = _run_scenario(tmp_path, "freja", 9, duration_s=1800.0, rate_hz=32.0)
+    r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
+    assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.95, r
+
+
 def test_freja_long_crossing_the_filter_absorbs_is_reported(tmp_path):
     """freja seed 22, 1800 s at 8 Hz: 240 s of a 140-200 nT current plateau (770-1010 s) passes the
     filter's own test, which absorbs it into the spin phase (0.15 deg, within its sigma).  The

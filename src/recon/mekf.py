@@ -2439,11 +2439,25 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                                    zone=None if zone_all is None else zone_all[idx],
                                                    r_scale=rs_all[idx], rate_hz=rate_in, kind=kind,
                                                    backward=backward)
+            # the first run's alarm that lasts to the segment's end: no quiet data after it to test from
+            cus1 = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
+            open_end = np.zeros(idx.size, bool)
+            if cus1[-1]:
+                open_end[int(np.flatnonzero(~cus1)[-1]) + 1 if (~cus1).any() else 0:] = True
             fw, sm = once(u0, flg, rel)
             fl = flg.astype(np.int8)
             fl[qh] = FLAG_QUIET  # found quiet by the backward test: processed as above, not reported disturbed
             # inside sheet edges (report only): reported disturbed however the re-run processed them
             fl[rep & (fl == 0)] = FLAG_REPORTED
+            if _release_on(det, kind) and det.backward_test_s > 0:
+                # where the first run's alarm lasted to the segment's end (no anchor for its test), the
+                # re-run's alarms there, tested backward from the quiet data after them (backward()
+                # starts from the re-run's smoothed state now; freja 1800 s seed 9 at 32 Hz: the re-run
+                # stayed tripped 280 s after the current; every alarm of the re-run tested so lost
+                # 1800 s seed 4 at 8 Hz 10 % of its current samples, the backward run absorbing the end)
+                runs2 = _detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & open_end
+                q2 = _backward_quiet(tt, u0, flg, runs2, backward, det) & u0 & ~fw.used
+                fl[q2 & ((fl == 0) | (fl == FLAG_REPORTED))] = FLAG_QUIET
         return fw, sm, fl
 
     scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
