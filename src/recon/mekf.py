@@ -2439,17 +2439,19 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                                    zone=None if zone_all is None else zone_all[idx],
                                                    r_scale=rs_all[idx], rate_hz=rate_in, kind=kind,
                                                    backward=backward)
-            # the first run's alarm that lasts to the segment's end: no quiet data after it to test from
-            cus1 = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
-            open_end = np.zeros(idx.size, bool)
-            if cus1[-1]:
-                open_end[int(np.flatnonzero(~cus1)[-1]) + 1 if (~cus1).any() else 0:] = True
+            retest = _release_on(det, kind) and det.backward_test_s > 0
+            if retest:
+                # the first run's alarm that lasts to the segment's end: no quiet data after it to test from
+                cus1 = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
+                open_end = np.zeros(idx.size, bool)
+                if cus1[-1]:
+                    open_end[int(np.flatnonzero(~cus1)[-1]) + 1 if (~cus1).any() else 0:] = True
             fw, sm = once(u0, flg, rel)
             fl = flg.astype(np.int8)
             fl[qh] = FLAG_QUIET  # found quiet by the backward test: processed as above, not reported disturbed
             # inside sheet edges (report only): reported disturbed however the re-run processed them
             fl[rep & (fl == 0)] = FLAG_REPORTED
-            if _release_on(det, kind) and det.backward_test_s > 0:
+            if retest and open_end.any():
                 # where the first run's alarm lasted to the segment's end (no anchor for its test), the
                 # re-run's alarms there, tested backward from the quiet data after them (backward()
                 # starts from the re-run's smoothed state now; freja 1800 s seed 9 at 32 Hz: the re-run
