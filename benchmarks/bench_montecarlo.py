@@ -3,8 +3,10 @@ containment, RMS errors (issue 5 "honest uncertainty" target), over >= 20 seeds.
 
 Run: ``.venv/bin/python benchmarks/bench_montecarlo.py [--seeds 20] [--quick] [--workers 1]
 [--scenarios freja,orsted] [--freja-duration-s 600] [--freja-rate-hz 8] [--orsted-duration-s 23800]
-[--per-seed] [--json FILE] [--first-seed 1] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]
+[--per-seed] [--json FILE] [--first-seed 1] [--start ISO] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]
 [--calibration KEY=VALUE ...]``.
+``--start`` starts every pass at that UTC epoch instead of the scenario's (another season: Sun,
+eclipse and field geometry change; e.g. ``--start 2025-06-21T12:00:00Z``).
 ``--estimator`` / ``--detector`` / ``--calibration`` append those keys to every simulated mission file (ablations, e.g.
 ``--estimator auroral_consider_nT=50``).
 ``--quick`` = 5 seeds, freja 300 s, orsted 2 orbits (a smoke run, not the target).
@@ -54,7 +56,7 @@ import numpy as np
 
 
 def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | None, root: str,
-         estimator: tuple = ()) -> dict:
+         estimator: tuple = (), start: str | None = None) -> dict:
     """Simulate, run, score one seed (in a worker process).  ``estimator``: TOML lines (``"[section]"``
     headers and ``"key = value"``) appended to the mission file (ablations)."""
     import logging
@@ -88,7 +90,7 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     pipe_log.addHandler(tally)
     pipe_log.setLevel(logging.INFO)
     t0 = time.perf_counter()
-    write_simulation(simulate(scenario, seed=seed, duration_s=duration_s, rate_hz=rate_hz), d)
+    write_simulation(simulate(scenario, seed=seed, start=start, duration_s=duration_s, rate_hz=rate_hz), d)
     if estimator:
         m = d / "mission.toml"
         m.write_text(m.read_text() + "\n" + "\n".join(estimator) + "\n")
@@ -297,6 +299,7 @@ def main(argv=None) -> int:
     ap.add_argument("--freja-duration-s", type=float, default=600.0)
     ap.add_argument("--freja-rate-hz", type=float, default=8.0)
     ap.add_argument("--orsted-duration-s", type=float, default=23800.0)
+    ap.add_argument("--start", default=None, help="UTC start of every pass, ISO 8601 (default: the scenario's)")
     ap.add_argument("--per-seed", action="store_true", help="also print one line per seed")
     ap.add_argument("--json", type=Path, default=None, help="write the per-seed numbers to this JSON file")
     for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "deweight_factor=16"),
@@ -323,8 +326,10 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_mc_") as root:
         for scen in args.scenarios.split(","):
             dur, rate = setup.get(scen, (None, None))
-            print(f"{scen}: {seeds} seeds, duration {dur or 'default'} s, rate {rate or 'default'} Hz", flush=True)
-            jobs = [(scen, s, dur, rate, root, est_lines) for s in range(args.first_seed, args.first_seed + seeds)]
+            print(f"{scen}: {seeds} seeds, duration {dur or 'default'} s, rate {rate or 'default'} Hz"
+                  + (f", starting {args.start}" if args.start else ""), flush=True)
+            jobs = [(scen, s, dur, rate, root, est_lines, args.start)
+                    for s in range(args.first_seed, args.first_seed + seeds)]
             if args.workers > 1:
                 with ProcessPoolExecutor(args.workers) as ex:
                     out = list(ex.map(_one, *zip(*jobs)))

@@ -62,7 +62,7 @@ def scenario_variant(name: str, variant: str):
 
 
 def _one(scenario: str, variant: str, seed: int, duration_s: float | None, rate_hz: float | None, root: str,
-         extra: tuple = ()) -> dict:
+         extra: tuple = (), start: str | None = None) -> dict:
     """Simulate the variant, run the pipeline, score (in a worker process)."""
     import logging
 
@@ -75,7 +75,7 @@ def _one(scenario: str, variant: str, seed: int, duration_s: float | None, rate_
 
     logging.getLogger("recon").setLevel(logging.ERROR)
     d = Path(root) / f"{scenario}-{variant}-{seed}"
-    write_simulation(simulate(scenario_variant(scenario, variant), seed=seed, duration_s=duration_s,
+    write_simulation(simulate(scenario_variant(scenario, variant), seed=seed, start=start, duration_s=duration_s,
                               rate_hz=rate_hz), d)
     if extra:
         m = d / "mission.toml"
@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="1,3,9,13,16", help="comma-separated seeds, or N for 1..N")
     ap.add_argument("--duration-s", type=float, default=600.0)
     ap.add_argument("--rate-hz", type=float, default=8.0)
+    ap.add_argument("--start", default=None, help="UTC start of every pass, ISO 8601 (default: the scenario's)")
     ap.add_argument("--variants", default="nominal,no_ring,true_reference,no_currents,clean")
     ap.add_argument("--workers", type=int, default=2, help="processes (the machine has 2 shared cores)")
     ap.add_argument("--json", type=Path, default=None, help="write the per-pass numbers to this JSON file")
@@ -136,7 +137,8 @@ def main(argv=None) -> int:
           + (f"; extra keys {extra}" if extra else ""))
     with tempfile.TemporaryDirectory(prefix="bench_oracle_") as root, \
             ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
-        jobs = [(v, s, pool.submit(_one, args.scenario, v, s, args.duration_s, args.rate_hz, root, tuple(extra)))
+        jobs = [(v, s, pool.submit(_one, args.scenario, v, s, args.duration_s, args.rate_hz, root, tuple(extra),
+                                  args.start))
                 for v in variants for s in seeds]
         rows = [f.result() for _, _, f in jobs]
     by = {(r["variant"], r["seed"]): r for r in rows}

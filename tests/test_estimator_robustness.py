@@ -689,7 +689,8 @@ def test_undetected_current_consider_grows_sigma_in_the_zone_only(spin_pass):
     grows inside the zone."""
     t_ns, z, b, r, q, w = spin_pass
     lat = np.where(np.arange(N_PASS) < N_PASS // 2, 40.0, 70.0)  # the second half in the zone
-    base = mekf.estimate(t_ns, z, b, r, None, None, INERTIA, "spinner", NOISE_NT, options=OPTS, mag_lat_deg=lat)
+    base = mekf.estimate(t_ns, z, b, r, None, None, INERTIA, "spinner", NOISE_NT,
+                         options=replace(OPTS, auroral_consider_nT=0.0), mag_lat_deg=lat)  # off
     cons = mekf.estimate(t_ns, z, b, r, None, None, INERTIA, "spinner", NOISE_NT,
                          options=replace(OPTS, auroral_consider_nT=300.0), mag_lat_deg=lat)
     np.testing.assert_array_equal(cons.q_gcrs_from_body, base.q_gcrs_from_body)

@@ -184,7 +184,7 @@ class EstimatorOptions:
                                               # their spread added to the reported covariance (mixture)
     auroral_consider_nT: float = -1.0         # undetected field-aligned current amplitude in the auroral zone
                                               # propagated into the reported covariance; < 0: auto
-                                              # (gravity_gradient 300, spinner 100, else 0)
+                                              # (gravity_gradient and spinner 300, else 0)
     consider_bias_min_nT: float = 3.0         # calibration offset directions with a 1-sigma above this (field
                                               # equivalent) are propagated into the attitude covariance
                                               # (consider analysis by central differences)
@@ -295,10 +295,13 @@ def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
     if options.aero_torque_sigma_Nm < 0:
         kw["aero_torque_sigma_Nm"] = 0.0
     if options.auroral_consider_nT < 0:
-        # spinners 100 nT: freja 600 s, 20 seeds, within 3 sigma 84 -> 97 % (86 % of the > 50 nT
-        # current samples are flagged; the missed ones pull the axis, seeds 2, 13, 14, 20); 300 nT
-        # gives 100 %, more than the missed currents need
-        kw["auroral_consider_nT"] = {"gravity_gradient": 300.0, "spinner": 100.0}.get(kind, 0.0)
+        # spinners 300 nT (100 nT until 2026-12-24, twenty-third session): freja 1800 s passes
+        # starting at other seasons have longer crossings, whose currents pull the axis more (12
+        # seeds from 2025-06-21: worst within 3 sigma 60.8 % at 100 nT, 94.7 % at 200, 98.4 % at
+        # 300; from 2024-12-21: 88.2 -> 100 %); on the equinox sets the attitude is the same and
+        # the NEES 1.06-1.19 -> 0.65-0.78 (100 nT had taken freja 600 s from 84 to 97 % within 3
+        # sigma: the missed currents pull the axis, seeds 2, 13, 14, 20)
+        kw["auroral_consider_nT"] = {"gravity_gradient": 300.0, "spinner": 300.0}.get(kind, 0.0)
     if options.reference_consider_factor < 0:
         # spinners 3: freja 1800 s with a reference 10x worse than the scenario's (58-180 nT RMS),
         # 9 seeds: 10-97 % within 3 sigma -> 100 % on 8 (the ninth starts inside a current sheet);
