@@ -377,9 +377,11 @@ def step_crossings(t_ns: np.ndarray, step_nT: np.ndarray, zone: np.ndarray, thre
     ``group_gap_s`` apart) and each group is flagged from its first to its last step: a
     field-aligned-current crossing is a run of sheet edges with the perturbation on between them
     (Luehr 1997; thesis figs. 7.4-7.7), which the attitude absorbs slowly but cannot follow at an
-    edge.  ``peak_margin_s``: each group is flagged instead from its first edge's peak (the largest
-    statistic of the first run above the threshold) less this margin to its last edge's peak plus it:
-    the statistic of an edge exceeds the threshold up to a window before and after the edge."""
+    edge.  ``peak_margin_s``: each group is flagged instead from its first edge's peak less this
+    margin to its last edge's peak plus it, an edge's peak being a sample above the threshold whose
+    statistic is the largest within ``peak_radius_s``: the statistic of an edge exceeds the
+    threshold up to a window before and after the edge, and its side lobes there (half its size)
+    are no edges."""
     t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
     z = np.asarray(zone, bool)
     st = np.nan_to_num(np.asarray(step_nT, float))
