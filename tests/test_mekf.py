@@ -29,11 +29,12 @@ def dipole_field_nT(r_km):
 
 
 def synth_spinner(duration_s=600.0, rate_hz=8.0, w0=(0.01, -0.005, 1.047), noise_nT=1.5, seed=1,
-                  inertia_change_at_s=None, new_spin_inertia=153.4, fac=None):
+                  inertia_change_at_s=None, new_spin_inertia=153.4, fac=None, fac_dir="east"):
     """Truth and measurements.  ``inertia_change_at_s``: the spin-axis inertia changes to
     ``new_spin_inertia`` with the body momentum conserved, and eclipse starts there.
     ``fac = (t_start_s, t_stop_s, amp_nT)``: a field-aligned-current-like perturbation
-    perpendicular to B (along B x r), smooth-edged."""
+    perpendicular to B, smooth-edged: along B x r (magnetic east of this axial dipole, where an
+    oval-aligned current sheet puts it) or, with ``fac_dir="north"``, turned 90 deg about B."""
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     R, mu, inc = 7000.0, 398600.4418, math.radians(63.0)
@@ -73,6 +74,8 @@ def synth_spinner(duration_s=600.0, rate_hz=8.0, w0=(0.01, -0.005, 1.047), noise
         a, z, amp = fac
         d = np.cross(b, r)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
+        if fac_dir == "north":
+            d = np.cross(b / np.linalg.norm(b, axis=1, keepdims=True), d)
         shape = np.clip(np.minimum(t - a, z - t) / 5.0, 0, 1) * (1 + 0.5 * np.sin(2 * np.pi * t / 20.0))
         pert = amp * shape[:, None] * d
         disturbed = np.linalg.norm(pert, axis=1) > 50.0
@@ -176,6 +179,52 @@ def test_compiled_matches_reference_path(gap):
     # released samples are used, untested: the CUSUM is 0 there and they never trip or gate
     assert np.all(a.used[rel]) and np.all(a.cusum_g[rel] == 0.0)
     assert not (a.tripped[rel] | a.gated[rel]).any()
+
+
+def _sheet_run(fac_dir, sheet, zone=(0.0, 90.0), reference=False, duration_s=400.0):
+    d = synth_spinner(duration_s=duration_s, rate_hz=4.0, fac=(100.0, 300.0, 400.0), seed=2, fac_dir=fac_dir)
+    run = mekf.run_forward_reference if reference else mekf.run_forward
+    f = run(d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, q0=d["q"][0], w0_body_rad_s=d["w"][0],
+            kind="spinner", noise_nT=1.5, detector=DetectorOptions(deweight_sheet=sheet),
+            options=mekf.EstimatorOptions(auroral_maglat_deg=zone))
+    t_s = (d["t_ns"] - d["t_ns"][0]) * 1e-9
+    err = np.linalg.norm(axis_err_deg(f.q_filt, d["q"]), axis=1)
+    inside = (t_s > 100.0) & (t_s < 320.0)
+    return f, float(np.sqrt(np.mean(err[inside] ** 2)))
+
+
+def test_h1_updates_in_the_sheet_frame_keep_north_through_an_east_current():
+    """A 400 nT perturbation along magnetic east perpendicular to B (where an oval-aligned current
+    sheet puts it; B x r of this axial dipole) for 200 s of a 10 rpm spinner, forward filter from
+    the true state: with the H1 variance on the east component only (``deweight_sheet="on"``) the
+    north component keeps the spin phase, and the RMS attitude error over the disturbance is at
+    most 0.6 of the body-axis H1 update's (measured 2026-12-24: 0.80 vs 1.61 deg).  The same
+    perturbation turned 90 deg about B (along north, a sheet the frame does not fit): north's own
+    running innovation test hands it the H1 variance too, and the error is no more than 10 %
+    above the body-axis update's (1.08 vs 1.18 deg)."""
+    _, on = _sheet_run("east", "on")
+    _, off = _sheet_run("east", "off")
+    assert on <= 0.6 * off, (on, off)
+    _, on_n = _sheet_run("north", "on")
+    _, off_n = _sheet_run("north", "off")
+    assert on_n <= 1.1 * off_n, (on_n, off_n)
+
+
+@pytest.mark.parametrize("fac_dir, zone", [("east", (0.0, 90.0)), ("north", (0.0, 90.0)), ("east", (75.0, 80.0))])
+def test_sheet_frame_compiled_matches_reference_path(fac_dir, zone):
+    """The sheet-frame H1 update, its north fallback and, outside the auroral zone (75-80 deg
+    here, never reached), the unheld spin axis: the compiled and the plain-Python forward pass
+    agree to 1e-9 of scale."""
+    a, _ = _sheet_run(fac_dir, "on", zone, duration_s=160.0)
+    b, _ = _sheet_run(fac_dir, "on", zone, reference=True, duration_s=160.0)
+    assert a.tripped.any()
+    assert a.h1_held.any() == (zone[0] == 0.0)  # the axis is held inside the zone only
+    for name in ("q_filt", "h_filt", "par_filt", "P_filt", "innov_nT", "cusum_g"):
+        x, y = getattr(a, name), getattr(b, name)
+        scale = max(np.nanmax(np.abs(y)), 1e-300)
+        np.testing.assert_allclose(x / scale, y / scale, atol=1e-9, err_msg=name)
+    for name in ("used", "tripped", "gated", "forced", "h1_held"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
 def test_bound_state_scales_only_what_exceeds_its_cap():

@@ -243,12 +243,14 @@ def test_freja_long_crossing_the_filter_absorbs_is_reported(tmp_path):
     crossing's sheet edges find it, and it is reported disturbed from edge to edge while the re-run
     keeps using what the test passes (``[detector] step_edges = "report"``, the spinners' default):
     measured 2026-12-24, 100 % of the > 50 nT samples flagged (34 % before), no quiet sample
-    flagged, 2661 samples disturbed and used, 0.074 deg."""
+    flagged, 2661 samples disturbed and used, 0.074 deg; with the H1 updates in the sheet frame
+    (``deweight_sheet``, the twenty-fourth session) the filter's own test rejects more of the
+    plateau: 563 samples disturbed and used, 0.060 deg."""
     sc = _run_scenario(tmp_path, "freja", 22, duration_s=1800.0, rate_hz=8.0)
     r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
     assert r["detected"] >= 0.90 and r["false_alarm"] <= 0.02, r
     both = sc.att["disturbed"] & sc.att["used"]
-    assert both.sum() > 1000  # reported, processed as without the flag
+    assert both.sum() > 200  # reported, processed as without the flag
     assert not (sc.att["disturbed"] & sc.att["used"] & ~sc.estimate.reported).any()
     assert score(_q(sc.att), _q(sc.truth))["total_rms_deg"] < 0.1
 

@@ -60,6 +60,23 @@ class DetectorOptions:
     deweight_hold_axis: bool = True  # ... and, for a spinner, only on phase and spin rate: minutes of
                                      # FAC pulled the spin axis 0.1-0.2 deg otherwise, and the smoother
                                      # spread that over the whole pass (freja 600 s seed 15)
+    deweight_sheet: str = "on"     # ... in the frame (magnetic east perpendicular to B, north perpendicular
+                                   # to B, along B): the H1 variance along east, where an oval-aligned
+                                   # current sheet puts its perturbation (Iijima & Potemra 1976); north
+                                   # and along B keep R + cross_factor * innovation^2 + (cross_east *
+                                   # east innovation)^2, and north gets the H1 variance too while its own
+                                   # running normalised innovation^2 exceeds north_limit (a sheet not
+                                   # along east); "on" | "off" (the H1 variance on every body axis).
+                                   # Measured: freja 12 x 1800 s from 2025-06-21 median 0.293 -> 0.114,
+                                   # worst 2.73 -> 0.57 deg (docs/validation.md, twenty-fourth session)
+    deweight_cross_factor: float = 1.0  # ... those terms
+    deweight_cross_east: float = 0.3
+    deweight_north_tau_s: float = 10.0  # ... the running mean's time constant
+    deweight_north_limit: float = 4.0
+    deweight_hold_zone: bool = True     # with deweight_sheet, a spinner's H1 updates hold the spin axis inside
+                                        # the auroral zone only: outside it, an alarm that outlasts the current
+                                        # (a held axis left off) is corrected through north (freja 1800 s seed
+                                        # 21: false alarms 36 -> 2 %)
     rewind: bool = True            # on an alarm, restart from the state at the change point
     rewind_max_s: float = 120.0    # ... if it is at most this far back
     nis_window_s: float = 120.0    # window of the innovation-consistency (divergence) monitor
@@ -125,6 +142,14 @@ class DetectorOptions:
             raise ValueError(f"sigma1_nT ({self.sigma1_nT}) must exceed sigma0_nT ({self.sigma0_nT})")
         if self.deweight not in ("auto", "on", "off"):
             raise ValueError(f"deweight must be 'auto', 'on' or 'off', got {self.deweight!r}")
+        if self.deweight_sheet not in ("on", "off"):
+            raise ValueError(f"deweight_sheet must be 'on' or 'off', got {self.deweight_sheet!r}")
+        for name in ("deweight_cross_factor", "deweight_cross_east"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("deweight_north_tau_s", "deweight_north_limit"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.release_quiet not in ("auto", "on", "off"):
             raise ValueError(f"release_quiet must be 'auto', 'on' or 'off', got {self.release_quiet!r}")
         if self.step_edges not in ("auto", "on", "off", "report"):

@@ -21,7 +21,13 @@ a sample inside a CUSUM alarm still updates the state with the H1 variance
 ``R + max(s1^2, r^2)`` instead of none, so a spinner whose inertia was just reset at an eclipse
 transition, or a pointer's yaw, stays locked through a minutes-long auroral crossing (measured:
 without it the freja seed-1 pass lost the spin phase for good); gated single samples, and
-everything with ``deweight="off"`` (thesis 7.7), propagate on the dynamics alone.
+everything with ``deweight="off"`` (thesis 7.7), propagate on the dynamics alone.  With
+``DetectorOptions.deweight_sheet`` (default "on") that update is made in the frame of the current
+sheet: a field-aligned current sheet elongated along the auroral oval perturbs the field along
+geomagnetic east perpendicular to B (Iijima & Potemra 1976; thesis figs. 7.4-7.7), so the H1
+variance goes on that component, and the north component keeps ``R`` plus robust terms (its
+own innovation squared, a fraction of the east one) until its own running normalised innovation
+says the perturbation is not along east, when it gets the H1 variance too.
 
 Eclipse-synchronised inertia model (thesis 7.3.1): at each eclipse entry/exit the spin-axis
 inertia variance is increased by ``inertia_reset_sigma_kgm2^2`` (a new random constant), so the
@@ -422,6 +428,12 @@ def _release_on(det: DetectorOptions, kind: str) -> bool:
     return det.release_quiet == "on" or (det.release_quiet == "auto" and _deweight_on(det, kind))
 
 
+def sheet_frame_on(det: DetectorOptions, kind: str) -> bool:
+    """Whether a forward pass of this kind makes H1 updates in the current-sheet frame (and so
+    needs ``sheet_axis_gcrs``): ``deweight_sheet`` on, and H1 updates on at all."""
+    return det.deweight_sheet == "on" and _deweight_on(det, kind)
+
+
 def _deweight_on(det: DetectorOptions, kind: str) -> bool:
     """Whether samples inside a CUSUM alarm update the state with the H1 variance."""
     return det.deweight == "on" or (det.deweight == "auto" and kind == "spinner")
@@ -538,6 +550,12 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         max(opts.boom_torque_after_s, 0.0),               # 38 ... from this long after the start
         ATT_VAR_CAP_RAD2,                                 # 39 attitude variance cap (nb_bound_state)
         RATE_CAP_MIN_RAD_S,                               # 40 body-rate cap (run_forward: from the initial rate)
+        1.0 if det.deweight_sheet == "on" else 0.0,       # 41 H1 updates in the sheet frame (H1 variance along east)
+        det.deweight_cross_factor,                        # 42 ... north, along B: R + this * innovation^2
+        det.deweight_cross_east ** 2,                     # 43 ... + this^2 * the east innovation^2
+        det.deweight_north_tau_s,                         # 44 running mean of north's normalised innovation^2
+        det.deweight_north_limit,                         # 45 ... above this: the H1 variance along north too
+        1.0 if det.deweight_hold_zone else 0.0,           # 46 ... the spin axis held inside the auroral zone only
     ], dtype=np.float64)
     return p
 
@@ -810,7 +828,7 @@ def _store_perm(dst, src, ip, ident):
                 dst[i, j] = src[a, ip[j]]
 
 
-def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0,
+def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, east, inertia0, layout, q0, h0, par0, P0,
                     prm, out=None):
     """Compiled forward pass (same algorithm as :func:`_reference_kernel`).  The per-sample
     outputs are allocated here with numpy, which backs large arrays with huge pages (half the
@@ -830,13 +848,13 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs
             np.empty((N, 7)), *out, np.empty((N, 3)),
             np.empty((N, 3)), np.empty((N, 3)), np.empty(N, np.bool_), np.empty(N, np.bool_),
             np.empty(N, np.bool_), np.empty(N, np.bool_), np.empty(N, np.bool_))
-    _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0, prm,
+    _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, east, inertia0, layout, q0, h0, par0, P0, prm,
                   *outs)
     return outs
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0, prm,
+def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, east, inertia0, layout, q0, h0, par0, P0, prm,
                   q_pred, h_pred, par_pred, q_filt, h_filt, par_filt, P_pred, P_filt, phi, innov, s_pred, gout,
                   used, tripped, gated, forced, held):
     """The loop of :func:`_forward_kernel`, in the internal error-state order of
@@ -873,6 +891,11 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
     U = np.zeros((n, 6))
     acc6 = np.zeros(n)
     Hm = np.zeros((3, n))
+    Hr = np.zeros((3, n))
+    resr = np.empty(3)
+    Rr = np.empty(3)
+    Sr = np.empty(3)
+    Ecol = np.empty((3, 3))
     nh = 6 if i_e >= 0 else 3
     hc = np.empty(6, np.int64)  # the non-zero columns of H
     for i in range(3):
@@ -909,6 +932,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
     prev_trip = False
     rejecting = False
     t_det0 = t_s[0]  # detection starts start_after_s after this: the pass start or the end of a gap
+    nu_n = 0.0  # running mean of the north-perpendicular normalised innovation^2 inside an alarm
     for a in range(n):
         for b in range(n):
             phi[N - 1, a, b] = 0.0
@@ -1062,6 +1086,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                                 P[a, b] = P_filt[snap_k, perm[a], perm[b]]
                     last_used_t = snap_t
                     last_full_t = min(last_full_t, snap_t)
+                    nu_n = 0.0
                     k = snap_k + 1
                     continue
                 prev_trip = trip
@@ -1094,11 +1119,70 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
             for i in range(3):
                 gout[k, i] = g[i]
             rejecting = not (use or dewt)
+            Hu = Hm
+            resu = res
+            Rku = Rk
+            if dewt and prm[41] > 0.5:
+                # H1 update in the sheet frame (east, north, along B; east = the sheet axis with its
+                # component along B removed): an oval-aligned current sheet's perturbation lies
+                # along east, so north keeps most of its information (run_forward's sheet_axis_gcrs)
+                ex = east[k, 0]
+                ey = east[k, 1]
+                ez = east[k, 2]
+                eb0 = a00 * ex + a10 * ey + a20 * ez
+                eb1 = a01 * ex + a11 * ey + a21 * ez
+                eb2 = a02 * ex + a12 * ey + a22 * ez
+                zn = np.sqrt(zhat[0] * zhat[0] + zhat[1] * zhat[1] + zhat[2] * zhat[2])
+                u0 = zhat[0] / zn
+                u1 = zhat[1] / zn
+                u2 = zhat[2] / zn
+                eu = eb0 * u0 + eb1 * u1 + eb2 * u2
+                eb0 -= eu * u0
+                eb1 -= eu * u1
+                eb2 -= eu * u2
+                en = np.sqrt(eb0 * eb0 + eb1 * eb1 + eb2 * eb2)
+                if en > 1e-3 * np.sqrt(ex * ex + ey * ey + ez * ez) and en > 0.0:
+                    Ecol[0, 0], Ecol[1, 0], Ecol[2, 0] = eb0 / en, eb1 / en, eb2 / en
+                    Ecol[0, 2], Ecol[1, 2], Ecol[2, 2] = u0, u1, u2
+                    Ecol[0, 1] = u1 * Ecol[2, 0] - u2 * Ecol[1, 0]
+                    Ecol[1, 1] = u2 * Ecol[0, 0] - u0 * Ecol[2, 0]
+                    Ecol[2, 1] = u0 * Ecol[1, 0] - u1 * Ecol[0, 0]
+                    for j in range(3):
+                        rn = 0.0
+                        resr[j] = 0.0
+                        for i in range(3):
+                            rn += Ecol[i, j] * Ecol[i, j] * (Rm + prm[32] * Rnl[i]) * rs[k]
+                            resr[j] += Ecol[i, j] * res[i]
+                        for bb in range(nh):
+                            b = hc[bb]
+                            Hr[j, b] = Ecol[0, j] * Hm[0, b] + Ecol[1, j] * Hm[1, b] + Ecol[2, j] * Hm[2, b]
+                        acc = 0.0
+                        for aa in range(nh):
+                            a = hc[aa]
+                            for bb in range(nh):
+                                b = hc[bb]
+                                acc += Hr[j, a] * P[a, b] * Hr[j, b]
+                        Sr[j] = acc + rn
+                        Rr[j] = rn
+                    # east: the H1 variance; north and along B: R plus what a current may put there,
+                    # north the H1 variance too while its own innovations are inconsistent (a sheet
+                    # not along east)
+                    dtk = t_s[k] - t_s[k - 1] if k > 0 else 0.0
+                    nu_n += min(1.0, dtk / prm[44]) * (resr[1] * resr[1] / Sr[1] - nu_n)
+                    for j in range(3):
+                        if j == 0 or (j == 1 and nu_n > prm[45]):
+                            Rr[j] += prm[27] * max(max(Sr[j], prm[14]) * prm[15], resr[j] * resr[j])
+                        else:
+                            Rr[j] += prm[42] * resr[j] * resr[j] + prm[43] * resr[0] * resr[0]
+                    Hu = Hr
+                    resu = resr
+                    Rku = Rr
             if use or dewt:
                 if use:
                     used[k] = True
                     last_used_t = t_s[k]
                     last_full_t = t_s[k]
+                    nu_n = 0.0
                 for a in range(n):
                     dx[a] = 0.0
                 for i in range(3):
@@ -1107,18 +1191,21 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                         v[a] = 0.0
                     for bb in range(nh):
                         b = hc[bb]
-                        hb = Hm[i, b]
+                        hb = Hu[i, b]
                         for a in range(n):
                             v[a] += hb * P[b, a]
-                    s = Rk[i]
-                    e = res[i]
+                    s = Rku[i]
+                    e = resu[i]
                     for bb in range(nh):
                         b = hc[bb]
-                        s += Hm[i, b] * v[b]
-                        e -= Hm[i, b] * dx[b]
+                        s += Hu[i, b] * v[b]
+                        e -= Hu[i, b] * dx[b]
                     for a in range(n):
                         K[a] = v[a] / s
-                    if dewt and hold_axis:
+                    # (with the sheet frame and deweight_hold_zone: inside the auroral zone only,
+                    # where |east| > 1)
+                    if dewt and hold_axis and (prm[41] < 0.5 or prm[46] < 0.5 or east[k, 0] * east[k, 0]
+                                               + east[k, 1] * east[k, 1] + east[k, 2] * east[k, 2] > 1.0 + 1e-9):
                         held[k] = True
                         # H1-variance update of a spinner: phase, spin rate and inertia only; the
                         # spin-axis direction (tilt, transverse momentum) and the field-error
@@ -1181,7 +1268,7 @@ def _linearisation_variance_reference(zhat, Pa):
     return out
 
 
-def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, inertia0, layout, q0, h0, par0, P0, prm):
+def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, east, inertia0, layout, q0, h0, par0, P0, prm):
     """Readable numpy version of :func:`_forward_kernel`; physics from the dynamics kernels'
     interpreted ``py_func``."""
     jac = nb_error_jacobian.py_func
@@ -1206,6 +1293,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
     prev_trip = False
     rejecting = False
     t_det0 = t_s[0]
+    nu_n = 0.0
     k = 0
     while k < N:
         for lst in out.values():  # a rewind overwrites the re-run samples
@@ -1288,6 +1376,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                     block_until = k
                     k, q, h, par, P, last_used_t = snap[0] + 1, snap[1].copy(), snap[2].copy(), snap[3].copy(), snap[4].copy(), snap[5]
                     last_full_t = min(last_full_t, snap[5])
+                    nu_n = 0.0
                     continue
                 prev_trip = trip
                 use = not (trip or gate)
@@ -1299,25 +1388,45 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                     P[0:3, 0:3] += prm[19] * np.eye(3)
                     P[3:6, 3:6] += prm[21] * np.diag(inertia**2)
             rejecting = not (use or dewt)
+            Hu, resu, Rku = H, res, Rk
+            if dewt and prm[41] > 0.5:  # H1 update in the sheet frame (east, north, along B)
+                e_g = east[k]
+                e_b = A.T @ e_g
+                u = zhat / np.linalg.norm(zhat)
+                e_b = e_b - (e_b @ u) * u
+                if np.linalg.norm(e_b) > 1e-3 * np.linalg.norm(e_g) and np.linalg.norm(e_b) > 0.0:
+                    e_b = e_b / np.linalg.norm(e_b)
+                    E = np.column_stack([e_b, np.cross(u, e_b), u])
+                    Hu, resu = E.T @ H, E.T @ res
+                    rn = (E**2).T @ r_lin
+                    Sr = np.einsum("ia,ab,ib->i", Hu, P, Hu) + rn
+                    dtk = t_s[k] - t_s[k - 1] if k > 0 else 0.0
+                    nu_n += min(1.0, dtk / prm[44]) * (resu[1]**2 / Sr[1] - nu_n)
+                    h1 = prm[27] * np.maximum(np.maximum(Sr, prm[14]) * prm[15], resu**2)
+                    cross = prm[42] * resu**2 + prm[43] * resu[0]**2
+                    Rku = rn + np.where([True, nu_n > prm[45], False], h1, cross)
             if use or dewt:
                 if use:
                     used = True
                     last_used_t = last_full_t = t_s[k]
+                    nu_n = 0.0
                 dx = np.zeros(n)
                 for i in range(3):
-                    hv = H[i]
-                    s = hv @ P @ hv + Rk[i]
+                    hv = Hu[i]
+                    s = hv @ P @ hv + Rku[i]
                     K = P @ hv / s
-                    if dewt and prm[31] > 0.5:  # spinner H1 update: hold the axis and the field error
+                    if dewt and prm[31] > 0.5 and (prm[41] < 0.5 or prm[46] < 0.5 or east[k] @ east[k] > 1.0 + 1e-9):
+                        # spinner H1 update: hold the axis and the field error (with deweight_sheet,
+                        # inside the auroral zone only)
                         held = True
                         for a in range(3):
                             if a != layout[4]:
                                 K[a] = K[3 + a] = 0.0
                             if i_e >= 0:
                                 K[i_e + a] = 0.0
-                    dx = dx + K * (res[i] - hv @ dx)
+                    dx = dx + K * (resu[i] - hv @ dx)
                     IKH = np.eye(n) - np.outer(K, hv)
-                    P = IKH @ P @ IKH.T + Rk[i] * np.outer(K, K)
+                    P = IKH @ P @ IKH.T + Rku[i] * np.outer(K, K)
                 P = 0.5 * (P + P.T)
                 q = qmul(q, expq(dx[0:3]))
                 q = q / np.linalg.norm(q)
@@ -1452,7 +1561,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
                 options: EstimatorOptions = EstimatorOptions(), detector: DetectorOptions = DetectorOptions(),
                 dipole_Am2=None, par0=None, reference: bool = False, field_var_extra_nT2=None,
                 inertia_walk=None, mag_lat_deg=None, flagged=None, released=None, out=None, r_scale=None,
-                rate_hz: float | None = None) -> ForwardPass:
+                rate_hz: float | None = None, sheet_axis_gcrs=None) -> ForwardPass:
     """Forward MEKF pass over ``N`` samples.
 
     Inputs: ``t_ns (N,)`` int64 UTC ns; ``b_body_meas_nT (N,3)`` calibrated field, body;
@@ -1471,6 +1580,9 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     where both are set).
     ``out``: ``(P_pred, P_filt, phi)`` preallocated ``(N, n, n)`` arrays the pass writes into
     (compiled path only; :func:`estimate` passes views of whole-pass buffers).
+    ``sheet_axis_gcrs (N,3)``: the direction along which a current sheet's perturbation lies
+    (geomagnetic east, :func:`recon.pipeline.magnetic_east_gcrs`; default ``B_ref x r``), for the
+    H1 updates in the sheet frame (``DetectorOptions.deweight_sheet``).
     ``r_scale (N,)`` multiplies each step's measurement variance (sensor noise, white reference
     error and the linearisation term, each modelled independent from sample to sample): ``1/n``
     for a step that is the mean of ``n`` samples (:mod:`recon.blocks`);
@@ -1522,10 +1634,21 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
             use_code[fl] = 2
         else:  # no H1 updates: the flagged samples are simply not used (bridged on the dynamics)
             use_code[fl] = 0
+    east = np.zeros((t.size, 3))
+    if sheet_frame_on(detector, kind):
+        # unit sheet axis times 1 + the auroral-zone weight (the kernel holds a spinner's axis where
+        # |east| > 1); without sheet_axis_gcrs the normal to the horizontal model field, B x r
+        e = np.cross(bref, r) if sheet_axis_gcrs is None else np.asarray(sheet_axis_gcrs, dtype=float)
+        if e.shape != (t.size, 3):
+            raise InputError(f"sheet_axis_gcrs must be ({t.size}, 3), got {e.shape}")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            e = e / np.linalg.norm(e, axis=1, keepdims=True)
+        e *= 1.0 + auroral_weight(bref, r, options, mag_lat_deg)[:, None]
+        east = np.ascontiguousarray(np.where(np.isfinite(e), e, 0.0))
     gap = np.zeros(t.size, np.int8)  # 1: the sample ends a data gap longer than detector.gap_reset_s
     gap[1:] = np.diff(t_s) > detector.gap_reset_s
     outs = kern(t_s, np.ascontiguousarray(z), np.ascontiguousarray(bref), np.ascontiguousarray(r),
-                np.ascontiguousarray(dip), use_code, gap, transition, jq, ve, rs, inr.copy(), lay.as_array(), q0, h0, par0,
+                np.ascontiguousarray(dip), use_code, gap, transition, jq, ve, rs, east, inr.copy(), lay.as_array(), q0, h0, par0,
                 np.ascontiguousarray(P0, dtype=float), prm, **({} if out is None or reference else {"out": out}))
     (qp, hp, pp, qf, hf, pf, Pp, Pf, phi, innov, S, g, used, trip, gate, frc, held) = outs
     return ForwardPass(t_ns=t, layout=lay, inertia_kgm2=inr, q_pred=qp, h_pred=hp, par_pred=pp, q_filt=qf,
@@ -2212,7 +2335,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              noise_nT: float, options: EstimatorOptions = EstimatorOptions(),
              detector: DetectorOptions = DetectorOptions(), dipole_Am2=None, q0=None, w0_body_rad_s=None,
              prior=None, converged_limit_deg: float = 2.0, field_bias_cov_body_nT2=None,
-             mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
+             mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0, sheet_axis_gcrs=None,
              buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None,
              quiet_flagged=None, start_at: int | None = None, reference_modes_gcrs_nT=None,
              reported=None) -> Estimate:
@@ -2231,7 +2354,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     varies along the pass (:func:`recon.calibrate.body_field_error_modes`: offsets, gains and
     temperature coefficients jointly), each propagated the same way; or a callable returning
     them, called only when the covariance terms are computed.  ``mag_lat_deg
-    (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`).  ``exclude (N,)`` samples
+    (N,)`` geomagnetic latitude (auroral zone; see :func:`auroral_weight`); ``sheet_axis_gcrs (N,3)``
+    geomagnetic east (see :func:`run_forward`).  ``exclude (N,)`` samples
     already found disturbed (by an earlier estimate of the same pass): not used, reported as
     disturbed, and the second detection pass is skipped; ``release (N,)`` with it: the samples that
     estimate's second pass released (``Estimate.released``), used untested again; ``quiet_flagged
@@ -2285,6 +2409,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 + (", residual dipole" if lay.i_m >= 0 else ""))
     dip_in = None if dipole_Am2 is None else dip
     mlat = None if mag_lat_deg is None else np.asarray(mag_lat_deg, float)
+    sheet = None if sheet_axis_gcrs is None else np.asarray(sheet_axis_gcrs, float)
     # where the second pass looks for current-sheet edges (None: it does not)
     zone_all = auroral_weight(bref, r, options, mlat) > 0 if _step_edges_on(detector, kind) else None
     ks = 0
@@ -2396,7 +2521,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         # run_forward's per-sample inputs besides the measurements, for the samples ix
         return dict(field_var_extra_nT2=vx[ix], dipole_Am2=None if dip_in is None else dip_in[ix],
                     inertia_walk=(transitions(ix), jq_all[ix]), mag_lat_deg=None if mlat is None else mlat[ix],
-                    r_scale=rs_all[ix], **common)
+                    r_scale=rs_all[ix], sheet_axis_gcrs=None if sheet is None else sheet[ix], **common)
 
     def transitions(ix):
         # an eclipse transition anywhere between two kept samples (ix may skip samples)

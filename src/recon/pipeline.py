@@ -445,6 +445,33 @@ def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
     return dipole_latitude_deg(inp.ephemeris.r_itrs_km, dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1]))
 
 
+def magnetic_east_gcrs(inp: PassInputs) -> np.ndarray:
+    """(N, 3) unit vectors, GCRS: geomagnetic (centred-dipole) east at the satellite, ``m_hat x
+    r_hat`` (ITRS, ``m_hat`` as in :func:`geomagnetic_latitude_deg`) rotated to GCRS; NaN where
+    the orbit is.  An auroral current sheet runs along the oval, i.e. along geomagnetic east, and
+    its perturbation lies along it (Iijima & Potemra 1976; the filter's H1 updates take it
+    perpendicular to B, ``[detector] deweight_sheet``)."""
+    from .field import coefficients_at, dipole_axis_itrs
+    from .time import decimal_year
+
+    g, h = coefficients_at(float(np.median(decimal_year(inp.telemetry.t_ns))), nmax=1)
+    e = np.cross(dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1]), inp.ephemeris.r_itrs_km)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        e = e / np.linalg.norm(e, axis=1, keepdims=True)
+    return apply(itrs_to_gcrs_matrix(inp.telemetry.t_ns, eop=inp.eop), e)
+
+
+def _sheet_axis(inp: PassInputs, det_opt, kind: str, sel=slice(None), plan=None):
+    """:func:`magnetic_east_gcrs` for the estimator (on ``sel``, or as block means on ``plan``),
+    None where its forward passes do not use it (``recon.mekf.sheet_frame_on``)."""
+    from .mekf import sheet_frame_on
+
+    if not sheet_frame_on(det_opt, kind):
+        return None
+    e = magnetic_east_gcrs(inp)
+    return _blocks.block_mean(e, plan) if plan is not None else e[sel]
+
+
 @dataclass(frozen=True)
 class _OwnTimeRows:
     """Samples that repeat an earlier time tag (ingest flag DUPLICATE, kept in the pass so the
@@ -547,7 +574,8 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    inp.ephemeris.r_gcrs_km[sel], pick(inp.eclipse), use[sel], m.inertia, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=pick(tm.dipole_Am2), q0=q0,
                    w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=lambda: modes()[:, sel],
-                   mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], exclude=pick(exclude), release=pick(release),
+                   mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], sheet_axis_gcrs=_sheet_axis(inp, det_opt, m.kind, sel),
+                   exclude=pick(exclude), release=pick(release),
                    quiet_flagged=pick(quiet_flagged), start_at=k_start, reported=pick(reported),
                    reference_modes_gcrs_nT=lambda: pick_modes(external_field_modes_gcrs(inp, cal)),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
@@ -704,6 +732,7 @@ def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, 
                    field_bias_modes_body_nT=lambda: _block_modes(bias_modes(), plan),
                    reference_modes_gcrs_nT=None if reference_modes is None else lambda: _block_modes(reference_modes(), plan),
                    mag_lat_deg=B.block_mean(geomagnetic_latitude_deg(inp), plan),
+                   sheet_axis_gcrs=_sheet_axis(inp, det_opt, m.kind, plan=plan),
                    exclude=None if exclude is None else B.block_any(exclude, plan),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers,
                    averaged=(plan.count, plan.rate_hz))
