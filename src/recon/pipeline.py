@@ -936,8 +936,10 @@ def _stages(recipe) -> tuple[str, ...]:
 
 # a re-estimate (refined calibration, second iteration) is kept only if it uses at least this
 # fraction of the first estimate's samples: its residual test compares the samples both used, and
-# one that tripped on most of the pass fits those few well (freja 600 s seed 22: 96 % flagged)
-REESTIMATE_MIN_USED = 0.9
+# one that tripped on most of the pass fits those few well (freja 600 s seed 22: 96 % flagged;
+# 0.9 until the twenty-fourth session, when the same seed's re-estimate used 89 % of the samples
+# and fitted them to 17 nT against the first's 79 nT: 5.76 -> 0.18 deg with 0.75)
+REESTIMATE_MIN_USED = 0.75
 
 
 def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path, out_dir: str | Path, *,
