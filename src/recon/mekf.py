@@ -633,6 +633,20 @@ def nb_bound_state(h, P, inertia, att_var_cap, rate_cap):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _quad_h(H, i, P, hc, nh):
+    """``h^T P h`` (nT^2) for row ``i`` of ``H``, over its non-zero columns ``hc[:nh]``."""
+    acc = 0.0
+    for aa in range(nh):
+        a = hc[aa]
+        ha = H[i, a]
+        if ha != 0.0:
+            for bb in range(nh):
+                b = hc[bb]
+                acc += ha * P[a, b] * H[i, b]
+    return acc
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _kernel_order(layout):
     """Internal error-state order of the compiled kernel, ``[dtheta, dh | dJ, dm | de]``: the six
     dynamic states, then the constants (zero rows of ``F``, identity rows of ``Phi``), then the
@@ -1025,15 +1039,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
             for i in range(3):
                 res[i] = z[k, i] - zhat[i]
                 Rk[i] = (Rm + prm[32] * Rnl[i]) * rs[k]
-                acc = 0.0
-                for aa in range(nh):
-                    a = hc[aa]
-                    ha = Hm[i, a]
-                    if ha != 0.0:
-                        for bb in range(nh):
-                            b = hc[bb]
-                            acc += ha * P[a, b] * Hm[i, b]
-                S[i] = acc + Rk[i]
+                S[i] = _quad_h(Hm, i, P, hc, nh) + Rk[i]
                 innov[k, i] = res[i]
                 s_pred[k, i] = S[i]
             dewt = False
@@ -1109,13 +1115,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                         P[i, i] += prm[19]
                         P[3 + i, 3 + i] += prm[21] * inertia[i] * inertia[i]
                     for i in range(3):
-                        acc = 0.0
-                        for aa in range(nh):
-                            a = hc[aa]
-                            for bb in range(nh):
-                                b = hc[bb]
-                                acc += Hm[i, a] * P[a, b] * Hm[i, b]
-                        S[i] = acc + Rk[i]
+                        S[i] = _quad_h(Hm, i, P, hc, nh) + Rk[i]
             for i in range(3):
                 gout[k, i] = g[i]
             rejecting = not (use or dewt)
@@ -1156,13 +1156,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                         for bb in range(nh):
                             b = hc[bb]
                             Hr[j, b] = Ecol[0, j] * Hm[0, b] + Ecol[1, j] * Hm[1, b] + Ecol[2, j] * Hm[2, b]
-                        acc = 0.0
-                        for aa in range(nh):
-                            a = hc[aa]
-                            for bb in range(nh):
-                                b = hc[bb]
-                                acc += Hr[j, a] * P[a, b] * Hr[j, b]
-                        Sr[j] = acc + rn
+                        Sr[j] = _quad_h(Hr, j, P, hc, nh) + rn
                         Rr[j] = rn
                     # east: the H1 variance; north and along B: R plus what a current may put there,
                     # north the H1 variance too while its own innovations are inconsistent (a sheet
