@@ -75,8 +75,9 @@ class DetectorOptions:
     deweight_north_limit: float = 4.0
     deweight_hold_zone: bool = True     # with deweight_sheet, a spinner's H1 updates hold the spin axis inside
                                         # the auroral zone only: outside it, an alarm that outlasts the current
-                                        # (a held axis left off) is corrected through north (freja 1800 s seed
-                                        # 21: false alarms 36 -> 2 %)
+                                        # (a held axis left off) is corrected through north (freja 12 x 1800 s
+                                        # false alarms, held everywhere -> in the zone: December 8.7 -> 4.3 %,
+                                        # June 3.6 -> 1.3 %)
     rewind: bool = True            # on an alarm, restart from the state at the change point
     rewind_max_s: float = 120.0    # ... if it is at most this far back
     nis_window_s: float = 120.0    # window of the innovation-consistency (divergence) monitor

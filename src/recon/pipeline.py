@@ -448,7 +448,7 @@ def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
 def magnetic_east_gcrs(inp: PassInputs) -> np.ndarray:
     """(N, 3) unit vectors, GCRS: geomagnetic (centred-dipole) east at the satellite, ``m_hat x
     r_hat`` (ITRS, ``m_hat`` as in :func:`geomagnetic_latitude_deg`) rotated to GCRS; NaN where
-    the orbit is.  An auroral current sheet runs along the oval, i.e. along geomagnetic east, and
+    the orbit is NaN.  An auroral current sheet runs along the oval, i.e. along geomagnetic east, and
     its perturbation lies along it (Iijima & Potemra 1976; the filter's H1 updates take it
     perpendicular to B, ``[detector] deweight_sheet``)."""
     from .field import coefficients_at, dipole_axis_itrs
