@@ -880,3 +880,31 @@ def test_a_divergence_is_answered_by_a_restart_kept_if_it_fits_better(pointer_pa
     # the refinement then works on the estimate kept: its re-estimate starts where that one did
     if len(calls) > 2:
         assert calls[2][1].start_index == (k if better else calls[0][1].start_index)
+
+
+def test_magnetic_east_is_the_dipole_east_in_gcrs():
+    """``recon.pipeline.magnetic_east_gcrs`` on the shipped demo pass: unit vectors perpendicular to
+    the position and to the IGRF dipole axis, both taken to GCRS with the frames module's own
+    matrix (to 1e-12), pointing east (``m x r``, so a positive rotation of r about m).  Against
+    the normal to the horizontal IGRF field (``B x r``, the local magnetic east) it is within 15 deg
+    where the dipole dominates (|geomagnetic latitude| < 40 deg; measured 2026-12-24: 7.2 deg there,
+    13.1 deg at 40-60 deg and 15.3 deg above, where IGRF's non-dipole terms turn the local
+    meridian, the reason the filter takes the dipole's east)."""
+    from recon.frames import apply, itrs_to_gcrs_matrix
+    from recon.pipeline import _dipole_axis_itrs, geomagnetic_latitude_deg, magnetic_east_gcrs, prepare
+
+    demo = Path(__file__).resolve().parents[1] / "data" / "demo"
+    inp = prepare(demo / "telemetry.parquet", demo / "tle.txt", demo / "mission.toml")
+    e = magnetic_east_gcrs(inp)
+    r = inp.ephemeris.r_gcrs_km
+    m = apply(itrs_to_gcrs_matrix(inp.telemetry.t_ns), np.broadcast_to(_dipole_axis_itrs(inp), r.shape))
+    np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.sum(e * r, axis=1) / np.linalg.norm(r, axis=1), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.sum(e * m, axis=1), 0.0, atol=1e-12)
+    assert np.all(np.sum(np.cross(m, r) * e, axis=1) > 0)
+    local = np.cross(inp.b_ref_gcrs_nT, r)
+    local /= np.linalg.norm(local, axis=1, keepdims=True)
+    low = np.abs(geomagnetic_latitude_deg(inp)) < 40.0
+    assert low.sum() > 100
+    ang = np.degrees(np.arccos(np.clip(np.sum(local[low] * e[low], axis=1), -1, 1)))
+    assert ang.max() < 15.0, ang.max()

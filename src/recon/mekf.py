@@ -430,8 +430,9 @@ def _release_on(det: DetectorOptions, kind: str) -> bool:
 
 def sheet_frame_on(det: DetectorOptions, kind: str) -> bool:
     """Whether a forward pass of this kind makes H1 updates in the current-sheet frame (and so
-    needs ``sheet_axis_gcrs``): ``deweight_sheet`` on, and H1 updates on at all."""
-    return det.deweight_sheet == "on" and _deweight_on(det, kind)
+    needs ``sheet_axis_gcrs``): ``deweight_sheet`` on, and H1 updates on at all (detection on; the
+    initial hypotheses' runs have it off)."""
+    return det.enabled and det.deweight_sheet == "on" and _deweight_on(det, kind)
 
 
 def _deweight_on(det: DetectorOptions, kind: str) -> bool:

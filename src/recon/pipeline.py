@@ -435,14 +435,21 @@ def calibration_error_modes(inp: PassInputs, cal: Calibration, use: np.ndarray) 
     return modes
 
 
-def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
-    """(N,) geomagnetic (centred-dipole) latitude of the satellite, deg: ``asin(r_hat . m_hat)``
-    with ``m_hat`` the IGRF dipole axis (g10, g11, h11) at the pass's median epoch, both ITRS."""
-    from .field import coefficients_at, dipole_axis_itrs, dipole_latitude_deg
+def _dipole_axis_itrs(inp: PassInputs) -> np.ndarray:
+    """(3,) unit vector, ITRS: the IGRF dipole axis (g10, g11, h11) at the pass's median epoch."""
+    from .field import coefficients_at, dipole_axis_itrs
     from .time import decimal_year
 
     g, h = coefficients_at(float(np.median(decimal_year(inp.telemetry.t_ns))), nmax=1)
-    return dipole_latitude_deg(inp.ephemeris.r_itrs_km, dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1]))
+    return dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1])
+
+
+def geomagnetic_latitude_deg(inp: PassInputs) -> np.ndarray:
+    """(N,) geomagnetic (centred-dipole) latitude of the satellite, deg: ``asin(r_hat . m_hat)``
+    with ``m_hat`` the IGRF dipole axis (g10, g11, h11) at the pass's median epoch, both ITRS."""
+    from .field import dipole_latitude_deg
+
+    return dipole_latitude_deg(inp.ephemeris.r_itrs_km, _dipole_axis_itrs(inp))
 
 
 def magnetic_east_gcrs(inp: PassInputs) -> np.ndarray:
@@ -451,11 +458,7 @@ def magnetic_east_gcrs(inp: PassInputs) -> np.ndarray:
     the orbit is NaN.  An auroral current sheet runs along the oval, i.e. along geomagnetic east, and
     its perturbation lies along it (Iijima & Potemra 1976; the filter's H1 updates take it
     perpendicular to B, ``[detector] deweight_sheet``)."""
-    from .field import coefficients_at, dipole_axis_itrs
-    from .time import decimal_year
-
-    g, h = coefficients_at(float(np.median(decimal_year(inp.telemetry.t_ns))), nmax=1)
-    e = np.cross(dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1]), inp.ephemeris.r_itrs_km)
+    e = np.cross(_dipole_axis_itrs(inp), inp.ephemeris.r_itrs_km)
     with np.errstate(invalid="ignore", divide="ignore"):
         e = e / np.linalg.norm(e, axis=1, keepdims=True)
     return apply(itrs_to_gcrs_matrix(inp.telemetry.t_ns, eop=inp.eop), e)
