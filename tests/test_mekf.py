@@ -929,6 +929,34 @@ def test_mounting_sigma_enters_the_reported_covariance(kind):
         mekf.EstimatorOptions(mounting_sigma_deg=-1.0)
 
 
+def test_a_reestimate_carries_the_first_estimates_alternatives():
+    """A re-estimate from an earlier estimate's state runs no hypothesis bank; given that estimate's
+    alternatives (``Estimate.alternatives()``) it adds their spread about its own attitude to the
+    reported covariance, ``w d d^T`` with ``d`` the alternative's rotation from this estimate
+    (body frame), as the first estimate did; the attitude itself does not move."""
+    d = synth_spinner(duration_s=60.0, rate_hz=4.0, seed=3)
+    args = (d["t_ns"], d["z"], d["b"], d["r"], None, None, INERTIA, "spinner", 1.5)
+    kw = dict(q0=d["q"][0], w0_body_rad_s=d["w"][0])
+    a = mekf.estimate(*args, **kw)
+    assert a.alternatives() is None  # a given start: no bank, no mixture
+    # an alternative 2 deg about body x from the estimate, weight 0.3
+    rot = np.radians([2.0, 0.0, 0.0])
+    q_alt = quat_multiply(a.q_gcrs_from_body, np.broadcast_to(rotvec_to_quat(rot), (d["t_ns"].size, 4)))
+    alt = (("spin axis (wide start)",), (0.3,), q_alt[:, None, :])
+    b = mekf.estimate(*args, alternatives=alt, **kw)
+    np.testing.assert_array_equal(a.q_gcrs_from_body, b.q_gcrs_from_body)
+    add = 0.3 * np.outer(rot, rot)  # rad^2
+    np.testing.assert_allclose(b.attitude_cov_rad2 - a.attitude_cov_rad2, np.broadcast_to(add, a.attitude_cov_rad2.shape),
+                               rtol=0, atol=1e-12)
+    assert any("'spin axis (wide start)' (weight 0.30" in m for m in b.log)
+    # and b carries them on, as the same attitudes
+    labels, weights, q_b = b.alternatives()
+    assert labels == ("spin axis (wide start)",) and weights == (0.3,)
+    np.testing.assert_allclose(np.abs(np.sum(q_b[:, 0] * q_alt, axis=1)), 1.0, rtol=0, atol=1e-12)
+    with pytest.raises(InputError, match=r"alternatives must be .* shape \(240, K, 4\)"):
+        mekf.estimate(*args, alternatives=(("x",), (0.3,), q_alt), **kw)
+
+
 def test_a_pass_too_large_for_memory_is_refused_before_allocating():
     # 10 Hz for a day at n = 13: 864001 steps x 10.8 kB = 9.3 GB against 4 GB available (4e9 / 10816 B
     # per step = 369822 steps, 10.3 h at 10 Hz)

@@ -80,7 +80,7 @@ from .errors import ConvergenceError, InputError, MemoryBudgetError
 from .field import dip_latitude_deg
 from .sysmem import available_memory_bytes, populate_async
 from .rotations_nb import nb_dcm_elems
-from .rotations import quat_conj, quat_multiply, quat_positive, quat_rotate, quat_to_rotvec
+from .rotations import quat_conj, quat_multiply, quat_positive, quat_rotate, quat_to_rotvec, rotvec_to_quat
 
 log = logging.getLogger(__name__)
 
@@ -1721,6 +1721,19 @@ class Estimate:
     reported: np.ndarray | None = field(default=None, repr=False)  # (N,) bool: samples in ``disturbed`` for
     # the sheet edges around them only (DetectorOptions.step_edges = "report"), processed as without the
     # flag; a re-estimate takes them out of ``exclude`` and reports them again (reported=...)
+    alternatives_q: np.ndarray | None = field(default=None, repr=False)  # (N,K,4) smoothed attitudes of the K
+    # initial hypotheses in the reported covariance's mixture term, ``alternatives_weight (K,)`` their
+    # whole-pass weights, ``alternatives_label``: a re-estimate from this estimate's state carries them
+    # (estimate(..., alternatives=Estimate.alternatives()))
+    alternatives_weight: tuple = field(default=(), repr=False)
+    alternatives_label: tuple = field(default=(), repr=False)
+
+    def alternatives(self) -> tuple | None:
+        """``(labels, weights, q (N,K,4))`` of the mixture term's hypotheses, for :func:`estimate`'s
+        ``alternatives``; None when there are none."""
+        if self.alternatives_q is None or not self.alternatives_weight:
+            return None
+        return self.alternatives_label, self.alternatives_weight, self.alternatives_q
 
     def with_covariance_terms(self) -> "Estimate":
         """This estimate with the covariance terms the filter does not carry (hypothesis mixture,
@@ -2333,7 +2346,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0, sheet_axis_gcrs=None,
              buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None,
              quiet_flagged=None, start_at: int | None = None, reference_modes_gcrs_nT=None,
-             reported=None) -> Estimate:
+             reported=None, alternatives=None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -2371,6 +2384,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     ``reference_modes_gcrs_nT (K,N,3)``: 1-sigma patterns of an error of the reference field
     itself (GCRS; e.g. the fitted ring current added to it), or a callable returning them; each
     is propagated into the covariance like the calibration modes.
+    ``alternatives``: ``(labels, weights, q (N,K,4))`` the initial hypotheses an earlier estimate of the
+    same pass could not rule out (:meth:`Estimate.alternatives`), for a re-estimate from that
+    estimate's state (``q0``): their spread about this estimate goes into the covariance as the
+    first estimate's did (the data that could not tell them apart are the same).
     """
     from . import init as _init
     from .smoother import rts
@@ -2394,6 +2411,14 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         return get
 
     bias_modes = patterns(field_bias_modes_body_nT, "field_bias_modes_body_nT")
+    if alternatives is not None:
+        alt_lab, alt_w, alt_q = alternatives
+        alt_q = np.asarray(alt_q, float)
+        if alt_q.ndim != 3 or alt_q.shape[0] != z.shape[0] or alt_q.shape[2] != 4 or not (
+                alt_q.shape[1] == len(alt_w) == len(alt_lab)):
+            raise InputError(f"alternatives must be (labels, weights, q) with q of shape ({z.shape[0]}, K, 4) and K "
+                             f"labels and weights (Estimate.alternatives() of an estimate of the same pass), got "
+                             f"q {np.shape(alt_q)}, {len(alt_lab)} labels, {len(alt_w)} weights")
     reference_modes = patterns(reference_modes_gcrs_nT, "reference_modes_gcrs_nT")
     msgs: list[str] = []
     options = resolve_options(options, kind)
@@ -2692,7 +2717,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     # the alternatives the initialisation window could not rule out are run over the whole pass
     # and weighed on all of it (a robust NLL over every usable sample: a run that rejects data is
     # not rewarded); the best one is kept, the others' spread goes into the covariance
-    mix: list = []  # (hypothesis, weight, attitude difference (N,3) rad body from the chosen one)
+    mix: list = []  # (label, weight, attitude difference (N,3) rad body from the chosen one)
     span = (int(t[-1]) - int(t[0])) * 1e-9
     # over a whole pass the slow reference-field error (correlation field_error_tau_s) is what
     # limits how many innovations are independent
@@ -2739,7 +2764,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 continue
             d_k = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body[kept_a]), q_a))
             d = np.stack([np.interp(tf_all, tf_all[kept_a], d_k[:, j]) for j in range(3)], axis=1)
-            mix.append((h, float(w_full[i]), d))
+            mix.append((h.label, float(w_full[i]), d))
     else:
         fw, sm, flagged = detect_and_rerun(hy)
     if alts and not scout:
@@ -2756,8 +2781,15 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             if w_full[i] < options.hypothesis_min_weight or not ok:
                 left_out(hyp, w_full[i], not ok)
             else:
-                mix.append((hyp, float(w_full[i]),
+                mix.append((hyp.label, float(w_full[i]),
                             quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))))
+    if alternatives is not None:
+        # an earlier estimate's alternatives: their spread about this estimate (a re-estimate from that
+        # estimate's state runs no bank, but the data that could not rule them out are the same)
+        for j in range(alt_q.shape[1]):
+            d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), alt_q[:, j]))
+            if np.all(np.isfinite(d)):
+                mix.append((f"{alt_lab[j]}", float(alt_w[j]), d))
 
     def covariance_extra():
         """(N,3,3) rad^2 added to the smoothed attitude covariance, and log lines."""
@@ -2765,9 +2797,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         # tell apart, and the calibration offsets the field magnitude did not determine
         extra = np.zeros((t.size, 3, 3))
         notes: list[str] = []
-        for hyp, w, d in mix:
+        for lab, w, d in mix:
             extra += w * d[:, :, None] * d[:, None, :]
-            notes.append(f"WARNING: initial attitude ambiguous: hypothesis '{hyp.label}' (weight {w:.2f} over the "
+            notes.append(f"WARNING: initial attitude ambiguous: hypothesis '{lab}' (weight {w:.2f} over the "
                          f"whole pass) ends {_rms_deg(d):.1f} deg RMS "
                          "from the chosen one; that spread is added to the reported covariance")
         if options.auroral_consider_nT > 0:
@@ -2955,7 +2987,10 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                     disturbed=disturbed, cusum=fw.cusum_g, innov_nT=fw.innov_nT, nu=fw.nu, used=fw.used,
                     events=tuple(events), log=tuple(msgs), converged_ns=conv, forward=fw, smoothed=sm,
                     attitude_cov_rad2=cov_s, start_index=int(ks), released=fw.released,
-                    quiet_flagged=quiet_held, reported=reported_only)
+                    quiet_flagged=quiet_held, reported=reported_only,
+                    alternatives_q=(np.stack([quat_multiply(sm.q_gcrs_from_body, rotvec_to_quat(d)) for _, _, d in mix],
+                                             axis=1) if mix else None),
+                    alternatives_weight=tuple(w for _, w, _ in mix), alternatives_label=tuple(lab for lab, _, _ in mix))
 
     def finish():
         extra, notes = covariance_extra()

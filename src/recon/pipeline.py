@@ -523,7 +523,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    w0_body_rad_s=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0,
                    buffers=None, field_error_sigma_nT: float | None = None,
                    reference_consider_nT: float | None = None, release=None, quiet_flagged=None,
-                   start_at: int | None = None, reported=None) -> Estimate:
+                   start_at: int | None = None, reported=None, alternatives=None) -> Estimate:
     """Initialise, forward MEKF with CUSUM detection, RTS smoother (thesis ch. 4, 7.3).
     ``exclude (N,)``: samples an earlier estimate flagged disturbed (skips the second pass);
     ``release (N,)`` with it: the samples that estimate's second pass released
@@ -534,7 +534,8 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     (:meth:`recon.mekf.Estimate.with_covariance_terms`); ``buffers`` see :func:`recon.mekf.estimate`;
     ``field_error_sigma_nT`` replaces the mission's (see :func:`field_error_check`), as does
     ``reference_consider_nT`` (:func:`reference_error_check`); ``start_at`` a sample to initialise
-    at (:func:`restart_after_divergence`; not with block means)."""
+    at (:func:`restart_after_divergence`; not with block means); ``alternatives`` an earlier estimate's
+    :meth:`recon.mekf.Estimate.alternatives` (a re-estimate from its state; not with block means)."""
     m = inp.mission
     est_opt = _options(EstimatorOptions, m, "estimator")
     if field_error_sigma_nT is not None:
@@ -580,6 +581,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], sheet_axis_gcrs=_sheet_axis(inp, det_opt, m.kind, sel),
                    exclude=pick(exclude), release=pick(release),
                    quiet_flagged=pick(quiet_flagged), start_at=k_start, reported=pick(reported),
+                   alternatives=None if alternatives is None else (*alternatives[:2], pick(alternatives[2])),
                    reference_modes_gcrs_nT=lambda: pick_modes(external_field_modes_gcrs(inp, cal)),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
     if rows is not None:
@@ -785,6 +787,7 @@ def expand_blocks(est: Estimate, plan, t_ns: np.ndarray, z: np.ndarray, b_ref_gc
     last = np.clip(np.searchsorted(tb, t, side="right") - 1, 0, tb.size - 1)  # the latest step at or before
     kw["cusum"] = np.asarray(est.cusum)[last]
     kw["start_index"] = int(plan.first[est.start_index])
+    kw["alternatives_q"], kw["alternatives_weight"], kw["alternatives_label"] = None, (), ()  # on blocks: not carried
     if est.finish is not None:
         fin = est.finish
         kw["finish"] = lambda: expand_blocks(fin(), plan, t, z, b_ref_gcrs_nT, use, note)
@@ -1013,7 +1016,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                               exclude=reestimate_exclude(est),
                               release=est.released, quiet_flagged=est.quiet_flagged, reported=est.reported,
                               covariance_terms=False, q0_index=k0, buffers=bufs,
-                              field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
+                              field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c,
+                              alternatives=est.alternatives())
         both = est.used & est2.used
         r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
         ratio = _options(CalibrationOptions, inp.mission, "calibration").refine_reject_ratio
