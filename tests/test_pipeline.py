@@ -782,12 +782,13 @@ def test_second_iteration_when_the_refinement_adopts_nothing(pointer_pass, tmp_p
     if setting != "auto":
         m = p / "mission.toml"
         m.write_text(m.read_text() + f'\n[estimator]\nsecond_iteration = "{setting}"\n')
-    calls = []
+    calls, results = [], []
     real = pipeline.estimate_stage
 
     def spy(*a, **k):
         calls.append(k)
-        return real(*a, **k)
+        results.append(real(*a, **k))
+        return results[-1]
 
     pipeline_log = logging.getLogger("recon.pipeline")
     with pytest.MonkeyPatch.context() as mp, caplog.at_level(logging.INFO, logger=pipeline_log.name):
@@ -800,12 +801,15 @@ def test_second_iteration_when_the_refinement_adopts_nothing(pointer_pass, tmp_p
         return
     assert len(calls) == 2
     assert calls[1]["q0"] is not None and calls[1]["exclude"] is not None  # from the first estimate's state and flags
+    # ... and with its initial-hypothesis alternatives, whose spread it keeps in its covariance
+    first_alt, passed = results[0].alternatives(), calls[1]["alternatives"]
+    assert (passed is None) if first_alt is None else (passed[:2] == first_alt[:2] and passed[2] is first_alt[2])
     assert "second iteration (same calibration) adopted" in caplog.text or \
         "second iteration (same calibration) rejected" in caplog.text
 
 
 def test_reestimate_that_drops_most_samples_is_rejected(pointer_pass, tmp_path, caplog):
-    """A re-estimate that uses fewer than ``REESTIMATE_MIN_USED`` (90 %) of the first estimate's
+    """A re-estimate that uses fewer than ``REESTIMATE_MIN_USED`` (75 %) of the first estimate's
     samples is not kept, however well it fits the few samples both used (a re-estimate that
     tripped the test on most of the pass): here the re-estimate is made to use a third of them."""
     import recon.pipeline as pipeline

@@ -2789,7 +2789,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         for j in range(alt_q.shape[1]):
             d = quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), alt_q[:, j]))
             if np.all(np.isfinite(d)):
-                mix.append((f"{alt_lab[j]}", float(alt_w[j]), d))
+                mix.append((str(alt_lab[j]), float(alt_w[j]), d))
 
     def covariance_extra():
         """(N,3,3) rad^2 added to the smoothed attitude covariance, and log lines."""
