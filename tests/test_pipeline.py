@@ -642,6 +642,9 @@ def test_reference_field_includes_the_fitted_ring_current(good):
                                atol=1e-9)  # nT
     d_gcrs = np.einsum("nij,j->ni", itrs_to_gcrs_matrix(inp.t_ns), -30.0 * m_hat)
     np.testing.assert_allclose(out.b_ref_gcrs_nT - inp.b_ref_gcrs_nT, d_gcrs, atol=1e-9)
+    # the rotation prepare computed is the one the later stages reuse (PassInputs.itrs_to_gcrs)
+    assert out.itrs_to_gcrs() is inp.gcrs_from_itrs
+    np.testing.assert_array_equal(inp.gcrs_from_itrs, itrs_to_gcrs_matrix(inp.t_ns))
     np.testing.assert_array_equal(out.quality, inp.quality)
     np.testing.assert_array_equal(out.ephemeris.r_gcrs_km, inp.ephemeris.r_gcrs_km)
 

@@ -78,10 +78,20 @@ class PassInputs:
     paths: Mapping[str, str]           # role -> path (telemetry, tle, mission, eop)
     recipe: Any = None                 # recon.recipe.Recipe or None
     log: tuple[str, ...] = ()
+    gcrs_from_itrs: np.ndarray | None = field(default=None, repr=False)  # (N, 3, 3): v_gcrs = m @ v_itrs at each
+    # sample (prepare's; see itrs_to_gcrs)
 
     @property
     def t_ns(self) -> np.ndarray:
         return self.telemetry.t_ns
+
+    def itrs_to_gcrs(self) -> np.ndarray:
+        """(N, 3, 3) ITRS-to-GCRS rotation at every sample (:func:`recon.frames.itrs_to_gcrs_matrix`
+        with this pass's EOP): the one :func:`prepare` computed, else computed now."""
+        m = self.gcrs_from_itrs
+        if m is not None and m.shape == (self.t_ns.size, 3, 3):
+            return m
+        return itrs_to_gcrs_matrix(self.t_ns, eop=self.eop)
 
     @property
     def usable(self) -> np.ndarray:
@@ -170,7 +180,7 @@ def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str 
         paths["eop"] = str(eop_path)
     return PassInputs(mission=mission, telemetry=tm, elements=elements, ephemeris=eph, b_ref_gcrs_nT=b_gcrs,
                       b_ref_itrs_nT=b_itrs, sun_gcrs_km=sun, eclipse=ecl, quality=quality, eop=eop,
-                      paths=paths, recipe=recipe, log=tuple(msgs))
+                      paths=paths, recipe=recipe, log=tuple(msgs), gcrs_from_itrs=m)
 
 
 def _ring_current_basis(t_ns: np.ndarray, t_first_ns: int, t_last_ns: int) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
@@ -276,7 +286,7 @@ def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
     if shift_s:
         # the field where the spacecraft is dt later along the same track (first order)
         b_ext_itrs = b_ext_itrs + shift_s * _rate_along_orbit(t, inp.b_ref_itrs_nT)
-    b_ext_gcrs = apply(itrs_to_gcrs_matrix(t, eop=inp.eop), b_ext_itrs)
+    b_ext_gcrs = apply(inp.itrs_to_gcrs(), b_ext_itrs)
     log.info("reference field: %s (from the scalar calibration)", "; ".join(
         ([f"+ ring current {', '.join(f'{n} {coef[n]:+.1f}' for n in names if n in coef)} nT along the dipole axis"]
          if coef else []) + ([f"shifted {shift_s:+.3f} s along the orbit"] if shift_s else [])))
@@ -296,7 +306,7 @@ def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray |
     t = inp.t_ns
     t_ok = t[inp.usable]
     m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
-    rot = itrs_to_gcrs_matrix(t, eop=inp.eop)
+    rot = inp.itrs_to_gcrs()
     modes = [float(sig[n]) * f[:, i][:, None] * apply(rot, np.broadcast_to(m_hat, (t.size, 3)))
              for i, n in enumerate(names) if n in coef and np.isfinite(float(sig.get(n, np.nan)))]
     return np.stack(modes) if modes else None
@@ -461,7 +471,7 @@ def magnetic_east_gcrs(inp: PassInputs) -> np.ndarray:
     e = np.cross(_dipole_axis_itrs(inp), inp.ephemeris.r_itrs_km)
     with np.errstate(invalid="ignore", divide="ignore"):
         e = e / np.linalg.norm(e, axis=1, keepdims=True)
-    return apply(itrs_to_gcrs_matrix(inp.telemetry.t_ns, eop=inp.eop), e)
+    return apply(inp.itrs_to_gcrs(), e)
 
 
 def _sheet_axis(inp: PassInputs, det_opt, kind: str, sel=slice(None), plan=None):
