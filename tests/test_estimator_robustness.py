@@ -767,3 +767,26 @@ def test_whole_pass_weights_count_only_gross_misfits_where_every_run_rejected():
     w = mekf.whole_pass_weights([_scored_pass(a, S, all_used), _scored_pass(b, S, all_used)], usable,
                                 span_s, corr_s)
     np.testing.assert_allclose(w, w_all, rtol=1e-12)
+
+
+def test_field_error_excess_counts_only_what_exceeds_the_prior():
+    """``field_error_excess``: mean ``e^2/var`` over usable samples and axes, less 1, floored at 0;
+    NaN samples and unusable ones are left out.  Added through ``whole_pass_weights(extra_scores=)``
+    it lowers a run's log-weight by ``0.5 x n_eff x excess`` (``n_eff = 3 span/corr``)."""
+    n = 1000
+    var = np.full(n, 900.0)  # nT^2: a 30 nT prior sigma
+    usable = np.ones(n, bool)
+    assert mekf.field_error_excess(np.full((n, 3), 20.0), usable, var) == 0.0  # within the prior
+    e = np.full((n, 3), 60.0)  # 2 sigma everywhere: mean e^2/var = 4
+    assert mekf.field_error_excess(e, usable, var) == pytest.approx(3.0, abs=1e-12)
+    e[:500] = 0.0
+    assert mekf.field_error_excess(e, usable, var) == pytest.approx(1.0, abs=1e-12)  # mean 2
+    e[:500] = np.nan  # left out: the 60 nT half alone
+    assert mekf.field_error_excess(e, usable, var) == pytest.approx(3.0, abs=1e-12)
+    assert mekf.field_error_excess(e, usable & (np.arange(n) < 500), var) == 0.0  # no finite usable sample
+    # in the weighing: two runs that fit alike, one with an excess of 1 over 1800 s at 300 s
+    S = np.full((n, 3), 100.0)
+    innov = np.random.default_rng(3).normal(0.0, 10.0, (n, 3))
+    runs = [_scored_pass(innov, S, usable), _scored_pass(innov, S, usable)]
+    w = mekf.whole_pass_weights(runs, usable, 1800.0, 300.0, extra_scores=[0.0, 1.0])
+    np.testing.assert_allclose(w[1] / w[0], math.exp(-0.5 * 18.0 * 1.0), rtol=1e-9)

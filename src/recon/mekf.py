@@ -186,6 +186,9 @@ class EstimatorOptions:
                                               # per this many seconds, not one per sample
     consider_h1: bool = True                  # consider runs process what the estimate did not take at full
                                               # weight as it did (H1 updates) instead of leaving it out
+    field_error_mixture: bool = True          # the mixture term's weights also score each alternative's smoothed
+                                              # field error against its prior (field_error_excess; spinners: runs
+                                              # of every hypothesis in full; not a pointer's decimated yaw bank)
     hypothesis_min_weight: float = 0.01       # alternatives above this posterior weight are run to the end and
                                               # their spread added to the reported covariance (mixture)
     auroral_consider_nT: float = -1.0         # undetected field-aligned current amplitude in the auroral zone
@@ -1884,12 +1887,36 @@ def shared_rejections(passes, usable: np.ndarray) -> np.ndarray:
     return rej
 
 
-def whole_pass_weights(passes, usable: np.ndarray, span_s: float, corr_s: float, log_prior=None) -> np.ndarray:
+def whole_pass_weights(passes, usable: np.ndarray, span_s: float, corr_s: float, log_prior=None,
+                       extra_scores=None) -> np.ndarray:
     """Posterior weights (:func:`hypothesis_weights`) of the initial hypotheses whose whole-pass
     forward runs are ``passes``, from :func:`whole_pass_scores` over the ``usable (N,)`` samples:
     where every run rejected the field a run's state counts only when it is off by far more than a
-    current."""
-    return hypothesis_weights(whole_pass_scores(passes, usable), span_s, corr_s, log_prior)
+    current.  ``extra_scores``: one number per run added to its score (e.g.
+    :func:`field_error_excess`)."""
+    sc = np.asarray(whole_pass_scores(passes, usable), float)
+    if extra_scores is not None:
+        sc = sc + np.asarray(extra_scores, float)
+    return hypothesis_weights(sc, span_s, corr_s, log_prior)
+
+
+def field_error_excess(field_error_nT: np.ndarray, usable: np.ndarray, var_nT2: np.ndarray) -> float:
+    """``max(0, m - 1)`` with ``m`` the mean over the ``usable (N,)`` samples and three axes of
+    ``e^2 / var``: how far a run's smoothed field-error trajectory ``e (N,3)`` nT exceeds its
+    stationary Gauss-Markov prior ``N(0, var (N,))``, per scalar, in the units of
+    :func:`_robust_score` (twice a negative log density; :func:`hypothesis_weights` tempers it like
+    the innovations, one independent value per axis per correlation time).  A trajectory within its
+    prior (``m <= 1``) adds nothing: there the split of the same residual between attitude and field
+    error is no evidence.  The innovation likelihood alone hardly sees an excess: a filter started
+    from a wrong spin axis tracks the field by carrying the difference in its field-error states, a
+    few nT per step within their process noise (freja 600 s seed 29: a hypothesis 20 deg off fitted
+    its innovations to 6.4 nT RMS against the right one's 4.4, scores 5.47 / 5.29, with m = 5.7
+    against 0.16).  Non-finite samples are left out; 0 without any."""
+    e = np.asarray(field_error_nT, float)
+    ok = np.asarray(usable, bool) & np.all(np.isfinite(e), axis=1)
+    if not ok.any():
+        return 0.0
+    return max(0.0, float(np.mean(e[ok] ** 2 / np.asarray(var_nT2, float)[ok, None])) - 1.0)
 
 
 def _scored_span_s(t_ns) -> float:
@@ -2769,19 +2796,32 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         fw, sm, flagged = detect_and_rerun(hy)
     if alts and not scout:
         runs = [(hy, (fw, sm, flagged))] + [(hyp, detect_and_rerun(hyp)) for hyp, _ in alts]
-        w_full = whole_pass_weights([r_[0] for _, r_ in runs], use, span, corr_full, [h_.log_prior for h_, _ in runs])
+        fws, priors = [r_[0] for _, r_ in runs], [h_.log_prior for h_, _ in runs]
+        w_full = whole_pass_weights(fws, use, span, corr_full, priors)
         b = int(np.argmax(w_full))
         if b > 0:
             kept_instead(runs[b][0], w_full[b], w_full[0])
             hy, (fw, sm, flagged) = runs[b]
+        # the mixture's weights also score each run's smoothed field error against its prior
+        # (field_error_excess): an alternative that fits only through an implausible field error
+        # (hundreds of nT) does not widen the covariance; the choice above stays the innovations'
+        # (with the term, freja 600 s seeds 6 and 22 kept a worse one: 0.22 -> 0.41, 0.18 -> 0.66 deg)
+        w_mix = w_full
+        if lay.i_e >= 0 and options.field_error_mixture:
+            fe_var = field_error_variance_nT2(bref, r, options, mlat)
+            fe_x = [field_error_excess(r_[1].field_error_gcrs_nT, use, fe_var) for _, r_ in runs]
+            w_mix = whole_pass_weights(fws, use, span, corr_full, priors, extra_scores=fe_x)
+            if any(x > 0 for x in fe_x):
+                msgs.append("field error beyond its prior (field_error_excess), in the mixture's weights: "
+                            + ", ".join(f"{h_.label}={x:.2f}" for (h_, _), x in zip(runs, fe_x)))
         for i, (hyp, (_, sm_a, _)) in enumerate(runs):
             if i == b:
                 continue
             ok = bool(np.all(np.isfinite(sm_a.q_gcrs_from_body)))
-            if w_full[i] < options.hypothesis_min_weight or not ok:
-                left_out(hyp, w_full[i], not ok)
+            if w_mix[i] < options.hypothesis_min_weight or not ok:
+                left_out(hyp, w_mix[i], not ok)
             else:
-                mix.append((hyp.label, float(w_full[i]),
+                mix.append((hyp.label, float(w_mix[i]),
                             quat_to_rotvec(quat_multiply(quat_conj(sm.q_gcrs_from_body), sm_a.q_gcrs_from_body))))
     if alternatives is not None:
         # an earlier estimate's alternatives: their spread about this estimate (a re-estimate from that
