@@ -772,7 +772,8 @@ def test_whole_pass_weights_count_only_gross_misfits_where_every_run_rejected():
 def test_field_error_excess_counts_only_what_exceeds_the_prior():
     """``field_error_excess``: mean ``e^2/var`` over usable samples and axes, less 1, floored at 0;
     NaN samples and unusable ones are left out.  Added through ``whole_pass_weights(extra_scores=)``
-    it lowers a run's log-weight by ``0.5 x n_eff x excess`` (``n_eff = 3 span/corr``)."""
+    it lowers a run's log-weight by ``0.5 x n_eff x excess`` (``n_eff = 3 span/corr``) when added to
+    its whole-pass score, as ``estimate`` does for the mixture's weights."""
     n = 1000
     var = np.full(n, 900.0)  # nT^2: a 30 nT prior sigma
     usable = np.ones(n, bool)
@@ -788,5 +789,5 @@ def test_field_error_excess_counts_only_what_exceeds_the_prior():
     S = np.full((n, 3), 100.0)
     innov = np.random.default_rng(3).normal(0.0, 10.0, (n, 3))
     runs = [_scored_pass(innov, S, usable), _scored_pass(innov, S, usable)]
-    w = mekf.whole_pass_weights(runs, usable, 1800.0, 300.0, extra_scores=[0.0, 1.0])
+    w = mekf.hypothesis_weights(np.asarray(mekf.whole_pass_scores(runs, usable)) + [0.0, 1.0], 1800.0, 300.0)
     np.testing.assert_allclose(w[1] / w[0], math.exp(-0.5 * 18.0 * 1.0), rtol=1e-9)

@@ -1887,17 +1887,12 @@ def shared_rejections(passes, usable: np.ndarray) -> np.ndarray:
     return rej
 
 
-def whole_pass_weights(passes, usable: np.ndarray, span_s: float, corr_s: float, log_prior=None,
-                       extra_scores=None) -> np.ndarray:
+def whole_pass_weights(passes, usable: np.ndarray, span_s: float, corr_s: float, log_prior=None) -> np.ndarray:
     """Posterior weights (:func:`hypothesis_weights`) of the initial hypotheses whose whole-pass
     forward runs are ``passes``, from :func:`whole_pass_scores` over the ``usable (N,)`` samples:
     where every run rejected the field a run's state counts only when it is off by far more than a
-    current.  ``extra_scores``: one number per run added to its score (e.g.
-    :func:`field_error_excess`)."""
-    sc = np.asarray(whole_pass_scores(passes, usable), float)
-    if extra_scores is not None:
-        sc = sc + np.asarray(extra_scores, float)
-    return hypothesis_weights(sc, span_s, corr_s, log_prior)
+    current."""
+    return hypothesis_weights(whole_pass_scores(passes, usable), span_s, corr_s, log_prior)
 
 
 def field_error_excess(field_error_nT: np.ndarray, usable: np.ndarray, var_nT2: np.ndarray) -> float:
@@ -1905,7 +1900,8 @@ def field_error_excess(field_error_nT: np.ndarray, usable: np.ndarray, var_nT2: 
     ``e^2 / var``: how far a run's smoothed field-error trajectory ``e (N,3)`` nT exceeds its
     stationary Gauss-Markov prior ``N(0, var (N,))``, per scalar, in the units of
     :func:`_robust_score` (twice a negative log density; :func:`hypothesis_weights` tempers it like
-    the innovations, one independent value per axis per correlation time).  A trajectory within its
+    the innovations, one independent value per axis per correlation time, when added to the
+    :func:`whole_pass_scores` given to it).  A trajectory within its
     prior (``m <= 1``) adds nothing: there the split of the same residual between attitude and field
     error is no evidence.  The innovation likelihood alone hardly sees an excess: a filter started
     from a wrong spin axis tracks the field by carrying the difference in its field-error states, a
@@ -2796,8 +2792,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         fw, sm, flagged = detect_and_rerun(hy)
     if alts and not scout:
         runs = [(hy, (fw, sm, flagged))] + [(hyp, detect_and_rerun(hyp)) for hyp, _ in alts]
-        fws, priors = [r_[0] for _, r_ in runs], [h_.log_prior for h_, _ in runs]
-        w_full = whole_pass_weights(fws, use, span, corr_full, priors)
+        priors = [h_.log_prior for h_, _ in runs]
+        sc_full = np.asarray(whole_pass_scores([r_[0] for _, r_ in runs], use), float)
+        w_full = hypothesis_weights(sc_full, span, corr_full, priors)  # = whole_pass_weights
         b = int(np.argmax(w_full))
         if b > 0:
             kept_instead(runs[b][0], w_full[b], w_full[0])
@@ -2810,7 +2807,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         if lay.i_e >= 0 and options.field_error_mixture:
             fe_var = field_error_variance_nT2(bref, r, options, mlat)
             fe_x = [field_error_excess(r_[1].field_error_gcrs_nT, use, fe_var) for _, r_ in runs]
-            w_mix = whole_pass_weights(fws, use, span, corr_full, priors, extra_scores=fe_x)
+            w_mix = hypothesis_weights(sc_full + np.asarray(fe_x), span, corr_full, priors)
             if any(x > 0 for x in fe_x):
                 msgs.append("field error beyond its prior (field_error_excess), in the mixture's weights: "
                             + ", ".join(f"{h_.label}={x:.2f}" for (h_, _), x in zip(runs, fe_x)))
