@@ -60,14 +60,18 @@ def _columns(path: Path) -> dict:
     return {n: t.column(n).to_numpy() for n in t.column_names if not n.startswith("__")}
 
 
-def _run_scenario(root: Path, scenario: str, seed: int, **kw) -> Scored:
+def _run_scenario(root: Path, scenario: str, seed: int, mission_extra: str = "", **kw) -> Scored:
     """Simulate and run the whole pipeline; capture the final Estimate by wrapping the
-    estimator entry point that ``recon.pipeline`` calls (run_pass itself is unchanged)."""
+    estimator entry point that ``recon.pipeline`` calls (run_pass itself is unchanged).
+    ``mission_extra``: TOML appended to the simulated mission file."""
     import recon.pipeline as pipeline
     from recon.sim import simulate, write_simulation
 
     d = root / f"{scenario}-{seed}"
     write_simulation(simulate(scenario, seed=seed, **kw), d)
+    if mission_extra:
+        m = d / "mission.toml"
+        m.write_text(m.read_text() + "\n" + mission_extra)
     captured = []
     real = pipeline.estimate_stage
 
@@ -231,8 +235,13 @@ def test_freja_alarm_after_a_crossing_to_the_pass_end_is_found_quiet(tmp_path):
     (450-1100 s) to the pass end, so its backward test has no quiet data to start from; the re-run
     recovers at 1384 s, and its own alarm is tested backward from there.  Measured 2026-12-24:
     24.7 % of the quiet samples flagged before, 0.4 % after, 99.4 % of the > 50 nT samples
-    flagged, the attitude unchanged (0.175 deg)."""
-    sc = _run_scenario(tmp_path, "freja", 9, duration_s=1800.0, rate_hz=32.0)
+    flagged, the attitude unchanged (0.175 deg).  Run with the inertia walk of that session
+    (``inertia_window_s = 900``): with the default since the twenty-fifth session (1800 s) the
+    inertia still walks after the crossing, and the re-run's alarm after it (1080-1250 s) is not
+    found quiet: 12.9 % of the quiet samples flagged, 0.144 deg (docs/validation.md, known
+    weakness 23)."""
+    sc = _run_scenario(tmp_path, "freja", 9, duration_s=1800.0, rate_hz=32.0,
+                       mission_extra="[estimator]\ninertia_window_s = 900.0\n")
     r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
     assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.95, r
 

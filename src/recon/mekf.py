@@ -147,7 +147,12 @@ class EstimatorOptions:
     inertia_sigma_kgm2: float = 5.0           # prior sigma of the spin-axis inertia
     inertia_reset_sigma_kgm2: float = 5.0     # added at each eclipse transition (thesis 7.3.1)
     eclipse_resets: bool = True
-    inertia_window_s: float = 900.0           # after a transition J also random-walks this long (thermal lag)
+    inertia_window_s: float = 1800.0          # after a transition J also random-walks this long (thermal lag), its
+                                              # variance over the window the reset's. 900 s until the twenty-fifth
+                                              # session: with the simulated boom's thermal lag 200-800 s instead of
+                                              # 90 s (freja 12 x 1800 s) the inertia kept changing after the walk
+                                              # ended and 5 of 12 passes were 1-38 deg off (76-96 % within 3 sigma);
+                                              # 1800 s: median 0.065-0.097 deg, all 100 % (validation.md)
     smoother_transition_cut: bool = True      # the smoother does not carry momentum and inertia back across
                                               # an eclipse transition (recon.smoother.cut_masks): freja 1800 s
                                               # seed 10 without currents 0.178 -> 0.099 deg, 92 -> 100 % within
