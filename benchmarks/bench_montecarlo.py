@@ -4,11 +4,14 @@ containment, RMS errors (issue 5 "honest uncertainty" target), over >= 20 seeds.
 Run: ``.venv/bin/python benchmarks/bench_montecarlo.py [--seeds 20] [--quick] [--workers 1]
 [--scenarios freja,orsted] [--freja-duration-s 600] [--freja-rate-hz 8] [--orsted-duration-s 23800]
 [--per-seed] [--json FILE] [--first-seed 1] [--start ISO] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]
-[--calibration KEY=VALUE ...]``.
+[--calibration KEY=VALUE ...] [--boom-tau-s S]``.
 ``--start`` starts every pass at that UTC epoch instead of the scenario's (another season: Sun,
 eclipse and field geometry change; e.g. ``--start 2025-06-21T12:00:00Z``).
 ``--estimator`` / ``--detector`` / ``--calibration`` append those keys to every simulated mission file (ablations, e.g.
 ``--estimator auroral_consider_nT=50``).
+``--boom-tau-s`` replaces the simulated boom's thermal lag (``ThermalSpec.boom_tau_s``, two cascaded
+first-order lags, 90 s in the scenarios): a robustness probe of the inertia walk after eclipse
+transitions (docs/validation.md, twenty-fifth session).
 ``--quick`` = 5 seeds, freja 300 s, orsted 2 orbits (a smoke run, not the target).
 
 Per seed ``s`` (``--first-seed`` .. +M-1): ``recon.sim.simulate(scenario, seed=s)`` -> ``recon.pipeline.run_pass``
@@ -56,9 +59,11 @@ import numpy as np
 
 
 def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | None, root: str,
-         estimator: tuple = (), start: str | None = None) -> dict:
+         estimator: tuple = (), start: str | None = None, boom_tau_s: float | None = None) -> dict:
     """Simulate, run, score one seed (in a worker process).  ``estimator``: TOML lines (``"[section]"``
-    headers and ``"key = value"``) appended to the mission file (ablations)."""
+    headers and ``"key = value"``) appended to the mission file (ablations); ``boom_tau_s`` the
+    simulated boom's thermal lag instead of the scenario's."""
+    import dataclasses
     import logging
 
     import pyarrow.parquet as pq
@@ -90,7 +95,13 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     pipe_log.addHandler(tally)
     pipe_log.setLevel(logging.INFO)
     t0 = time.perf_counter()
-    write_simulation(simulate(scenario, seed=seed, start=start, duration_s=duration_s, rate_hz=rate_hz), d)
+    scen = scenario
+    if boom_tau_s is not None:
+        from recon.sim.scenarios import SCENARIOS
+
+        sc = SCENARIOS[scenario]
+        scen = dataclasses.replace(sc, thermal=dataclasses.replace(sc.thermal, boom_tau_s=float(boom_tau_s)))
+    write_simulation(simulate(scen, seed=seed, start=start, duration_s=duration_s, rate_hz=rate_hz), d)
     if estimator:
         m = d / "mission.toml"
         m.write_text(m.read_text() + "\n" + "\n".join(estimator) + "\n")
@@ -301,6 +312,8 @@ def main(argv=None) -> int:
     ap.add_argument("--orsted-duration-s", type=float, default=23800.0)
     ap.add_argument("--start", default=None, help="UTC start of every pass, ISO 8601 (default: the scenario's)")
     ap.add_argument("--per-seed", action="store_true", help="also print one line per seed")
+    ap.add_argument("--boom-tau-s", type=float, default=None,
+                    help="the simulated boom's thermal lag, s (default: the scenario's, 90 s)")
     ap.add_argument("--json", type=Path, default=None, help="write the per-seed numbers to this JSON file")
     for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "deweight_factor=16"),
                     ("calibration", "refine_reject_ratio=1")):
@@ -327,8 +340,9 @@ def main(argv=None) -> int:
         for scen in args.scenarios.split(","):
             dur, rate = setup.get(scen, (None, None))
             print(f"{scen}: {seeds} seeds, duration {dur or 'default'} s, rate {rate or 'default'} Hz"
-                  + (f", starting {args.start}" if args.start else ""), flush=True)
-            jobs = [(scen, s, dur, rate, root, est_lines, args.start)
+                  + (f", starting {args.start}" if args.start else "")
+                  + (f", boom thermal lag {args.boom_tau_s:g} s" if args.boom_tau_s is not None else ""), flush=True)
+            jobs = [(scen, s, dur, rate, root, est_lines, args.start, args.boom_tau_s)
                     for s in range(args.first_seed, args.first_seed + seeds)]
             if args.workers > 1:
                 with ProcessPoolExecutor(args.workers) as ex:
