@@ -189,13 +189,12 @@ def _ring_current_basis(t_ns: np.ndarray, t_first_ns: int, t_last_ns: int) -> tu
     of ``t_first_ns..t_last_ns``) with ``D(t) = sum_k c_k f_k(t)``; returns ``(m_hat, f (N, k),
     names)``: ``f_0 = 1`` (nT), and over a span longer than two hours ``f_1`` a linear drift, -1 at
     ``t_first_ns`` to +1 at ``t_last_ns``."""
-    from .field import coefficients_at
+    from .field import coefficients_at, dipole_axis_itrs
     from .time import decimal_year
 
     mid = np.array([t_first_ns + (t_last_ns - t_first_ns) // 2], np.int64)
     g, h = coefficients_at(float(decimal_year(mid)[0]), nmax=1)
-    m_hat = -np.array([g[1, 1], h[1, 1], g[1, 0]])
-    m_hat /= np.linalg.norm(m_hat)
+    m_hat = dipole_axis_itrs(g[1, 0], g[1, 1], h[1, 1])
     span_s = (t_last_ns - t_first_ns) * 1e-9
     cols, names = [np.ones(t_ns.size)], ["ring_current_nT"]
     if span_s > 7200.0:
