@@ -521,8 +521,13 @@ def test_time_reversed_pass_products_are_time_ordered_with_forward_rates(spin_pa
                                                                   zone.q_gcrs_from_body[1:])), axis=1))
     np.testing.assert_allclose(step, math.degrees(SPIN_RAD_S / RATE_HZ), atol=0.05)  # deg per sample
     assert np.all(np.isfinite(zone.sigma_body_deg)) and np.all(zone.sigma_body_deg > 0)
-    # the joined P is a covariance everywhere (the sign flips of T keep it positive definite)
-    assert np.all(np.linalg.eigvalsh(zone.smoothed.P) > 0)
+    # the joined P is a covariance everywhere (the sign flips of T keep it positive definite), on the
+    # components it has any variance for: the inertia's rate has exactly none (no eclipse transition)
+    P = zone.smoothed.P
+    known = np.all(np.diagonal(P, axis1=1, axis2=2) == 0.0, axis=0)
+    assert np.flatnonzero(known).tolist() == [zone.forward.layout.i_r]
+    assert np.all(P[:, known, :] == 0.0)
+    assert np.all(np.linalg.eigvalsh(P[:, ~known][:, :, ~known]) > 0)
     assert zone.used.all() and not zone.disturbed.any()  # a clean pass
 
 
@@ -532,8 +537,8 @@ def _fake_forward(n, lay, seed):
     P = rng.normal(size=(n, nn, nn))
     P = P @ np.swapaxes(P, 1, 2)
     vals = dict(t_ns=T0_NS + np.arange(n, dtype=np.int64), layout=lay, inertia_kgm2=INERTIA,
-                q_pred=rng.normal(size=(n, 4)), h_pred=rng.normal(size=(n, 3)), par_pred=rng.normal(size=(n, 7)),
-                q_filt=rng.normal(size=(n, 4)), h_filt=rng.normal(size=(n, 3)), par_filt=rng.normal(size=(n, 7)),
+                q_pred=rng.normal(size=(n, 4)), h_pred=rng.normal(size=(n, 3)), par_pred=rng.normal(size=(n, mekf._NPAR)),
+                q_filt=rng.normal(size=(n, 4)), h_filt=rng.normal(size=(n, 3)), par_filt=rng.normal(size=(n, mekf._NPAR)),
                 P_pred=P, P_filt=P + 1.0, phi=rng.normal(size=(n, nn, nn)), innov_nT=rng.normal(size=(n, 3)),
                 s_pred_nT2=rng.uniform(1, 2, (n, 3)), cusum_g=rng.uniform(0, 1, (n, 3)),
                 used=rng.random(n) > 0.5, tripped=rng.random(n) > 0.5, gated=rng.random(n) > 0.5,
@@ -561,6 +566,8 @@ def test_join_forward_puts_the_shared_sample_once():
         b = getattr(fb, f.name)[1:][::-1]  # backward part: the shared sample dropped, reversed
         if f.name in ("h_pred", "h_filt"):
             b = -b  # momentum changes sign with the direction of time
+        elif f.name in ("par_pred", "par_filt"):
+            b = b * mekf.PAR_REV  # ... and so does the inertia's rate
         elif f.name in ("P_pred", "P_filt"):
             b = b * np.outer(T, T)[None]
         elif f.name == "phi":
@@ -578,7 +585,7 @@ def test_join_smoothed_puts_the_shared_sample_once():
     def fake(n):
         P = rng.normal(size=(n, lay.n, lay.n))
         return Smoothed(q_gcrs_from_body=rng.normal(size=(n, 4)), w_body_rad_s=rng.normal(size=(n, 3)),
-                        h_body_Nms=rng.normal(size=(n, 3)), par=rng.normal(size=(n, 7)), P=P @ np.swapaxes(P, 1, 2),
+                        h_body_Nms=rng.normal(size=(n, 3)), par=rng.normal(size=(n, mekf._NPAR)), P=P @ np.swapaxes(P, 1, 2),
                         sigma_body_deg=rng.uniform(0, 1, (n, 3)), spin_inertia_kgm2=rng.normal(size=n),
                         spin_inertia_sigma_kgm2=rng.uniform(0, 1, n), field_error_gcrs_nT=rng.normal(size=(n, 3)),
                         dipole_body_Am2=rng.normal(size=(n, 3)))
@@ -592,6 +599,9 @@ def test_join_smoothed_puts_the_shared_sample_once():
         np.testing.assert_array_equal(a[4:], getattr(sf, f.name), err_msg=f.name)
         if f.name in ("w_body_rad_s", "h_body_Nms"):
             b = -b
+        elif f.name == "par":
+            b = b * mekf.PAR_REV
+            assert mekf.PAR_REV[mekf._PR] == -1.0 and (mekf.PAR_REV[:mekf._PR] == 1.0).all()
         elif f.name == "P":
             b = b * np.outer(T, T)[None]
         np.testing.assert_array_equal(a[:4], b, err_msg=f.name)

@@ -141,8 +141,10 @@ def test_residuals_are_measured_minus_model(quiet_pass, quiet_estimate):
     assert np.sqrt(np.mean(est.residual_body_nT**2)) < 4.0
 
 
-@pytest.mark.parametrize("gap", [False, True])
-def test_compiled_matches_reference_path(gap):
+@pytest.mark.parametrize("gap, rate", [(False, False), (True, False), (False, True), (True, True)])
+def test_compiled_matches_reference_path(gap, rate):
+    """``rate``: with the inertia-rate state (the kernel's eight dynamic rows, the rate's reset at
+    the eclipse transition and its drive after it; with ``gap``, J's own walk after the gap)."""
     d = synth_spinner(duration_s=40.0, rate_hz=4.0, fac=(15.0, 30.0, 400.0), seed=4)
     if gap:  # a 3 s hole before the disturbance: detection restarts after it (gap_reset_s = 2 s)
         t_s = (d["t_ns"] - d["t_ns"][0]) * 1e-9
@@ -156,7 +158,8 @@ def test_compiled_matches_reference_path(gap):
               options=mekf.EstimatorOptions(dipole_states="on", outage_att_noise_rad_rtHz=1e-3, inertia_rel_sigma=1e-4,
                                             aero_torque_sigma_Nm=1e-5, auroral_field_sigma_nT=50.0,
                                             auroral_maglat_deg=(1.0, 60.0), boom_torque_noise_Nm_rtHz=2e-5,
-                                            boom_torque_after_s=12.0),
+                                            boom_torque_after_s=12.0, inertia_rate_state=rate,
+                                            inertia_rate_walk_fraction=0.7, inertia_rate_reset_fraction=0.4),
               dipole_Am2=np.tile([0.5, -0.2, 1.0], (len(d["t_ns"]), 1)),
               # steps that are means of 1-4 samples (recon.blocks): R scaled per step
               r_scale=1.0 / np.random.default_rng(7).integers(1, 5, len(d["t_ns"])),
@@ -167,6 +170,7 @@ def test_compiled_matches_reference_path(gap):
     a = mekf.run_forward(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, **kw)
     b = mekf.run_forward_reference(d["t_ns"], d["z"], d["b"], d["r"], eclipse, None, INERTIA, **kw)
     assert a.tripped.any() and a.used.any() and (~a.used).any()  # the detection branches ran
+    assert (a.layout.i_r >= 0) == rate
     for name in ("q_pred", "q_filt", "h_filt", "par_filt", "P_pred", "P_filt", "phi", "innov_nT", "s_pred_nT2",
                  "cusum_g"):
         x, y = getattr(a, name), getattr(b, name)
@@ -437,7 +441,14 @@ def test_initial_covariance_knows_only_the_spin_rate_not_h_and_j_separately():
     g[3 + s], g[ij] = 1.0 / J, -w0[s] / J
     assert math.isclose(g @ P @ g, 1e-8, rel_tol=1e-9)        # var w_s = (1e-4 rad/s)^2
     assert math.isclose(P[ij, ij], 25.0)                        # J keeps its prior sigma (5 kg m^2)
-    assert np.all(np.linalg.eigvalsh(P) > 0)
+    # the inertia's rate: exactly zero outside a thermal-lag window, the transition's reset inside one
+    ir = lay.i_r
+    assert ir >= 0 and P[ir, ir] == 0.0 and not P[ir].any()
+    keep = np.arange(lay.n) != ir
+    assert np.all(np.linalg.eigvalsh(P[np.ix_(keep, keep)]) > 0)
+    Pw = mekf.initial_covariance(lay, INERTIA, math.radians(5.0), 1e-4, opts, w0, in_walk=True)
+    assert math.isclose(Pw[ir, ir], (opts.inertia_rate_reset_sigma_kgm2 / opts.inertia_rate_tau_s) ** 2)
+    assert np.all(np.linalg.eigvalsh(Pw) > 0)
 
 
 def test_auroral_field_error_variance_follows_dipole_latitude():
@@ -457,7 +468,14 @@ def test_auroral_field_error_variance_follows_dipole_latitude():
 # --------------------------------------------------------------------------------------------
 # the compiled kernel's block-structured pieces against dense matrix algebra
 # --------------------------------------------------------------------------------------------
-_LAYOUTS = [(j, e, m) for j in (False, True) for e in (False, True) for m in (False, True)]
+# (inertia, field error, dipole, inertia rate): the rate only with the inertia state
+_LAYOUTS = [(j, e, m, r) for j in (False, True) for e in (False, True) for m in (False, True)
+            for r in ((False, True) if j else (False,))]
+
+
+def _layout(blocks):
+    j, e, m, r = blocks
+    return mekf.make_layout(j, e, m, spin_axis=2, inertia_rate_state=r)
 
 
 def _internal_jacobian(lay, seed):
@@ -466,26 +484,33 @@ def _internal_jacobian(lay, seed):
     from recon.dynamics import nb_error_jacobian_into
 
     rng = np.random.default_rng(seed)
-    lay2, perm, m = mekf._kernel_order(lay.as_array())
+    lay2, perm, nd, m = mekf._kernel_order(lay.as_array())
     q = rotvec_to_quat(rng.normal(size=3))
     h = INERTIA * np.array([0.02, -0.03, 1.05])
     args = (q, h, INERTIA, np.array([6500.0, 2100.0, 1700.0]), np.array([21000.0, -9000.0, 30000.0]),
             np.array([2.0, -1.5, 3.0]), True)
     F = np.zeros((lay.n, lay.n))
     F[:6] = rng.normal(size=(6, lay.n))  # junk the into-version must overwrite
-    nb_error_jacobian_into(F, *args, lay2, 300.0)
-    return F, mekf.nb_error_jacobian(*args, lay.as_array(), 300.0), perm, m
+    nb_error_jacobian_into(F, *args, lay2, 300.0, 450.0)
+    return F, mekf.nb_error_jacobian(*args, lay.as_array(), 300.0, 450.0), perm, nd, m
 
 
 @pytest.mark.parametrize("blocks", _LAYOUTS)
 def test_internal_order_is_a_permutation_of_the_jacobian(blocks):
-    """The kernel works in the order [dtheta, dh, dJ, dm, de]: its Jacobian must be the
-    original one permuted (exactly: same arithmetic), with zero rows for the constants and a
-    diagonal field-error block, which the structured products rely on."""
-    lay = mekf.make_layout(*blocks, spin_axis=2)
-    F2, F, perm, m = _internal_jacobian(lay, 1)
+    """The kernel works in the order [dtheta, dh, (dJ, dr) | dJ, dm | de]: its Jacobian must be
+    the original one permuted (exactly: same arithmetic), with zero rows for the constants and a
+    diagonal field-error block, which the structured products rely on; with the inertia rate,
+    dJ/dt = dr and dr/dt = -dr / tau_r are the only entries of the rows of J and r."""
+    lay = _layout(blocks)
+    F2, F, perm, nd, m = _internal_jacobian(lay, 1)
     np.testing.assert_array_equal(F2, F[np.ix_(perm, perm)])
-    assert not F2[6:m].any()
+    assert nd == (8 if lay.i_r >= 0 else 6)
+    assert not F2[nd:m].any()
+    if lay.i_r >= 0:
+        expect = np.zeros((2, lay.n))
+        expect[0, 7] = 1.0
+        expect[1, 7] = -1.0 / 450.0
+        np.testing.assert_array_equal(F2[6:8], expect)
     assert not F2[:m, m:].any() and not (F2[m:] - np.diag(np.diag(F2))[m:]).any()
 
 
@@ -497,17 +522,17 @@ def test_structured_phi_q_and_sandwich_match_dense_algebra(blocks, nsub):
     against ``Phi P Phi^T + Qd``; rounding-level agreement (1e-13 of each matrix's scale)."""
     from recon.dynamics import nb_discretise
 
-    lay = mekf.make_layout(*blocks, spin_axis=2)
+    lay = _layout(blocks)
     n = lay.n
-    Fi, _, perm, m = _internal_jacobian(lay, 2)
+    Fi, _, perm, nd, m = _internal_jacobian(lay, 2)
     rng = np.random.default_rng(3)
     qc = rng.uniform(0.1, 2.0, n) * 1e-6
     dt = 2.0  # s; |F dt| ~ 2 rad at nsub = 1 would be outside the series' range, but the
     # comparison is of two implementations of the same formula, not of its accuracy
-    work = [np.zeros((n, n)) for _ in range(4)] + [np.zeros((6, n)), np.zeros((n, 6)), np.zeros(n)]
+    work = [np.zeros((n, n)) for _ in range(4)] + [np.zeros((nd, n)), np.zeros((n, nd)), np.zeros(n)]
     Phi, Qd, F2, W, T, U, acc = work
     for _ in range(2):  # twice: the work arrays' zero patterns must survive a call
-        mekf._phi_q(Fi, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc)
+        mekf._phi_q(Fi, qc, dt, nsub, nd, m, Phi, Qd, F2, W, T, U, acc)
     levels = int(math.ceil(math.log2(nsub))) if nsub > 1 else 0
     Phi_ref, Qd_ref = nb_discretise.py_func(Fi, qc, dt / 2**levels)
     for _ in range(levels):
@@ -518,7 +543,7 @@ def test_structured_phi_q_and_sandwich_match_dense_algebra(blocks, nsub):
     A = rng.normal(size=(n, n))
     P = A @ A.T
     expect = Phi_ref @ P @ Phi_ref.T + Qd_ref
-    mekf._sandwich_blocks(Phi, P, Qd, m, T, U, acc)
+    mekf._sandwich_blocks(Phi, P, Qd, nd, m, T, U, acc)
     np.testing.assert_allclose(P, expect, rtol=0, atol=1e-13 * np.abs(expect).max())
     np.testing.assert_array_equal(P, P.T)
 

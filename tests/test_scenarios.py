@@ -246,6 +246,23 @@ def test_freja_alarm_after_a_crossing_to_the_pass_end_is_found_quiet(tmp_path):
     assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.95, r
 
 
+def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):
+    """freja seed 4, 1800 s at 8 Hz from 2024-12-21T12:00Z: 625 s after an eclipse exit a current
+    rises 20 -> 215 nT in 20 s.  With the spin-axis inertia itself random-walking after the exit
+    (before the twenty-sixth session) the filter let the inertia move 0.14 kg m^2 in those 20 s
+    (the truth 0.01), the spin phase followed the current and its innovations stayed at 2 nT:
+    measured 2026-12-24, 51 % of the > 50 nT samples flagged.  With the inertia's rate as the
+    state that walks (``[estimator] inertia_rate_state``) the inertia moves smoothly, the current
+    is inconsistent with the dynamics and is flagged: 100 %, 2.3 % of the quiet samples, 0.096
+    deg (0.119 before)."""
+    from conftest import score_product
+
+    sc = _run_scenario(tmp_path, "freja", 4, start="2024-12-21T12:00:00Z", duration_s=1800.0, rate_hz=8.0)
+    r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
+    assert r["detected"] >= 0.95 and r["false_alarm"] <= 0.03, r
+    assert score_product(sc.dir / "out", sc.dir)[0] < 0.15
+
+
 def test_freja_long_crossing_the_filter_absorbs_is_reported(tmp_path):
     """freja seed 22, 1800 s at 8 Hz: 240 s of a 140-200 nT current plateau (770-1010 s) passes the
     filter's own test, which absorbs it into the spin phase (0.15 deg, within its sigma).  The

@@ -63,10 +63,14 @@ def test_mekf_smoother_compiled_matches_interpreted(forward):
 def test_smoothed_covariance_bounded_by_filtered(forward):
     _, fw = forward
     s = smoother.rts(fw)
-    # P_filt - P_smooth is positive semi-definite at every sample (up to rounding)
+    # P_filt - P_smooth is positive semi-definite at every sample (up to rounding); a component
+    # with no variance (the inertia's rate before any eclipse transition) stays exactly known
     for k in range(0, len(fw.t_ns), 7):
         D = fw.P_filt[k] - s.P[k]
-        scale = np.sqrt(np.outer(np.diag(fw.P_filt[k]), np.diag(fw.P_filt[k])))
+        v = np.diag(fw.P_filt[k])
+        assert not D[v == 0.0].any()
+        v = np.where(v == 0.0, 1.0, v)
+        scale = np.sqrt(np.outer(v, v))
         assert np.linalg.eigvalsh(D / scale).min() > -1e-9
     np.testing.assert_allclose(s.P[-1], fw.P_filt[-1])
 
@@ -215,6 +219,7 @@ def test_eclipse_transition_cut_in_both_paths():
     expect = np.zeros(lay.n, bool)
     expect[3:6] = True
     expect[lay.i_j] = True
+    expect[lay.i_r] = True  # the inertia's rate too
     np.testing.assert_array_equal(drop[smoother.CUT_TRANSITION], expect)
     a = smoother.rts(fw)
     b = smoother.rts(fw, reference=True)

@@ -15,7 +15,8 @@ State conventions used by :mod:`recon.mekf` and :mod:`recon.smoother`:
   optional blocks only when the layout enables them::
 
       dtheta (3, rad) | dh (3, N m s) | dJ (1, kg m^2, spin-axis inertia) |
-      de (3, nT, field-model error in GCRS, first-order Gauss-Markov) | dm (3, A m^2, residual dipole)
+      dr (1, kg m^2/s, its rate: a Gauss-Markov thermal lag) | dm (3, A m^2, residual dipole) |
+      de (3, nT, field-model error in GCRS, first-order Gauss-Markov)
 
 The functions prefixed ``nb_`` are numba-compiled per-sample kernels on 1-D arrays (their
 ``.py_func`` is the same code interpreted, which the reference filter uses); the others are
@@ -57,35 +58,40 @@ __all__ = [
 @dataclass(frozen=True)
 class Layout:
     """Index map of the error state; ``-1`` marks a disabled block.  ``spin_axis`` is the body axis
-    (0, 1, 2) of the inertia state (the largest principal moment for a spinner)."""
+    (0, 1, 2) of the inertia state (the largest principal moment for a spinner); ``i_r`` the
+    inertia's rate (``dJ/dt = r``, ``dr/dt = -r / tau_r``; only with the inertia state)."""
 
     n: int
     i_j: int
     i_e: int
     i_m: int
     spin_axis: int
+    i_r: int = -1
 
     def as_array(self) -> np.ndarray:
-        """``int64 [n, i_j, i_e, i_m, spin_axis]`` for the compiled kernels."""
-        return np.array([self.n, self.i_j, self.i_e, self.i_m, self.spin_axis], dtype=np.int64)
+        """``int64 [n, i_j, i_e, i_m, spin_axis, i_r]`` for the compiled kernels."""
+        return np.array([self.n, self.i_j, self.i_e, self.i_m, self.spin_axis, self.i_r], dtype=np.int64)
 
 
 def make_layout(inertia_state: bool, field_error_states: bool, dipole_states: bool,
-                spin_axis: int) -> Layout:
+                spin_axis: int, inertia_rate_state: bool = False) -> Layout:
     """Error-state layout with the optional blocks switched on or off, in the order
-    ``[dtheta, dh, dJ, dm, de]``: the compiled filter's internal order (dynamic states, constants,
+    ``[dtheta, dh, dJ, dr, dm, de]``: the compiled filter's internal order (dynamic states, constants,
     then the Gauss-Markov field error; ``recon.mekf._kernel_order``), so that it stores its
     per-sample covariances without a permutation (the gravity-gradient day run: 5.05 -> 3.40
-    us per forward step at n = 13)."""
+    us per forward step at n = 13).  ``inertia_rate_state`` (with ``inertia_state``): the
+    inertia's rate ``dr`` as a state, which makes ``dJ`` dynamic too."""
     n = 6
-    i_j = i_e = i_m = -1
+    i_j = i_e = i_m = i_r = -1
     if inertia_state:
         i_j, n = n, n + 1
+        if inertia_rate_state:
+            i_r, n = n, n + 1
     if dipole_states:
         i_m, n = n, n + 3
     if field_error_states:
         i_e, n = n, n + 3
-    return Layout(n=n, i_j=i_j, i_e=i_e, i_m=i_m, spin_axis=int(spin_axis))
+    return Layout(n=n, i_j=i_j, i_e=i_e, i_m=i_m, spin_axis=int(spin_axis), i_r=i_r)
 
 
 # --------------------------------------------------------------------------------------------
@@ -270,24 +276,26 @@ def _sk(v):
 
 
 @numba.njit(cache=True)
-def nb_error_jacobian(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s):
+def nb_error_jacobian(q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s, tau_r_s=0.0):
     """Continuous error-state Jacobian ``F`` (n x n) of thesis 4.7.2 in the momentum form.
 
     ``d(dtheta)/dt = -[w x] dtheta + I^-1 dh - e_s (w_s/J) dJ``
     ``d(dh)/dt = ([h x] I^-1 - [w x]) dh - (w_s/J) [h x] e_s dJ + dtau/ddtheta dtheta
-    + dtau_gg/dJ dJ - [B x] dm``;  ``d(de)/dt = -de / tau_e``.
+    + dtau_gg/dJ dJ - [B x] dm``;  ``d(de)/dt = -de / tau_e``; with the inertia-rate state
+    ``d(dJ)/dt = dr``, ``d(dr)/dt = -dr / tau_r`` (``tau_r_s <= 0``: a random walk, no decay).
     ``dipole_tot_Am2`` is telemetry + residual-dipole estimate (the torque's lever).
     """
     F = np.zeros((layout[0], layout[0]))
-    nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s)
+    nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s, tau_r_s)
     return F
 
 
 @numba.njit(cache=True)
-def nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s):
+def nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am2, use_gg, layout, tau_e_s, tau_r_s=0.0):
     """:func:`nb_error_jacobian` written into ``F`` without heap allocation (the filter's hot
-    loop).  Only rows 0-5 and the field-error diagonal are written: the other rows of ``F`` (the
-    constant states J, m) must already be zero, e.g. ``F`` allocated once with ``np.zeros``."""
+    loop).  Only rows 0-5, the inertia-rate entries and the field-error diagonal are written: the
+    other rows of ``F`` (the constant states J, m) must already be zero, e.g. ``F`` allocated once
+    with ``np.zeros``."""
     n = layout[0]
     i_j = layout[1]
     i_e = layout[2]
@@ -371,6 +379,9 @@ def nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am
     if i_e >= 0:
         for i in range(3):
             F[i_e + i, i_e + i] = -1.0 / tau_e_s
+    if layout.shape[0] > 5 and layout[5] >= 0:
+        F[i_j, layout[5]] = 1.0
+        F[layout[5], layout[5]] = -1.0 / tau_r_s if tau_r_s > 0 else 0.0
     return F
 
 
@@ -386,6 +397,8 @@ def nb_process_noise_diag(layout, q_att, q_torque, q_inertia, q_field, q_dipole)
         qd[3 + i] = q_torque
     if layout[1] >= 0:
         qd[layout[1]] = q_inertia
+    if layout.shape[0] > 5 and layout[5] >= 0:
+        qd[layout[5]] = 0.0  # the rate's drive: per sample (recon.mekf.inertia_walk_psd)
     if layout[2] >= 0:
         for i in range(3):
             qd[layout[2] + i] = q_field

@@ -2,7 +2,7 @@
 Shuster 1982) and the array-level estimator entry point :func:`estimate`.
 
 Full state: ``q_gcrs_from_body``, body angular momentum ``h`` (``w = h / I``), spin-axis inertia
-``J``, field-model error ``e`` (GCRS, nT, first-order Gauss-Markov) and a residual dipole ``m``
+``J`` and its rate ``r``, field-model error ``e`` (GCRS, nT, first-order Gauss-Markov) and a residual dipole ``m``
 (body, A m^2).  Error state and dynamics: :mod:`recon.dynamics`.
 
 Measurement (thesis eq. 4.88): ``z = R(q)^T (b_ref + e) + v``, ``v`` white with variance
@@ -31,7 +31,13 @@ says the perturbation is not along east, when it gets the H1 variance too.
 
 Eclipse-synchronised inertia model (thesis 7.3.1): at each eclipse entry/exit the spin-axis
 inertia variance is increased by ``inertia_reset_sigma_kgm2^2`` (a new random constant), so the
-filter, and the smoother through ``P-``, estimate a new constant after each transition.
+filter, and the smoother through ``P-``, estimate a new constant after each transition.  The
+temperature change behind it is a thermal lag, so a spinner's inertia also keeps moving for a
+while (``inertia_window_s``): that drift is carried by the inertia's rate ``r`` (``dJ/dt = r``,
+``r`` first-order Gauss-Markov with ``inertia_rate_tau_s``, reset at the transition and driven
+through the window), so that ``J`` moves smoothly.  A random walk of ``J`` itself (the model until
+the twenty-sixth session) lets a spinner's phase follow a field-aligned current that rises within
+tens of seconds through the inertia, and the CUSUM never sees it (docs/validation.md).
 
 :func:`run_forward` is compiled with numba; :func:`run_forward_reference` is the same algorithm in
 readable numpy (the tests compare them to 1e-9).
@@ -153,6 +159,25 @@ class EstimatorOptions:
                                               # 90 s (freja 12 x 1800 s) the inertia kept changing after the walk
                                               # ended and 5 of 12 passes were 1-38 deg off (76-96 % within 3 sigma);
                                               # 1800 s: median 0.065-0.097 deg, all 100 % (validation.md)
+    inertia_rate_state: bool = True           # the spin-axis inertia's rate as a state (dJ/dt = r, r a first-order
+                                              # Gauss-Markov process: a thermal lag), so that J moves smoothly and
+                                              # cannot follow a field-aligned current within seconds. Off until the
+                                              # twenty-sixth session (J itself random-walked): freja December 12Z
+                                              # 12 x 1800 s detected 86.5 -> 95.7 %, June 91.1 -> 99.8 % (validation.md)
+    inertia_rate_tau_s: float = 150.0         # its correlation time (the lag's time constant; the simulated boom
+                                              # has two cascaded 90 s lags)
+    inertia_rate_walk_fraction: float = 1.0   # share of the post-transition walk (inertia_window_s) driving the
+                                              # rate instead of J (same J variance over times >> tau_r)
+    inertia_rate_reset_fraction: float = 0.0  # share of the transition's reset variance given to the rate
+                                              # (r sigma = sigma tau_r^-1: a lag of unknown size) instead of J
+    inertia_rate_reset_sigma_kgm2: float = 5.0  # the rate's reset at a transition, as the J change it makes
+                                              # over tau_r (r sigma = this / tau_r)
+    inertia_rate_prior_sigma_kgm2: float = 0.0  # ... its prior at a start outside such a window (0.1 over 300 s: freja
+                                              # 1800 s seed 7 0.13 -> 0.24 deg, the phase drifting through a 500 s current)
+    inertia_gap_walk_s: float = 300.0         # with the rate state: for this long after a data gap (detector
+                                              # gap_reset_s) the walk drives J itself, as without it (freja seed 5,
+                                              # 600 s, a 60 s hole 80 s after an eclipse exit: 0.97 deg with the
+                                              # rate alone, the phase 13 deg off after the hole)
     smoother_transition_cut: bool = True      # the smoother does not carry momentum and inertia back across
                                               # an eclipse transition (recon.smoother.cut_masks): freja 1800 s
                                               # seed 10 without currents 0.178 -> 0.099 deg, 92 -> 100 % within
@@ -262,9 +287,15 @@ class EstimatorOptions:
                      "rate_sigma0_rad_s", "init_window_s",
                      "linearisation_variance", "linearisation_cap_deg", "pointer_start_field_deg",
                      "mounting_sigma_deg", "block_max_s", "block_tol_nT", "field_error_sigma_max_nT",
-                     "field_error_adapt_margin"):
+                     "field_error_adapt_margin", "inertia_rate_reset_sigma_kgm2",
+                     "inertia_rate_prior_sigma_kgm2", "inertia_gap_walk_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.inertia_rate_tau_s > 0:
+            raise ValueError(f"inertia_rate_tau_s must be > 0 s, got {self.inertia_rate_tau_s}")
+        for name in ("inertia_rate_walk_fraction", "inertia_rate_reset_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be within [0, 1], got {getattr(self, name)}")
 
 
 def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
@@ -448,8 +479,10 @@ def _deweight_on(det: DetectorOptions, kind: str) -> bool:
     return det.deweight == "on" or (det.deweight == "auto" and kind == "spinner")
 
 
-# index of the parameter vector ``par`` carried next to q and h (always 7 long: J, e(3), m(3))
-_PJ, _PE, _PM = 0, 1, 4
+# index of the parameter vector ``par`` carried next to q and h (always _NPAR long: J, e(3), m(3),
+# the inertia's rate r)
+_PJ, _PE, _PM, _PR = 0, 1, 4, 7
+_NPAR = 8
 
 
 @dataclass(frozen=True)
@@ -457,7 +490,7 @@ class ForwardPass:
     """Everything the RTS smoother needs, and the filtered products.
 
     ``q_pred/q_filt (N,4)`` q_gcrs_from_body; ``h_pred/h_filt (N,3)`` N m s; ``par_pred/par_filt
-    (N,7)`` = [J kg m^2, e_gcrs nT (3), m_body A m^2 (3)]; ``P_pred/P_filt (N,n,n)``;
+    (N,8)`` = [J kg m^2, e_gcrs nT (3), m_body A m^2 (3), r kg m^2/s]; ``P_pred/P_filt (N,n,n)``;
     ``phi (N,n,n)`` with ``phi[k]`` the transition k -> k+1 (last one unused); ``innov_nT,
     s_pred_nT2, cusum_g (N,3)``; ``used, tripped, gated, forced (N,)``; ``h1_held (N,)`` the samples
     whose H1-variance update held a spinner's spin axis and field error (a Schmidt update; see
@@ -565,6 +598,12 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         det.deweight_north_tau_s,                         # 44 running mean of north's normalised innovation^2
         det.deweight_north_limit,                         # 45 ... above this: the H1 variance along north too
         1.0 if det.deweight_hold_zone else 0.0,           # 46 ... the spin axis held inside the auroral zone only
+        opts.inertia_rate_tau_s,                          # 47 inertia rate's correlation time
+        opts.inertia_rate_walk_fraction,                  # 48 share of the walk PSD driving the rate
+        ((opts.inertia_rate_reset_sigma_kgm2 / opts.inertia_rate_tau_s) ** 2
+         if opts.eclipse_resets else 0.0),                # 49 rate variance added at a transition
+        opts.inertia_rate_reset_fraction,                 # 50 share of the J reset moved to the rate
+        opts.inertia_gap_walk_s,                          # 51 J walks (not its rate) this long after a data gap
     ], dtype=np.float64)
     return p
 
@@ -657,22 +696,30 @@ def _quad_h(H, i, P, hc, nh):
 
 @numba.njit(cache=True, error_model="numpy")
 def _kernel_order(layout):
-    """Internal error-state order of the compiled kernel, ``[dtheta, dh | dJ, dm | de]``: the six
-    dynamic states, then the constants (zero rows of ``F``, identity rows of ``Phi``), then the
-    Gauss-Markov field error (diagonal block, coupled to nothing in ``F``).  ``Phi`` and ``Qd`` are
-    then block diagonal ``[m x m | diag]`` with identity rows ``6..m-1``, which the kernel
-    exploits.  Returns ``(layout2, perm, m)``: the layout in that order (for
+    """Internal error-state order of the compiled kernel, ``[dtheta, dh (, dJ, dr) | dJ, dm | de]``:
+    the ``nd`` dynamic states (six, or eight with the inertia-rate state, which makes ``dJ``
+    dynamic), then the constants (zero rows of ``F``, identity rows of ``Phi``), then the
+    Gauss-Markov field error (diagonal block, coupled to nothing in ``F``).  ``Phi`` and ``Qd``
+    are then block diagonal ``[m x m | diag]`` with identity rows ``nd..m-1``, which the kernel
+    exploits.  Returns ``(layout2, perm, nd, m)``: the layout in that order (for
     :func:`recon.dynamics.nb_error_jacobian_into`), ``perm[internal] = original index``."""
     n = layout[0]
+    i_r = layout[5] if layout.shape[0] > 5 else -1
     perm = np.empty(n, np.int64)
     for i in range(6):
         perm[i] = i
     c = 6
     ij2 = -1
+    ir2 = -1
     if layout[1] >= 0:
         ij2 = c
         perm[c] = layout[1]
         c += 1
+        if i_r >= 0:
+            ir2 = c
+            perm[c] = i_r
+            c += 1
+    nd = c if ir2 >= 0 else 6
     im2 = -1
     if layout[3] >= 0:
         im2 = c
@@ -686,13 +733,14 @@ def _kernel_order(layout):
         for i in range(3):
             perm[c + i] = layout[2] + i
         c += 3
-    lay2 = np.empty(5, np.int64)
+    lay2 = np.empty(6, np.int64)
     lay2[0] = n
     lay2[1] = ij2
     lay2[2] = ie2
     lay2[3] = im2
     lay2[4] = layout[4]
-    return lay2, perm, m
+    lay2[5] = ir2
+    return lay2, perm, nd, m
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -706,40 +754,40 @@ def _converged_torque_weight(t_rel_s, after_s):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _sandwich_blocks(Phi, P, Qadd, m, T, U, acc):
+def _sandwich_blocks(Phi, P, Qadd, nd, m, T, U, acc):
     """``P <- Phi P Phi^T + Qadd`` in place for the kernel's structure (internal order):
-    ``Phi`` rows 0-5 dense over columns ``0..m-1``, rows ``6..m-1`` identity, rows ``m..n-1``
+    ``Phi`` rows ``0..nd-1`` dense over columns ``0..m-1``, rows ``nd..m-1`` identity, rows ``m..n-1``
     diagonal; ``Qadd`` zero between the two blocks and diagonal in the second.  ``P`` symmetric
-    on entry; the upper triangle is formed and mirrored (exactly symmetric).  Work: ``T (6, n)``,
-    ``U (n, 6)``, ``acc (n,)``.  Cost ``6 m n + 36 m`` multiply-adds instead of ``2 n^3``, as
+    on entry; the upper triangle is formed and mirrored (exactly symmetric).  Work: ``T (nd, n)``,
+    ``U (n, nd)``, ``acc (n,)``.  Cost ``nd m n + nd^2 m`` multiply-adds instead of ``2 n^3``, as
     contiguous row updates (serial dot products of length 6-9 are latency bound here)."""
     n = P.shape[0]
-    # T = Phi[0:6, 0:m] P[0:m, :] (that block of Phi is dense: no zero test)
-    for i in range(6):
+    # T = Phi[0:nd, 0:m] P[0:m, :] (that block of Phi is dense: no zero test)
+    for i in range(nd):
         for j in range(n):
             T[i, j] = 0.0
         for l in range(m):
             a = Phi[i, l]
             for j in range(n):
                 T[i, j] += a * P[l, j]
-    # U = Phi[0:6, 0:m]^T, so that row i of T Phi^T is sum_l T[i, l] U[l, :]
+    # U = Phi[0:nd, 0:m]^T, so that row i of T Phi^T is sum_l T[i, l] U[l, :]
     for l in range(m):
-        for j in range(6):
+        for j in range(nd):
             U[l, j] = Phi[j, l]
-    for i in range(6):
-        for j in range(6):
+    for i in range(nd):
+        for j in range(nd):
             acc[j] = 0.0
         for l in range(m):
             a = T[i, l]
-            for j in range(6):
+            for j in range(nd):
                 acc[j] += a * U[l, j]
-        for j in range(i, 6):
+        for j in range(i, nd):
             P[i, j] = acc[j] + Qadd[i, j]
-        for j in range(6, m):
+        for j in range(nd, m):
             P[i, j] = T[i, j] + Qadd[i, j]
         for j in range(m, n):
             P[i, j] = T[i, j] * Phi[j, j]
-    for i in range(6, m):
+    for i in range(nd, m):
         for j in range(i, m):
             P[i, j] = P[i, j] + Qadd[i, j]
         for j in range(m, n):
@@ -753,13 +801,13 @@ def _sandwich_blocks(Phi, P, Qadd, m, T, U, acc):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _phi_q(F, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc):
+def _phi_q(F, qc, dt, nsub, nd, m, Phi, Qd, F2, W, T, U, acc):
     """Transition ``Phi`` and discrete noise ``Qd`` over ``dt`` (internal order, see
     :func:`_kernel_order`) written into the preallocated ``Phi, Qd``: the second-order series of
     :func:`recon.dynamics.nb_discretise` on ``dt/2^k`` (``2^k >= nsub``), then doubling
     (``Q_2h = Phi_h Q_h Phi_h^T + Q_h``, ``Phi_2h = Phi_h^2``), on the non-zero blocks only.
     ``Phi, Qd, F2`` must be zero outside those blocks (allocated once with zeros); ``W (n, n)``,
-    ``T (6, n)``, ``U (n, 6)``, ``acc (n,)`` work."""
+    ``T (nd, n)``, ``U (n, nd)``, ``acc (n,)`` work."""
     n = F.shape[0]
     k = 0
     while (1 << k) < nsub:
@@ -768,44 +816,44 @@ def _phi_q(F, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc):
     c2 = 0.5 * h * h
     c3 = h ** 3 / 6.0
     c33 = h ** 3 / 3.0
-    # F^2: rows 0-5 only (rows 6..m-1 of F are zero), and the field-error diagonal
-    for i in range(6):
+    # F^2: rows 0..nd-1 only (rows nd..m-1 of F are zero), and the field-error diagonal
+    for i in range(nd):
         for j in range(m):
             F2[i, j] = 0.0
-        for l in range(6):
+        for l in range(nd):
             a = F[i, l]
             if a != 0.0:
                 for j in range(m):
                     F2[i, j] += a * F[l, j]
     for i in range(m, n):
         F2[i, i] = F[i, i] * F[i, i]
-    for i in range(6):
+    for i in range(nd):
         for j in range(m):
             Phi[i, j] = F[i, j] * h + F2[i, j] * c2
         Phi[i, i] += 1.0
-    for i in range(6, m):
+    for i in range(nd, m):
         Phi[i, i] = 1.0
     for i in range(m, n):
         Phi[i, i] = F[i, i] * h + F2[i, i] * c2 + 1.0
     # Qd = Q h + (F Q + Q F^T) h^2/2 + (F^2 Q + 2 F Q F^T + Q F^2T) h^3/6 (Q diagonal);
-    # 2 F Q F^T h^3/6 (rows and columns 0-5) into W[0:6, 0:6] by row updates over U = F^T
+    # 2 F Q F^T h^3/6 (rows and columns 0..nd-1) into W[0:nd, 0:nd] by row updates over U = F^T
     for l in range(m):
-        for j in range(6):
+        for j in range(nd):
             U[l, j] = F[j, l]
-    for i in range(6):
-        for j in range(6):
+    for i in range(nd):
+        for j in range(nd):
             acc[j] = 0.0
         for l in range(m):
             a = F[i, l] * (qc[l] * c33)
             if a != 0.0:
-                for j in range(6):
+                for j in range(nd):
                     acc[j] += a * U[l, j]
-        for j in range(6):
+        for j in range(nd):
             W[i, j] = acc[j]
     for i in range(m):
         for j in range(i, m):
             v = (F[i, j] * qc[j] + F[j, i] * qc[i]) * c2 + (F2[i, j] * qc[j] + F2[j, i] * qc[i]) * c3
-            if i < 6 and j < 6:
+            if i < nd and j < nd:
                 v = W[i, j] + v
             if i == j:
                 v += qc[i] * h
@@ -819,9 +867,9 @@ def _phi_q(F, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc):
         for i in range(n):
             for j in range(n):
                 W[i, j] = Qd[i, j]
-        _sandwich_blocks(Phi, Qd, W, m, T, U, acc)
-        # Phi <- Phi Phi (rows 0-5; rows 6..m-1 stay identity)
-        for i in range(6):
+        _sandwich_blocks(Phi, Qd, W, nd, m, T, U, acc)
+        # Phi <- Phi Phi (rows 0..nd-1; rows nd..m-1 stay identity)
+        for i in range(nd):
             for j in range(m):
                 W[i, j] = 0.0
             for l in range(m):
@@ -829,7 +877,7 @@ def _phi_q(F, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc):
                 if a != 0.0:
                     for j in range(m):
                         W[i, j] += a * Phi[l, j]
-        for i in range(6):
+        for i in range(nd):
             for j in range(m):
                 Phi[i, j] = W[i, j]
         for i in range(m, n):
@@ -867,8 +915,8 @@ def _forward_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs
         for a in out:
             if a.shape != (N, n, n) or a.dtype != np.float64 or not a.flags.c_contiguous or not a.flags.writeable:
                 raise ValueError(f"out arrays must be writeable C-contiguous float64 ({N}, {n}, {n})")
-    outs = (np.empty((N, 4)), np.empty((N, 3)), np.empty((N, 7)), np.empty((N, 4)), np.empty((N, 3)),
-            np.empty((N, 7)), *out, np.empty((N, 3)),
+    outs = (np.empty((N, 4)), np.empty((N, 3)), np.empty((N, _NPAR)), np.empty((N, 4)), np.empty((N, 3)),
+            np.empty((N, _NPAR)), *out, np.empty((N, 3)),
             np.empty((N, 3)), np.empty((N, 3)), np.empty(N, np.bool_), np.empty(N, np.bool_),
             np.empty(N, np.bool_), np.empty(N, np.bool_), np.empty(N, np.bool_))
     _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, east, inertia0, layout, q0, h0, par0, P0, prm,
@@ -886,12 +934,13 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
     ``P - K v^T - v K^T + s K K^T`` (``v = P h``, ``s = h^T P h + R``; exact for any gain),
     ``O(n^2)`` on the upper triangle with the sparse ``h`` (attitude and field-error columns)."""
     N = t_s.shape[0]
-    lay2, perm, m = _kernel_order(layout)
+    lay2, perm, nd, m = _kernel_order(layout)
     n = lay2[0]
     i_j = lay2[1]
     i_e = lay2[2]
     i_m = lay2[3]
     s_ax = lay2[4]
+    i_r = lay2[5]
     ip = np.empty(n, np.int64)
     ident = True
     for a in range(n):
@@ -910,8 +959,8 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
     Phi = np.zeros((n, n))
     Qd = np.zeros((n, n))
     W = np.zeros((n, n))
-    T = np.zeros((6, n))
-    U = np.zeros((n, 6))
+    T = np.zeros((nd, n))
+    U = np.zeros((n, nd))
     acc6 = np.zeros(n)
     Hm = np.zeros((3, n))
     Hr = np.zeros((3, n))
@@ -955,6 +1004,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
     prev_trip = False
     rejecting = False
     t_det0 = t_s[0]  # detection starts start_after_s after this: the pass start or the end of a gap
+    t_gap = -np.inf  # the end of the last data gap
     nu_n = 0.0  # running mean of the north-perpendicular normalised innovation^2 inside an alarm
     for a in range(n):
         for b in range(n):
@@ -969,8 +1019,16 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                 dip_tot[i] = dip[k - 1, i] + par[_PM + i]
                 bg[i] = bref[k - 1, i] + par[_PE + i]
             nsub = nb_n_substeps(h, inertia, dt, prm[8], prm[9])
+            if gap[k]:
+                t_gap = t_s[k]
+            # the walk's share driving the rate (prm[48]), mapped to J through the lag (q_r tau_r^2);
+            # for prm[51] s after a data gap J itself walks (a thermal lag's shape is not known well
+            # enough to carry its rate across the gap, and detection restarts there anyway)
+            wf = prm[48] if i_r >= 0 and t_s[k] - t_gap >= prm[51] else 0.0
             if i_j >= 0:
-                qc[i_j] = prm[2] + jq[k]
+                qc[i_j] = prm[2] + (1.0 - wf) * jq[k]
+            if i_r >= 0:
+                qc[i_r] = wf * jq[k] / (prm[47] * prm[47])
             if i_e >= 0:
                 for i in range(3):
                     qc[i_e + i] = 2.0 * ve[k] / prm[5]
@@ -989,16 +1047,23 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
             qc[0] = qa
             qc[1] = qa
             qc[2] = qa
-            nb_error_jacobian_into(F, q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, lay2, prm[5])
-            _phi_q(F, qc, dt, nsub, m, Phi, Qd, F2, W, T, U, acc6)
+            nb_error_jacobian_into(F, q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, lay2, prm[5], prm[47])
+            _phi_q(F, qc, dt, nsub, nd, m, Phi, Qd, F2, W, T, U, acc6)
             nb_propagate_state_into(q, h, inertia, r_km[k - 1], bg, dip_tot, use_gg, dt, nsub)
             if i_e >= 0:
                 de = np.exp(-dt / prm[5])
                 for i in range(3):
                     par[_PE + i] *= de
-            _sandwich_blocks(Phi, P, Qd, m, T, U, acc6)
+            if i_r >= 0:
+                # J' = r, r' = -r / tau_r over the step (exact); the inertia of this step was J at its start
+                dr = np.exp(-dt / prm[47])
+                par[_PJ] += par[_PR] * prm[47] * (1.0 - dr)
+                par[_PR] *= dr
+            _sandwich_blocks(Phi, P, Qd, nd, m, T, U, acc6)
             if i_j >= 0 and transition[k]:
-                P[i_j, i_j] += prm[7]
+                P[i_j, i_j] += prm[7] * ((1.0 - prm[50]) if i_r >= 0 else 1.0)
+            if i_r >= 0 and transition[k]:
+                P[i_r, i_r] += prm[49]
             if i_e >= 0 and ve[k] > ve[k - 1]:
                 # entering a zone of larger field error: its variance at once, not after tau
                 for i in range(3):
@@ -1009,7 +1074,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
             q_pred[k, i] = q[i]
         for i in range(3):
             h_pred[k, i] = h[i]
-        for i in range(7):
+        for i in range(_NPAR):
             par_pred[k, i] = par[i]
         _store_perm(P_pred[k], P, ip, ident)
         # a rewind revisits samples: clear what the first visit wrote
@@ -1235,6 +1300,8 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                     h[i] += dx[3 + i]
                 if i_j >= 0:
                     par[_PJ] += dx[i_j]
+                if i_r >= 0:
+                    par[_PR] += dx[i_r]
                 if i_e >= 0:
                     for i in range(3):
                         par[_PE + i] += dx[i_e + i]
@@ -1249,7 +1316,7 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
             q_filt[k, i] = q[i]
         for i in range(3):
             h_filt[k, i] = h[i]
-        for i in range(7):
+        for i in range(_NPAR):
             par_filt[k, i] = par[i]
         _store_perm(P_filt[k], P, ip, ident)
         if k > block_until and g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0:
@@ -1280,7 +1347,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
     disc = nb_discretise.py_func
     qmul = nb_quat_mul.py_func
     expq = nb_rotvec_quat.py_func
-    n, i_j, i_e, i_m, s_ax = (int(x) for x in layout)
+    n, i_j, i_e, i_m, s_ax, i_r = (int(x) for x in layout)
     N = len(t_s)
     Rm = prm[6]
     qc = nb_process_noise_diag.py_func(layout, prm[0], prm[1], prm[2], prm[3], prm[4])
@@ -1296,6 +1363,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
     prev_trip = False
     rejecting = False
     t_det0 = t_s[0]
+    t_gap = -np.inf
     nu_n = 0.0
     k = 0
     while k < N:
@@ -1308,8 +1376,13 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             dip_tot = dip[k - 1] + par[_PM:_PM + 3]
             bg = bref[k - 1] + par[_PE:_PE + 3]
             nsub = nsubf(h, inertia, dt, prm[8], prm[9])
+            if gap[k]:
+                t_gap = t_s[k]
+            wf = prm[48] if i_r >= 0 and t_s[k] - t_gap >= prm[51] else 0.0
             if i_j >= 0:
-                qc[i_j] = prm[2] + jq[k]
+                qc[i_j] = prm[2] + (1.0 - wf) * jq[k]
+            if i_r >= 0:
+                qc[i_r] = wf * jq[k] / prm[47] ** 2
             if i_e >= 0:
                 qc[i_e:i_e + 3] = 2.0 * ve[k] / prm[5]
             wq = _converged_torque_weight.py_func(t_s[k - 1] - t_s[0], prm[38])
@@ -1320,7 +1393,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             if gap[k]:
                 t_det0 = t_s[k]
                 g = np.zeros(3)
-            F = jac(q, h, inertia, r_km[k - 1], bg, dip_tot, prm[10] > 0.5, layout, prm[5])
+            F = jac(q, h, inertia, r_km[k - 1], bg, dip_tot, prm[10] > 0.5, layout, prm[5], prm[47])
             levels = int(math.ceil(math.log2(nsub))) if nsub > 1 else 0
             Phi, Qd = disc(F, qc, dt / 2**levels)
             for _ in range(levels):
@@ -1329,9 +1402,14 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             q, h = prop(q, h, inertia, r_km[k - 1], bg, dip_tot, prm[10] > 0.5, dt, nsub)
             if i_e >= 0:
                 par[_PE:_PE + 3] *= np.exp(-dt / prm[5])
+            if i_r >= 0:
+                par[_PJ] += par[_PR] * prm[47] * (1.0 - np.exp(-dt / prm[47]))
+                par[_PR] *= np.exp(-dt / prm[47])
             P = Phi @ P @ Phi.T + Qd
             if i_j >= 0 and transition[k]:
-                P[i_j, i_j] += prm[7]
+                P[i_j, i_j] += prm[7] * ((1.0 - prm[50]) if i_r >= 0 else 1.0)
+            if i_r >= 0 and transition[k]:
+                P[i_r, i_r] += prm[49]
             if i_e >= 0 and ve[k] > ve[k - 1]:
                 P[i_e:i_e + 3, i_e:i_e + 3] += (ve[k] - ve[k - 1]) * np.eye(3)
             P = 0.5 * (P + P.T)
@@ -1436,6 +1514,8 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                 h = h + dx[3:6]
                 if i_j >= 0:
                     par[_PJ] += dx[i_j]
+                if i_r >= 0:
+                    par[_PR] += dx[i_r]
                 if i_e >= 0:
                     par[_PE:_PE + 3] += dx[i_e:i_e + 3]
                 if i_m >= 0:
@@ -1510,21 +1590,28 @@ def choose_layout(kind: str, inertia_kgm2: np.ndarray, opts: EstimatorOptions) -
     gravity-gradient pointers, unless the options say otherwise)."""
     inertia_on = opts.inertia_state == "on" or (opts.inertia_state == "auto" and kind == "spinner")
     dipole_on = opts.dipole_states == "on" or (opts.dipole_states == "auto" and kind == "gravity_gradient")
-    return make_layout(inertia_on, opts.field_error_states, dipole_on, int(np.argmax(inertia_kgm2)))
+    return make_layout(inertia_on, opts.field_error_states, dipole_on, int(np.argmax(inertia_kgm2)),
+                       inertia_rate_state=inertia_on and opts.inertia_rate_state)
 
 
 def initial_covariance(layout: Layout, inertia: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
-                       opts: EstimatorOptions, w0_body_rad_s=None) -> np.ndarray:
+                       opts: EstimatorOptions, w0_body_rad_s=None, in_walk: bool = False) -> np.ndarray:
     """Initial error covariance: attitude and rates independent, rates mapped to momentum
     (``sigma_h = I sigma_w``).  With a spin-axis inertia state, ``h_s = J w_s`` with ``J`` and
     ``w_s`` independent, so ``var h_s = (J sigma_w)^2 + (w_s sigma_J)^2`` and
     ``cov(h_s, J) = w_s sigma_J^2``: only ``h/J`` is known from the spin rate, and a prior on
-    ``h`` alone would pin ``J`` to ``sigma_w / w`` (overconfident inertia)."""
+    ``h`` alone would pin ``J`` to ``sigma_w / w`` (overconfident inertia).  The inertia's rate
+    (if a state) starts with a transition's reset variance when the start lies inside a thermal-lag
+    window (``in_walk``: after an eclipse transition, e.g. a filter that starts after the pass
+    start), else with ``inertia_rate_prior_sigma_kgm2``."""
     d = np.zeros(layout.n)
     d[0:3] = att_sigma_rad**2
     d[3:6] = (inertia * rate_sigma_rad_s) ** 2
     if layout.i_j >= 0:
         d[layout.i_j] = opts.inertia_sigma_kgm2**2
+    if layout.i_r >= 0:
+        sr = opts.inertia_rate_reset_sigma_kgm2 if in_walk else opts.inertia_rate_prior_sigma_kgm2
+        d[layout.i_r] = (sr / opts.inertia_rate_tau_s) ** 2
     if layout.i_e >= 0:
         d[layout.i_e:layout.i_e + 3] = opts.field_error_sigma_nT**2
     if layout.i_m >= 0:
@@ -1601,19 +1688,22 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
     q0 = q0 / np.linalg.norm(q0)
     h0 = inr * np.asarray(w0_body_rad_s, float)
     if par0 is None:
-        par0 = np.zeros(7)
+        par0 = np.zeros(_NPAR)
         par0[_PJ] = inr[lay.spin_axis]
     par0 = np.asarray(par0, float).copy()
+    if par0.shape != (_NPAR,):
+        raise InputError(f"par0 must be ({_NPAR},) [J, e_gcrs_nT(3), m_body_Am2(3), r], got shape {par0.shape}")
     if lay.i_j >= 0:
         # the initial rate guess keeps its meaning w = h / I with the initial inertia
         h0[lay.spin_axis] = par0[_PJ] * np.asarray(w0_body_rad_s, float)[lay.spin_axis]
-    if P0 is None:
-        P0 = initial_covariance(lay, inr, att_sigma0_rad, rate_sigma0_rad_s, options, w0_body_rad_s)
     t_s = (t - t[0]) * 1e-9
     if inertia_walk is None:
         transition, jq = inertia_walk_psd(t, ecl, options)
     else:
         transition, jq = (np.asarray(a) for a in inertia_walk)
+    if P0 is None:
+        P0 = initial_covariance(lay, inr, att_sigma0_rad, rate_sigma0_rad_s, options, w0_body_rad_s,
+                                in_walk=bool(jq[0] > 0))
     ve = field_error_variance_nT2(bref, r, options, mag_lat_deg)
     if field_var_extra_nT2 is not None:
         ve = ve + np.asarray(field_var_extra_nT2, float)
@@ -1772,11 +1862,11 @@ class Estimate:
 
 
 def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
-                   opts: EstimatorOptions) -> np.ndarray:
+                   opts: EstimatorOptions, in_walk: bool = False) -> np.ndarray:
     """Initial covariance for a hypothesis (momentum prior correlated with J, see initial_covariance),
     plus the hypothesis' own attitude covariance (``att_cov_extra_rad2``, e.g. the spin-axis fit's
     weak direction) unless ``[estimator] att_sigma0_deg`` sets the start sigma."""
-    P = initial_covariance(lay, inr, att_sigma_rad, rate_sigma_rad_s, opts, hy.w_body_rad_s)
+    P = initial_covariance(lay, inr, att_sigma_rad, rate_sigma_rad_s, opts, hy.w_body_rad_s, in_walk)
     extra = hy.att_cov_extra_rad2
     if extra is not None and not opts.att_sigma0_deg > 0:
         P[0:3, 0:3] += 0.5 * (extra + extra.T)
@@ -2291,6 +2381,11 @@ def _head_tail(head: np.ndarray, tail: np.ndarray, whole) -> np.ndarray:
     return np.concatenate([head, tail])
 
 
+# sign of each par element when time runs backward (the inertia's rate r changes sign)
+PAR_REV = np.ones(_NPAR)
+PAR_REV[_PR] = -1.0
+
+
 def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndarray, whole=None) -> ForwardPass:
     """One :class:`ForwardPass` in time order from a backward-in-time pass ``fb`` (its first sample
     is ``ff``'s first) and the forward pass ``ff``: the backward samples (all but the shared one)
@@ -2305,6 +2400,8 @@ def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndar
         a = a[1:][::-1]
         if kind == "h":
             a = -a
+        elif kind == "par":
+            a = a * PAR_REV
         elif kind in ("P_pred", "P_filt"):
             a = a * T[None, :, None] * T[None, None, :]
         elif kind == "phi":
@@ -2314,8 +2411,8 @@ def _join_forward(fb: ForwardPass, ff: ForwardPass, T: np.ndarray, t_ns: np.ndar
         return np.concatenate([a, b])
     return ForwardPass(t_ns=np.asarray(t_ns), layout=ff.layout, inertia_kgm2=ff.inertia_kgm2,
                        q_pred=cat(fb.q_pred, ff.q_pred), h_pred=cat(fb.h_pred, ff.h_pred, "h"),
-                       par_pred=cat(fb.par_pred, ff.par_pred), q_filt=cat(fb.q_filt, ff.q_filt),
-                       h_filt=cat(fb.h_filt, ff.h_filt, "h"), par_filt=cat(fb.par_filt, ff.par_filt),
+                       par_pred=cat(fb.par_pred, ff.par_pred, "par"), q_filt=cat(fb.q_filt, ff.q_filt),
+                       h_filt=cat(fb.h_filt, ff.h_filt, "h"), par_filt=cat(fb.par_filt, ff.par_filt, "par"),
                        P_pred=cat(fb.P_pred, ff.P_pred, "P_pred"), P_filt=cat(fb.P_filt, ff.P_filt, "P_filt"),
                        phi=cat(fb.phi, ff.phi, "phi"), innov_nT=cat(fb.innov_nT, ff.innov_nT),
                        s_pred_nT2=cat(fb.s_pred_nT2, ff.s_pred_nT2), cusum_g=cat(fb.cusum_g, ff.cusum_g),
@@ -2336,7 +2433,7 @@ def _join_smoothed(sb, sf, T: np.ndarray, whole=None):
     Pb = sb.P[1:][::-1] * T[None, :, None] * T[None, None, :]
     return Smoothed(q_gcrs_from_body=cat(sb.q_gcrs_from_body, sf.q_gcrs_from_body),
                     w_body_rad_s=cat(sb.w_body_rad_s, sf.w_body_rad_s, -1.0),
-                    h_body_Nms=cat(sb.h_body_Nms, sf.h_body_Nms, -1.0), par=cat(sb.par, sf.par),
+                    h_body_Nms=cat(sb.h_body_Nms, sf.h_body_Nms, -1.0), par=cat(sb.par, sf.par, PAR_REV),
                     P=_head_tail(Pb, sf.P, None if whole is None else whole[3]), sigma_body_deg=cat(sb.sigma_body_deg, sf.sigma_body_deg),
                     spin_inertia_kgm2=cat(sb.spin_inertia_kgm2, sf.spin_inertia_kgm2),
                     spin_inertia_sigma_kgm2=cat(sb.spin_inertia_sigma_kgm2, sf.spin_inertia_sigma_kgm2),
@@ -2535,7 +2632,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         for hy in hyps:
             fw = run_forward(tf[win], z[fs][win], bref[fs][win], r[fs][win], ecl[fs][win], use[fs][win], inr,
                              q0=hy.q_gcrs_from_body, w0_body_rad_s=hy.w_body_rad_s,
-                             P0=_hypothesis_P0(hy, lay, inr, hy.att_sigma_rad, hy.rate_sigma_rad_s, options),
+                             P0=_hypothesis_P0(hy, lay, inr, hy.att_sigma_rad, hy.rate_sigma_rad_s, options,
+                                               bool(jq_all[ks] > 0)),
                              detector=replace(detector, enabled=False), field_var_extra_nT2=vx[fs][win],
                              dipole_Am2=None if dip_in is None else dip_in[fs][win],
                              inertia_walk=(trans_all[fs][win], jq_all[fs][win]),
@@ -2560,10 +2658,12 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
 
     T_rev = np.ones(lay.n)
     T_rev[3:6] = -1.0  # momentum error changes sign with time
+    if lay.i_r >= 0:
+        T_rev[lay.i_r] = -1.0  # ... and so does the inertia's rate
 
     def reversed_start(s, k):
         # the smoothed state at sample k of s as the start of a run backward in time
-        return s.q_gcrs_from_body[k], -s.w_body_rad_s[k], s.P[k] * T_rev[:, None] * T_rev[None, :], s.par[k]
+        return s.q_gcrs_from_body[k], -s.w_body_rad_s[k], s.P[k] * T_rev[:, None] * T_rev[None, :], s.par[k] * PAR_REV
 
     def samples_kw(ix):
         # run_forward's per-sample inputs besides the measurements, for the samples ix
@@ -2667,7 +2767,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             whole = spare[0] if spare[0] is not None and nb + i_f.size == t.size else _pass_buffers(nb + i_f.size, lay.n)
             spare[0] = None
         fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
-                             _hypothesis_P0(hyp, lay, inr, a0, r0, options), second=second, flags=flags,
+                             _hypothesis_P0(hyp, lay, inr, a0, r0, options, bool(jq_all[ks] > 0)), second=second, flags=flags,
                              released=released,
                              out=tuple(a[nb:] for a in whole) if whole is not None
                              else (None if reuse is None else scratch(reuse, "f", i_f.size)),

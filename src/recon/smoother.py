@@ -34,13 +34,13 @@ log = logging.getLogger(__name__)
 
 __all__ = ["Smoothed", "rts", "rts_linear", "rts_linear_reference"]
 
-_PJ, _PE, _PM = 0, 1, 4
+_PJ, _PE, _PM, _PR = 0, 1, 4, 7  # recon.mekf's par order (J, e(3), m(3), r)
 
 
 @dataclass(frozen=True)
 class Smoothed:
     """Smoothed products.  ``q_gcrs_from_body (N,4)`` (qw >= 0), ``w_body_rad_s (N,3)``,
-    ``h_body_Nms (N,3)``, ``par (N,7)`` = [J, e_gcrs_nT(3), m_body_Am2(3)], ``P (N,n,n)`` smoothed
+    ``h_body_Nms (N,3)``, ``par (N,8)`` = [J, e_gcrs_nT(3), m_body_Am2(3), r (J rate, kg m^2/s)], ``P (N,n,n)`` smoothed
     error covariance, ``sigma_body_deg (N,3)``, ``spin_inertia_kgm2 (N,)``, ``spin_inertia_sigma_kgm2
     (N,)``, ``field_error_gcrs_nT (N,3)``, ``dipole_body_Am2 (N,3)``."""
 
@@ -109,14 +109,20 @@ def _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, Xb):
         Pn = Pp[k + 1]
         Pc = Pn
         ck = cut[k]
-        if ck > 0:
+        dk = drop[ck]
+        # a component of exactly zero predicted variance (the inertia's rate before any eclipse
+        # transition) carries no information to condition on: left out like a cut's
+        zv = False
+        for r in range(n):
+            if Pn[r, r] == 0.0:
+                zv = True
+        if ck > 0 or zv:
             # condition on the kept components of x_k+1 only (cut_masks): their block of P-,
             # identity elsewhere, and below the dropped rows of X = C^T zeroed
-            dk = drop[ck]
             for r in range(n):
                 for c in range(n):
-                    Pw[r, c] = 0.0 if (dk[r] or dk[c]) else Pn[r, c]
-                if dk[r]:
+                    Pw[r, c] = 0.0 if (dk[r] or dk[c] or Pn[r, r] == 0.0 or Pn[c, c] == 0.0) else Pn[r, c]
+                if dk[r] or Pn[r, r] == 0.0:
                     Pw[r, r] = 1.0
             Pc = Pw
         good = _chol_into(Pc, L, Linv, 0.0)
@@ -147,10 +153,9 @@ def _rts_gains(Pf, Pp, phi, cut, drop, k0, k1, Xb):
             for r in range(n):
                 for c in range(n):
                     X[r, c] = 0.0
-        if ck > 0:
-            dk = drop[ck]
+        if ck > 0 or zv:
             for r in range(n):
-                if dk[r]:
+                if dk[r] or Pn[r, r] == 0.0:
                     for c in range(n):
                         X[r, c] = 0.0
     return nbad
@@ -161,7 +166,7 @@ def _rts_recursion(xf, Pf, xp, Pp, manifold, layout, xs, Ps, Xb, k0, k1):
     """The backward recursion (eq. 7.5) for ``k = k1 - 1 .. k0`` with the gains ``Xb[k - k0]`` of
     :func:`_rts_gains`, into ``xs`` (= ``xf`` on entry) and ``Ps`` (``Ps[k1]`` already smoothed;
     ``Ps[N-1] = Pf[N-1]``).  ``xf, xp (N, d)``: for ``manifold`` the full state rows ``[q(4),
-    h(3), par(7)]``, else the linear state.  Per step, without heap allocation: ``dx = X^T d``
+    h(3), par(8)]``, else the linear state.  Per step, without heap allocation: ``dx = X^T d``
     and ``P^s = P + X^T ((P^s_k+1 - P-_k+1) X)`` on the upper triangle (mirrored, so exactly
     symmetric), its two ``n^3`` products in BLAS."""
     n = Pf.shape[1]
@@ -173,6 +178,7 @@ def _rts_recursion(xf, Pf, xp, Pp, manifold, layout, xs, Ps, Xb, k0, k1):
     i_j = layout[1]
     i_e = layout[2]
     i_m = layout[3]
+    i_r = layout[5] if layout.shape[0] > 5 else -1
     for k in range(k1 - 1, k0 - 1, -1):
         X = Xb[k - k0]
         P = Pf[k]
@@ -191,6 +197,8 @@ def _rts_recursion(xf, Pf, xp, Pp, manifold, layout, xs, Ps, Xb, k0, k1):
                 d[3 + i] = xs[k + 1, 4 + i] - xp[k + 1, 4 + i]
             if i_j >= 0:
                 d[i_j] = xs[k + 1, 7 + _PJ] - xp[k + 1, 7 + _PJ]
+            if i_r >= 0:
+                d[i_r] = xs[k + 1, 7 + _PR] - xp[k + 1, 7 + _PR]
             if i_e >= 0:
                 for i in range(3):
                     d[i_e + i] = xs[k + 1, 7 + _PE + i] - xp[k + 1, 7 + _PE + i]
@@ -214,6 +222,8 @@ def _rts_recursion(xf, Pf, xp, Pp, manifold, layout, xs, Ps, Xb, k0, k1):
                 xs[k, 4 + i] = xf[k, 4 + i] + dx[3 + i]
             if i_j >= 0:
                 xs[k, 7 + _PJ] = xf[k, 7 + _PJ] + dx[i_j]
+            if i_r >= 0:
+                xs[k, 7 + _PR] = xf[k, 7 + _PR] + dx[i_r]
             if i_e >= 0:
                 for i in range(3):
                     xs[k, 7 + _PE + i] = xf[k, 7 + _PE + i] + dx[i_e + i]
@@ -331,6 +341,7 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
     qmul, rotvec, expq = nb_quat_mul.py_func, nb_quat_rotvec.py_func, nb_rotvec_quat.py_func
     N, n = Pf.shape[0], Pf.shape[1]
     i_j, i_e, i_m = int(layout[1]), int(layout[2]), int(layout[3])
+    i_r = int(layout[5]) if len(layout) > 5 else -1
     xs = np.array(xf, float)
     Ps = np.array(Pf, float)
     nbad = 0
@@ -338,8 +349,10 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
         B = Pf[k] @ phi[k].T
         C = None
         Pk1 = Pp[k + 1]
+        keep = np.diag(Pk1) != 0.0  # exactly zero variance: no information to condition on
         if cut is not None and cut[k] > 0:
-            keep = ~np.asarray(drop, bool)[cut[k]]
+            keep &= ~np.asarray(drop, bool)[cut[k]]
+        if not keep.all():
             Pk1 = np.where(keep[:, None] & keep[None, :], Pk1, 0.0) + np.diag((~keep).astype(float))
         for jit in (0.0, 1e-9):
             A = Pk1 + np.diag(jit * np.abs(np.diag(Pk1)) + (1e-300 if jit > 0 else 0.0))
@@ -352,8 +365,7 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
         if C is None:
             nbad += 1
             C = np.zeros((n, n))
-        if cut is not None and cut[k] > 0:
-            C = C * keep[None, :]
+        C = C * keep[None, :]
         if manifold:
             d = np.zeros(n)
             qpc = xp[k + 1, 0:4] * np.array([-1.0, -1.0, -1.0, 1.0])
@@ -361,6 +373,8 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
             d[3:6] = xs[k + 1, 4:7] - xp[k + 1, 4:7]
             if i_j >= 0:
                 d[i_j] = xs[k + 1, 7 + _PJ] - xp[k + 1, 7 + _PJ]
+            if i_r >= 0:
+                d[i_r] = xs[k + 1, 7 + _PR] - xp[k + 1, 7 + _PR]
             if i_e >= 0:
                 d[i_e:i_e + 3] = xs[k + 1, 7 + _PE:10 + _PE] - xp[k + 1, 7 + _PE:10 + _PE]
             if i_m >= 0:
@@ -371,6 +385,8 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
             xs[k, 4:7] = xf[k, 4:7] + dx[3:6]
             if i_j >= 0:
                 xs[k, 7 + _PJ] = xf[k, 7 + _PJ] + dx[i_j]
+            if i_r >= 0:
+                xs[k, 7 + _PR] = xf[k, 7 + _PR] + dx[i_r]
             if i_e >= 0:
                 xs[k, 7 + _PE:10 + _PE] = xf[k, 7 + _PE:10 + _PE] + dx[i_e:i_e + 3]
             if i_m >= 0:
@@ -385,7 +401,7 @@ def _rts_reference(xf, Pf, xp, Pp, phi, manifold, layout, cut=None, drop=None):
 def rts_linear(x_filt, P_filt, x_pred, P_pred, phi):
     """Textbook linear RTS (compiled).  ``x_filt, x_pred (N,n)``, ``P_* (N,n,n)`` (symmetric),
     ``phi[k]`` the transition k -> k+1.  Returns ``(x_smooth (N,n), P_smooth (N,n,n))``."""
-    xs, Ps, nbad = _run_rts(x_filt, P_filt, x_pred, P_pred, phi, False, np.array([0, -1, -1, -1, 0], np.int64))
+    xs, Ps, nbad = _run_rts(x_filt, P_filt, x_pred, P_pred, phi, False, np.array([0, -1, -1, -1, 0, -1], np.int64))
     if nbad:
         raise ConvergenceError("RTS smoother: a predicted covariance is not positive definite; "
                                "increase the process noise")
@@ -451,6 +467,8 @@ def cut_masks(forward) -> tuple:
         cut[:-1] |= np.where(np.asarray(tr, bool)[1:], CUT_TRANSITION, 0).astype(np.int8)
         drop[CUT_TRANSITION, 3:6] = True
         drop[CUT_TRANSITION, lay.i_j] = True
+        if lay.i_r >= 0:
+            drop[CUT_TRANSITION, lay.i_r] = True
     if not cut.any():
         return None, None
     drop[3] = drop[CUT_H1] | drop[CUT_TRANSITION]
@@ -477,7 +495,7 @@ def rts(forward, reference: bool = False, out=None, cuts: bool = True) -> Smooth
                     "(increase [estimator] att_noise_rad_rtHz or torque_noise_Nm_rtHz)", nbad)
     q = quat_positive(xs[:, 0:4])
     h = xs[:, 4:7]
-    par = xs[:, 7:14]
+    par = xs[:, 7:]
     inr = np.broadcast_to(forward.inertia_kgm2, (len(q), 3)).copy()
     if lay.i_j >= 0:
         inr[:, lay.spin_axis] = par[:, _PJ]
