@@ -235,13 +235,12 @@ def test_freja_alarm_after_a_crossing_to_the_pass_end_is_found_quiet(tmp_path):
     (450-1100 s) to the pass end, so its backward test has no quiet data to start from; the re-run
     recovers at 1384 s, and its own alarm is tested backward from there.  Measured 2026-12-24:
     24.7 % of the quiet samples flagged before, 0.4 % after, 99.4 % of the > 50 nT samples
-    flagged, the attitude unchanged (0.175 deg).  Run with the inertia walk of that session
-    (``inertia_window_s = 900``): with the default since the twenty-fifth session (1800 s) the
-    inertia still walks after the crossing, and the re-run's alarm after it (1080-1250 s) is not
-    found quiet: 12.9 % of the quiet samples flagged, 0.144 deg (docs/validation.md, known
-    weakness 23)."""
-    sc = _run_scenario(tmp_path, "freja", 9, duration_s=1800.0, rate_hz=32.0,
-                       mission_extra="[estimator]\ninertia_window_s = 900.0\n")
+    flagged, the attitude unchanged (0.175 deg).  With the 1800 s inertia walk of the
+    twenty-fifth session the inertia still walked after the crossing and the re-run's alarm after
+    it (1080-1250 s) was not found quiet (12.9 % of the quiet samples flagged, 0.144 deg), so this
+    ran with ``inertia_window_s = 900``; with the walk on the inertia's rate (twenty-sixth
+    session, the default) it passes as it is: 0.4 % flagged, 99.4 % detected, 0.174 deg."""
+    sc = _run_scenario(tmp_path, "freja", 9, duration_s=1800.0, rate_hz=32.0)
     r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
     assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.95, r
 
