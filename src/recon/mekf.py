@@ -1586,12 +1586,15 @@ def _check_inputs(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usabl
 
 
 def choose_layout(kind: str, inertia_kgm2: np.ndarray, opts: EstimatorOptions) -> Layout:
-    """Error-state layout for a spacecraft kind (inertia state for spinners, residual dipole for
-    gravity-gradient pointers, unless the options say otherwise)."""
+    """Error-state layout for a spacecraft kind (inertia state for spinners, with its rate when
+    the inertia is reset at eclipse transitions; residual dipole for gravity-gradient pointers;
+    unless the options say otherwise).  ``opts`` resolved for the kind (:func:`resolve_options`)."""
     inertia_on = opts.inertia_state == "on" or (opts.inertia_state == "auto" and kind == "spinner")
     dipole_on = opts.dipole_states == "on" or (opts.dipole_states == "auto" and kind == "gravity_gradient")
+    # the inertia's rate only with eclipse resets: the thermal lag it models follows a transition (a
+    # pointer's random-constant moment has neither; the inert state cost the orsted day run 1.2 s)
     return make_layout(inertia_on, opts.field_error_states, dipole_on, int(np.argmax(inertia_kgm2)),
-                       inertia_rate_state=inertia_on and opts.inertia_rate_state)
+                       inertia_rate_state=inertia_on and opts.inertia_rate_state and opts.eclipse_resets)
 
 
 def initial_covariance(layout: Layout, inertia: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
