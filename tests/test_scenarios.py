@@ -252,7 +252,7 @@ def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_
     (the truth 0.01), the spin phase followed the current and its innovations stayed at 2 nT:
     measured 2026-12-24, 51 % of the > 50 nT samples flagged.  With the inertia's rate as the
     state that walks (``[estimator] inertia_rate_state``) the inertia moves smoothly, the current
-    is inconsistent with the dynamics and is flagged: 100 %, 2.3 % of the quiet samples, 0.096
+    is inconsistent with the dynamics and is flagged: 99.6 %, 1.1 % of the quiet samples, 0.106
     deg (0.119 before)."""
     from conftest import score_product
 
