@@ -389,7 +389,8 @@ def nb_error_jacobian_into(F, q, h, inertia, r_gcrs_km, b_gcrs_nT, dipole_tot_Am
 def nb_process_noise_diag(layout, q_att, q_torque, q_inertia, q_field, q_dipole):
     """Diagonal continuous process-noise PSD (thesis 5.4.2): attitude stabilising noise
     (rad^2/s), torque input noise (N^2 m^2 s), inertia, Gauss-Markov field-error drive
-    ``2 sigma^2 / tau`` (nT^2/s) and residual-dipole random walk (A^2 m^4 / s)."""
+    ``2 sigma^2 / tau`` (nT^2/s) and residual-dipole random walk (A^2 m^4 / s); the inertia rate's
+    drive is 0 here (the filter sets it per sample from the thermal-lag walk)."""
     n = layout[0]
     qd = np.zeros(n)
     for i in range(3):
@@ -397,8 +398,6 @@ def nb_process_noise_diag(layout, q_att, q_torque, q_inertia, q_field, q_dipole)
         qd[3 + i] = q_torque
     if layout[1] >= 0:
         qd[layout[1]] = q_inertia
-    if layout.shape[0] > 5 and layout[5] >= 0:
-        qd[layout[5]] = 0.0  # the rate's drive: per sample (recon.mekf.inertia_walk_psd)
     if layout[2] >= 0:
         for i in range(3):
             qd[layout[2] + i] = q_field

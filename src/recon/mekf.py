@@ -1632,7 +1632,9 @@ def inertia_walk_psd(t_ns, eclipse, options: EstimatorOptions) -> tuple[np.ndarr
     """Eclipse transitions ``(N,)`` bool (the inertia covariance is reset there, thesis 7.3.1) and
     the spin-axis inertia random-walk PSD ``(N,)`` kg^2 m^4 / s: after each transition the inertia
     may keep drifting (thermal lag), a random walk whose variance over ``inertia_window_s`` equals
-    the reset variance; elsewhere a random constant."""
+    the reset variance; elsewhere a random constant.  With the inertia-rate state the filter puts
+    this PSD on the rate instead (``jq / inertia_rate_tau_s^2``: the same J variance over times
+    longer than the rate's correlation time), except after a data gap."""
     t = np.asarray(t_ns, np.int64)
     ecl = np.asarray(eclipse, bool)
     t_s = (t - t[0]) * 1e-9
