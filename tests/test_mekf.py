@@ -1195,3 +1195,37 @@ def test_reestimate_releases_what_the_first_estimate_released():
     off = mekf.estimate(d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5,
                         detector=DetectorOptions(release_quiet="off"), **kw)
     assert not off.released.any()
+
+
+def test_inertia_walk_runs_from_a_transition_before_the_pass():
+    """``inertia_walk_psd``: after each transition J may walk for ``inertia_window_s`` at
+    ``reset_sigma^2 / window``; a transition before the first sample (``transition_before_ns``)
+    walks the rest of its window from the start; without eclipse resets there is none."""
+    opts = mekf.EstimatorOptions(inertia_window_s=600.0, inertia_reset_sigma_kgm2=3.0)
+    t_ns = np.int64(7e17) + np.arange(0, 1200, 1, dtype=np.int64) * 1_000_000_000
+    ecl = np.arange(t_ns.size) >= 900  # eclipse entry at 900 s
+    q = 9.0 / 600.0  # kg^2 m^4 / s
+    tr, jq = mekf.inertia_walk_psd(t_ns, ecl, opts)
+    assert np.flatnonzero(tr).tolist() == [900]
+    np.testing.assert_array_equal(jq, np.where(np.arange(t_ns.size) >= 900, q, 0.0))
+    _, jq2 = mekf.inertia_walk_psd(t_ns, ecl, opts, transition_before_ns=int(t_ns[0]) - 200_000_000_000)
+    np.testing.assert_array_equal(jq2, jq + np.where(np.arange(t_ns.size) < 400, q, 0.0))
+    _, jq3 = mekf.inertia_walk_psd(t_ns, ecl, mekf.EstimatorOptions(eclipse_resets=False),
+                                   transition_before_ns=int(t_ns[0]))
+    assert not jq3.any()
+
+
+def test_rate_prior_scale_decays_from_the_last_transition():
+    """The inertia rate's start variance share ``exp(-2 dt / tau_r)`` from the last transition at or
+    before the start (in the data, else ``transition_before_ns``); 0 outside the window."""
+    opts = mekf.EstimatorOptions(inertia_window_s=600.0, inertia_rate_tau_s=150.0)
+    t_ns = np.int64(7e17) + np.arange(0, 1200, dtype=np.int64) * 1_000_000_000
+    tr = np.zeros(t_ns.size, bool)
+    tr[100] = True
+    assert math.isclose(mekf.rate_prior_scale(t_ns, 160, tr, opts), math.exp(-2.0 * 60.0 / 150.0))
+    assert mekf.rate_prior_scale(t_ns, 100, tr, opts) == 1.0
+    assert mekf.rate_prior_scale(t_ns, 50, tr, opts) == 0.0  # no transition yet, none before the data
+    before = int(t_ns[0]) - 30_000_000_000
+    assert math.isclose(mekf.rate_prior_scale(t_ns, 50, tr, opts, before), math.exp(-2.0 * 80.0 / 150.0))
+    assert mekf.rate_prior_scale(t_ns, 800, tr, opts) == 0.0  # the window (600 s) is over
+    assert mekf.rate_prior_scale(t_ns, 160, tr, mekf.EstimatorOptions(eclipse_resets=False)) == 0.0

@@ -189,6 +189,39 @@ def _run_with_hole(p: Path, out: Path, start_s: float, stop_s: float):
     return (*score_product(out, p), keep, ts)
 
 
+def test_pass_that_starts_inside_a_thermal_lag_walks_from_its_start(tmp_path):
+    """freja seed 7, 1500 s at 4 Hz, simulated from the scenario's start (eclipse exit at 307 s),
+    then cut to start 60 s after the exit: the boom's thermal lag is under way at the first sample.
+    ``prepare`` finds the exit from the orbit (the simulator's own eclipse puts it at 307 s; a 10 s
+    grid), and the inertia walks from the start (its rate with the reset's variance).  Measured
+    2026-12-24: 108 deg, 0 % within 3 sigma and 99.2 % of the quiet samples flagged with the
+    inertia held constant from the start (no transition in the data); 0.31 deg, 100 %, 5.0 % (all
+    current samples flagged either way) with the walk.  The same cut of a 3000 s pass: 101 deg ->
+    0.89 deg."""
+    from recon.validation import detection_rates
+    from recon import pipeline
+
+    p = _simulate(tmp_path / "pass", seed=7, duration_s=1500.0, rate_hz=4.0)
+    tr = pq.read_table(p / "truth.parquet").to_pandas()
+    tt = tr["time"].astype("int64").to_numpy()
+    ecl = tr["eclipse"].to_numpy()
+    exit_ns = int(tt[np.flatnonzero(ecl[1:] != ecl[:-1])[0] + 1])
+    assert abs((exit_ns - tt[0]) * 1e-9 - 307.0) < 1.0
+    t = pq.read_table(p / "telemetry.parquet")
+    ts = _telemetry_times_ns(p)
+    pq.write_table(t.filter(pa.array(ts > exit_ns + 60_000_000_000)), p / "telemetry.parquet")
+    inp = pipeline.prepare(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml")
+    assert inp.eclipse_before_ns is not None and abs(inp.eclipse_before_ns - exit_ns) < 10e9
+    assert not inp.eclipse[0]  # after the exit
+    res = _cli(_args(p, tmp_path / "out"))
+    assert res.exit_code == 0, res.output
+    rms, inside = score_product(tmp_path / "out", p)
+    a = _columns(tmp_path / "out" / "attitude.parquet")
+    idx = np.searchsorted(tt, a["time"].astype("datetime64[ns]").astype(np.int64))
+    r = detection_rates(a["disturbed"], tr["fac_nT"].to_numpy()[idx])
+    assert rms < 1.0 and inside >= 0.95 and r["false_alarm"] < 0.10 and r["detected"] >= 0.9, (rms, inside, r)
+
+
 def test_data_gap_restarts_detection(tmp_path):
     """A 60 s hole in a freja pass (seed 5, 600 s at 8 Hz, 400-460 s).  The spinner is propagated
     across it on the dynamics; the first innovations after it then carry the propagated error.

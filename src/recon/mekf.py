@@ -1598,23 +1598,23 @@ def choose_layout(kind: str, inertia_kgm2: np.ndarray, opts: EstimatorOptions) -
 
 
 def initial_covariance(layout: Layout, inertia: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
-                       opts: EstimatorOptions, w0_body_rad_s=None, in_walk: bool = False) -> np.ndarray:
+                       opts: EstimatorOptions, w0_body_rad_s=None, in_walk: float = 0.0) -> np.ndarray:
     """Initial error covariance: attitude and rates independent, rates mapped to momentum
     (``sigma_h = I sigma_w``).  With a spin-axis inertia state, ``h_s = J w_s`` with ``J`` and
     ``w_s`` independent, so ``var h_s = (J sigma_w)^2 + (w_s sigma_J)^2`` and
     ``cov(h_s, J) = w_s sigma_J^2``: only ``h/J`` is known from the spin rate, and a prior on
     ``h`` alone would pin ``J`` to ``sigma_w / w`` (overconfident inertia).  The inertia's rate
-    (if a state) starts with a transition's reset variance when the start lies inside a thermal-lag
-    window (``in_walk``: after an eclipse transition, e.g. a filter that starts after the pass
-    start), else with ``inertia_rate_prior_sigma_kgm2``."""
+    (if a state) starts with ``in_walk`` (0-1) times a transition's reset variance when the start
+    lies inside a thermal-lag window (after an eclipse transition, e.g. a filter that starts after
+    the pass start: :func:`rate_prior_scale`), and at least ``inertia_rate_prior_sigma_kgm2``."""
     d = np.zeros(layout.n)
     d[0:3] = att_sigma_rad**2
     d[3:6] = (inertia * rate_sigma_rad_s) ** 2
     if layout.i_j >= 0:
         d[layout.i_j] = opts.inertia_sigma_kgm2**2
     if layout.i_r >= 0:
-        sr = opts.inertia_rate_reset_sigma_kgm2 if in_walk else opts.inertia_rate_prior_sigma_kgm2
-        d[layout.i_r] = (sr / opts.inertia_rate_tau_s) ** 2
+        v = max(float(in_walk) * opts.inertia_rate_reset_sigma_kgm2 ** 2, opts.inertia_rate_prior_sigma_kgm2 ** 2)
+        d[layout.i_r] = v / opts.inertia_rate_tau_s ** 2
     if layout.i_e >= 0:
         d[layout.i_e:layout.i_e + 3] = opts.field_error_sigma_nT**2
     if layout.i_m >= 0:
@@ -1628,13 +1628,17 @@ def initial_covariance(layout: Layout, inertia: np.ndarray, att_sigma_rad: float
     return P
 
 
-def inertia_walk_psd(t_ns, eclipse, options: EstimatorOptions) -> tuple[np.ndarray, np.ndarray]:
+def inertia_walk_psd(t_ns, eclipse, options: EstimatorOptions,
+                     transition_before_ns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Eclipse transitions ``(N,)`` bool (the inertia covariance is reset there, thesis 7.3.1) and
     the spin-axis inertia random-walk PSD ``(N,)`` kg^2 m^4 / s: after each transition the inertia
     may keep drifting (thermal lag), a random walk whose variance over ``inertia_window_s`` equals
     the reset variance; elsewhere a random constant.  With the inertia-rate state the filter puts
     this PSD on the rate instead (``jq / inertia_rate_tau_s^2``: the same J variance over times
-    longer than the rate's correlation time), except after a data gap."""
+    longer than the rate's correlation time), except after a data gap.  ``transition_before_ns``:
+    the last eclipse transition before ``t_ns[0]`` (UTC ns; from the orbit, e.g.
+    :attr:`recon.pipeline.PassInputs.eclipse_before_ns`): a pass that starts inside its window
+    walks for the rest of it."""
     t = np.asarray(t_ns, np.int64)
     ecl = np.asarray(eclipse, bool)
     t_s = (t - t[0]) * 1e-9
@@ -1643,11 +1647,36 @@ def inertia_walk_psd(t_ns, eclipse, options: EstimatorOptions) -> tuple[np.ndarr
     if not options.eclipse_resets:
         transition[:] = False
     jq = np.zeros(t.size)
+    if options.inertia_window_s > 0 and options.eclipse_resets and transition_before_ns is not None:
+        sel = t < int(transition_before_ns) + int(options.inertia_window_s * 1e9)
+        jq[sel] += options.inertia_reset_sigma_kgm2**2 / options.inertia_window_s
     if options.inertia_window_s > 0:
         for k in np.flatnonzero(transition):
             sel = (t_s >= t_s[k]) & (t_s < t_s[k] + options.inertia_window_s)
             jq[sel] += options.inertia_reset_sigma_kgm2**2 / options.inertia_window_s
     return transition, jq
+
+
+def rate_prior_scale(t_ns, k: int, transition, options: EstimatorOptions, transition_before_ns=None) -> float:
+    """The share of a transition's rate reset variance that a filter starting at sample ``k`` of
+    ``t_ns (N,)`` gets: ``exp(-2 dt / inertia_rate_tau_s)`` for the time ``dt`` since the last eclipse
+    transition at or before it (``transition (N,)`` bool, or ``transition_before_ns``, before the
+    first sample), as the rate itself would have decayed since its reset; 0 outside the
+    ``inertia_window_s`` (or without resets).  The twenty-sixth session measured the full reset at
+    every start inside a window: one of 20 freja 600 s passes 0.16 -> 0.40 deg, 1800 s passes up to
+    +60 %, false alarms on the December 06Z set 4.3 -> 7.3 % (the simulator starts with the lag
+    settled)."""
+    if not options.eclipse_resets or options.inertia_window_s <= 0:
+        return 0.0
+    t = np.asarray(t_ns, np.int64)
+    before = np.flatnonzero(np.asarray(transition, bool)[:k + 1])
+    t_tr = int(t[before[-1]]) if before.size else transition_before_ns
+    if t_tr is None:
+        return 0.0
+    dt = (int(t[k]) - int(t_tr)) * 1e-9
+    if dt < 0 or dt >= options.inertia_window_s:
+        return 0.0
+    return float(np.exp(-2.0 * dt / options.inertia_rate_tau_s))
 
 
 def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, inertia_kgm2, *,
@@ -1708,7 +1737,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
         transition, jq = (np.asarray(a) for a in inertia_walk)
     if P0 is None:
         P0 = initial_covariance(lay, inr, att_sigma0_rad, rate_sigma0_rad_s, options, w0_body_rad_s,
-                                in_walk=bool(jq[0] > 0))
+                                in_walk=1.0 if jq[0] > 0 else 0.0)
     ve = field_error_variance_nT2(bref, r, options, mag_lat_deg)
     if field_var_extra_nT2 is not None:
         ve = ve + np.asarray(field_var_extra_nT2, float)
@@ -1867,7 +1896,7 @@ class Estimate:
 
 
 def _hypothesis_P0(hy, lay: Layout, inr: np.ndarray, att_sigma_rad: float, rate_sigma_rad_s: float,
-                   opts: EstimatorOptions, in_walk: bool = False) -> np.ndarray:
+                   opts: EstimatorOptions, in_walk: float = 0.0) -> np.ndarray:
     """Initial covariance for a hypothesis (momentum prior correlated with J, see initial_covariance),
     plus the hypothesis' own attitude covariance (``att_cov_extra_rad2``, e.g. the spin-axis fit's
     weak direction) unless ``[estimator] att_sigma0_deg`` sets the start sigma."""
@@ -2476,7 +2505,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
              mag_lat_deg=None, exclude=None, covariance_terms: bool = True, q0_index: int = 0, sheet_axis_gcrs=None,
              buffers=None, averaged=None, field_bias_modes_body_nT=None, release=None,
              quiet_flagged=None, start_at: int | None = None, reference_modes_gcrs_nT=None,
-             reported=None, alternatives=None) -> Estimate:
+             reported=None, alternatives=None, transition_before_ns: int | None = None) -> Estimate:
     """Attitude from magnetometer data: initialise, forward MEKF with CUSUM/gating, RTS smoother,
     optional second pass excluding anomalies found against the smoothed attitude.
 
@@ -2518,6 +2547,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     same pass could not rule out (:meth:`Estimate.alternatives`), for a re-estimate from that
     estimate's state (``q0``): their spread about this estimate goes into the covariance as the
     first estimate's did (the data that could not tell them apart are the same).
+    ``transition_before_ns``: the last eclipse transition before the first sample, if the pass may
+    start inside its thermal-lag window (:func:`inertia_walk_psd`).
     """
     from . import init as _init
     from .smoother import rts
@@ -2602,7 +2633,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         rate_in = float(rate_in)
     common = dict(layout=lay, kind=kind, noise_nT=noise_nT, options=options, rate_hz=rate_in)
     fs = slice(ks, None)
-    trans_all, jq_all = inertia_walk_psd(t, ecl, options)
+    trans_all, jq_all = inertia_walk_psd(t, ecl, options, transition_before_ns)
+    walk0 = rate_prior_scale(t, ks, trans_all, options, transition_before_ns)  # the inertia rate's start
     trans_cum = np.cumsum(trans_all)
     spare = [_check_buffers(buffers, t.size, lay.n)]  # used by the first whole-pass run only
     if spare[0] is None:
@@ -2638,7 +2670,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             fw = run_forward(tf[win], z[fs][win], bref[fs][win], r[fs][win], ecl[fs][win], use[fs][win], inr,
                              q0=hy.q_gcrs_from_body, w0_body_rad_s=hy.w_body_rad_s,
                              P0=_hypothesis_P0(hy, lay, inr, hy.att_sigma_rad, hy.rate_sigma_rad_s, options,
-                                               bool(jq_all[ks] > 0)),
+                                               walk0),
                              detector=replace(detector, enabled=False), field_var_extra_nT2=vx[fs][win],
                              dipole_Am2=None if dip_in is None else dip_in[fs][win],
                              inertia_walk=(trans_all[fs][win], jq_all[fs][win]),
@@ -2772,7 +2804,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             whole = spare[0] if spare[0] is not None and nb + i_f.size == t.size else _pass_buffers(nb + i_f.size, lay.n)
             spare[0] = None
         fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
-                             _hypothesis_P0(hyp, lay, inr, a0, r0, options, bool(jq_all[ks] > 0)), second=second, flags=flags,
+                             _hypothesis_P0(hyp, lay, inr, a0, r0, options, walk0), second=second, flags=flags,
                              released=released,
                              out=tuple(a[nb:] for a in whole) if whole is not None
                              else (None if reuse is None else scratch(reuse, "f", i_f.size)),

@@ -80,6 +80,8 @@ class PassInputs:
     log: tuple[str, ...] = ()
     gcrs_from_itrs: np.ndarray | None = field(default=None, repr=False)  # (N, 3, 3): v_gcrs = m @ v_itrs at each
     # sample (prepare's; see itrs_to_gcrs)
+    eclipse_before_ns: int | None = None  # the last eclipse transition within [estimator] inertia_window_s
+    # before the first sample (UTC ns, from the orbit; eclipse_transition_before), or None
 
     @property
     def t_ns(self) -> np.ndarray:
@@ -119,6 +121,32 @@ def _options(cls, mission: Mission, section: str):
 def _estimator_options(mission: Mission) -> EstimatorOptions:
     """The mission's ``[estimator]`` section with its auto values resolved for its kind."""
     return resolve_options(_options(EstimatorOptions, mission, "estimator"), mission.kind)
+
+
+def eclipse_transition_before(elements, t0_ns: int, eclipse0: bool, window_s: float, eop=None,
+                              max_age_days: float = 3.0, step_s: float = 10.0) -> int | None:
+    """The last eclipse entry or exit in the ``window_s`` before ``t0_ns`` (UTC ns): the orbit
+    (SGP4) and the conical shadow on a ``step_s`` grid, ending with ``eclipse0`` (the shadow at
+    ``t0_ns``); the transition is put midway between the two grid times around it.  None if there
+    is none, or no orbit there.  A pass that starts a few minutes after a transition starts inside
+    its thermal lag: freja seed 7 cut to start 60 s after an eclipse entry was 101 deg off (2.8 %
+    within 3 sigma) with the inertia held constant from the start."""
+    n = int(window_s // step_s)
+    if n <= 0:
+        return None
+    t = np.append(int(t0_ns) - np.arange(n, 0, -1, dtype=np.int64) * int(round(step_s * 1e9)), np.int64(t0_ns))
+    import warnings as _w
+
+    with _w.catch_warnings():
+        _w.simplefilter("ignore")  # a stale-TLE warning belongs to the data's own times (prepare)
+        eph = orbit_gcrs(list(elements), t[:-1], eop=eop, max_age_days=max_age_days)
+    ok = np.append(eph.sgp4_error == 0, True)
+    ecl = np.append(np.asarray(shadow(eph.r_gcrs_km, sun_gcrs_km(t[:-1])).eclipse, bool), bool(eclipse0))
+    ch = np.flatnonzero((ecl[:-1] != ecl[1:]) & ok[:-1] & ok[1:])
+    if ch.size == 0:
+        return None
+    i = int(ch[-1])
+    return int(t[i] + (t[i + 1] - t[i]) // 2)
 
 
 def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path | Mission, *,
@@ -170,6 +198,17 @@ def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str 
     sh = shadow(eph.r_gcrs_km, sun)
     ecl = np.asarray(sh.eclipse, bool) & ok
     quality[ecl] |= np.uint32(Flag.ECLIPSE)
+    before = None
+    if ok[0]:
+        est_opt = _estimator_options(mission)
+        if est_opt.eclipse_resets and est_opt.inertia_window_s > 0:
+            before = eclipse_transition_before(elements, int(tm.t_ns[0]), bool(ecl[0]), est_opt.inertia_window_s,
+                                               eop=eop, max_age_days=max_age)
+    if before is not None:
+        msg = (f"the pass starts {(tm.t_ns[0] - before) * 1e-9:.0f} s after an eclipse "
+               f"{'entry' if ecl[0] else 'exit'} (from the orbit): inside its thermal-lag window")
+        msgs.append(msg)
+        log.info("%s", msg)
     log.info("prepared %d samples (%.1f s of data) in %.2f s: %d element set(s), %d SGP4 errors, %d in eclipse",
              tm.t_ns.size, (tm.t_ns[-1] - tm.t_ns[0]) * 1e-9, time.perf_counter() - t0, len(elements),
              int((~ok).sum()), int(ecl.sum()))
@@ -180,7 +219,7 @@ def prepare(telemetry_path: str | Path, tle_path: str | Path, mission_path: str 
         paths["eop"] = str(eop_path)
     return PassInputs(mission=mission, telemetry=tm, elements=elements, ephemeris=eph, b_ref_gcrs_nT=b_gcrs,
                       b_ref_itrs_nT=b_itrs, sun_gcrs_km=sun, eclipse=ecl, quality=quality, eop=eop,
-                      paths=paths, recipe=recipe, log=tuple(msgs), gcrs_from_itrs=m)
+                      paths=paths, recipe=recipe, log=tuple(msgs), gcrs_from_itrs=m, eclipse_before_ns=before)
 
 
 def _ring_current_basis(t_ns: np.ndarray, t_first_ns: int, t_last_ns: int) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
@@ -592,7 +631,8 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
                    quiet_flagged=pick(quiet_flagged), start_at=k_start, reported=pick(reported),
                    alternatives=None if alternatives is None else (*alternatives[:2], pick(alternatives[2])),
                    reference_modes_gcrs_nT=lambda: pick_modes(external_field_modes_gcrs(inp, cal)),
-                   covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None)
+                   covariance_terms=covariance_terms, q0_index=k0, buffers=buffers if rows is None else None,
+                   transition_before_ns=inp.eclipse_before_ns)
     if rows is not None:
         est = _expand_rows(est, rows, tm.t_ns)
     return est
@@ -749,7 +789,7 @@ def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, 
                    sheet_axis_gcrs=_sheet_axis(inp, det_opt, m.kind, plan=plan),
                    exclude=None if exclude is None else B.block_any(exclude, plan),
                    covariance_terms=covariance_terms, q0_index=k0, buffers=buffers,
-                   averaged=(plan.count, plan.rate_hz))
+                   averaged=(plan.count, plan.rate_hz), transition_before_ns=inp.eclipse_before_ns)
     return expand_blocks(est, plan, inp.t_ns, z, inp.b_ref_gcrs_nT, use, note=msg)
 
 
