@@ -129,7 +129,7 @@ def eclipse_transition_before(elements, t0_ns: int, eclipse0: bool, window_s: fl
     (SGP4) and the conical shadow on a ``step_s`` grid, ending with ``eclipse0`` (the shadow at
     ``t0_ns``); the transition is put midway between the two grid times around it.  None if there
     is none, or no orbit there.  A pass that starts a few minutes after a transition starts inside
-    its thermal lag: freja seed 7 cut to start 60 s after an eclipse entry was 101 deg off (2.8 %
+    its thermal lag: freja seed 7 cut to start 60 s after an eclipse exit was 101 deg off (2.8 %
     within 3 sigma) with the inertia held constant from the start."""
     n = int(window_s // step_s)
     if n <= 0:
