@@ -1978,6 +1978,8 @@ def _score(fw: ForwardPass) -> float:
         return math.inf
     S = fw.s_pred_nT2[sel]
     r = fw.innov_nT[sel]
+    if not np.all(S > 0):
+        return math.nan  # a diverged run (its innovation variance lost): weight 0 (hypothesis_weights)
     return float(np.mean(r * r / S + np.log(S)))
 
 
