@@ -781,8 +781,8 @@ def test_whole_pass_weights_count_only_gross_misfits_where_every_run_rejected():
 
 def test_field_error_excess_counts_only_what_exceeds_the_prior():
     """``field_error_excess``: mean ``e^2/var`` over usable samples and axes, less 1, floored at 0;
-    NaN samples and unusable ones are left out.  Added through ``whole_pass_weights(extra_scores=)``
-    it lowers a run's log-weight by ``0.5 x n_eff x excess`` (``n_eff = 3 span/corr``) when added to
+    NaN samples and unusable ones are left out.  Added to a run's ``whole_pass_scores`` before
+    ``hypothesis_weights`` it lowers its log-weight by ``0.5 x n_eff x excess`` (``n_eff = 3 span/corr``) when added to
     its whole-pass score, as ``estimate`` does for the mixture's weights."""
     n = 1000
     var = np.full(n, 900.0)  # nT^2: a 30 nT prior sigma

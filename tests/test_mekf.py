@@ -158,8 +158,7 @@ def test_compiled_matches_reference_path(gap, rate):
               options=mekf.EstimatorOptions(dipole_states="on", outage_att_noise_rad_rtHz=1e-3, inertia_rel_sigma=1e-4,
                                             aero_torque_sigma_Nm=1e-5, auroral_field_sigma_nT=50.0,
                                             auroral_maglat_deg=(1.0, 60.0), boom_torque_noise_Nm_rtHz=2e-5,
-                                            boom_torque_after_s=12.0, inertia_rate_state=rate,
-                                            inertia_rate_walk_fraction=0.7, inertia_rate_reset_fraction=0.4),
+                                            boom_torque_after_s=12.0, inertia_rate_state=rate),
               dipole_Am2=np.tile([0.5, -0.2, 1.0], (len(d["t_ns"]), 1)),
               # steps that are means of 1-4 samples (recon.blocks): R scaled per step
               r_scale=1.0 / np.random.default_rng(7).integers(1, 5, len(d["t_ns"])),

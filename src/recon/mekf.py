@@ -166,10 +166,6 @@ class EstimatorOptions:
                                               # 12 x 1800 s detected 86.5 -> 95.7 %, June 91.1 -> 99.8 % (validation.md)
     inertia_rate_tau_s: float = 150.0         # its correlation time (the lag's time constant; the simulated boom
                                               # has two cascaded 90 s lags)
-    inertia_rate_walk_fraction: float = 1.0   # share of the post-transition walk (inertia_window_s) driving the
-                                              # rate instead of J (same J variance over times >> tau_r)
-    inertia_rate_reset_fraction: float = 0.0  # share of the transition's reset variance given to the rate
-                                              # (r sigma = sigma tau_r^-1: a lag of unknown size) instead of J
     inertia_rate_reset_sigma_kgm2: float = 5.0  # the rate's reset at a transition, as the J change it makes
                                               # over tau_r (r sigma = this / tau_r)
     inertia_rate_prior_sigma_kgm2: float = 0.0  # ... its prior at a start outside such a window (0.1 over 300 s: freja
@@ -293,9 +289,6 @@ class EstimatorOptions:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.inertia_rate_tau_s > 0:
             raise ValueError(f"inertia_rate_tau_s must be > 0 s, got {self.inertia_rate_tau_s}")
-        for name in ("inertia_rate_walk_fraction", "inertia_rate_reset_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be within [0, 1], got {getattr(self, name)}")
 
 
 def resolve_options(options: EstimatorOptions, kind: str) -> EstimatorOptions:
@@ -599,11 +592,9 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         det.deweight_north_limit,                         # 45 ... above this: the H1 variance along north too
         1.0 if det.deweight_hold_zone else 0.0,           # 46 ... the spin axis held inside the auroral zone only
         opts.inertia_rate_tau_s,                          # 47 inertia rate's correlation time
-        opts.inertia_rate_walk_fraction,                  # 48 share of the walk PSD driving the rate
         ((opts.inertia_rate_reset_sigma_kgm2 / opts.inertia_rate_tau_s) ** 2
-         if opts.eclipse_resets else 0.0),                # 49 rate variance added at a transition
-        opts.inertia_rate_reset_fraction,                 # 50 share of the J reset moved to the rate
-        opts.inertia_gap_walk_s,                          # 51 J walks (not its rate) this long after a data gap
+         if opts.eclipse_resets else 0.0),                # 48 rate variance added at a transition
+        opts.inertia_gap_walk_s,                          # 49 J walks (not its rate) this long after a data gap
     ], dtype=np.float64)
     return p
 
@@ -1021,10 +1012,10 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
             nsub = nb_n_substeps(h, inertia, dt, prm[8], prm[9])
             if gap[k]:
                 t_gap = t_s[k]
-            # the walk's share driving the rate (prm[48]), mapped to J through the lag (q_r tau_r^2);
-            # for prm[51] s after a data gap J itself walks (a thermal lag's shape is not known well
-            # enough to carry its rate across the gap, and detection restarts there anyway)
-            wf = prm[48] if i_r >= 0 and t_s[k] - t_gap >= prm[51] else 0.0
+            # the walk drives the rate, mapped to J through the lag (q_r tau_r^2); for prm[49] s after
+            # a data gap J itself walks (a thermal lag's shape is not known well enough to carry its
+            # rate across the gap, and detection restarts there anyway)
+            wf = 1.0 if i_r >= 0 and t_s[k] - t_gap >= prm[49] else 0.0
             if i_j >= 0:
                 qc[i_j] = prm[2] + (1.0 - wf) * jq[k]
             if i_r >= 0:
@@ -1061,9 +1052,9 @@ def _forward_loop(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, rs, 
                 par[_PR] *= dr
             _sandwich_blocks(Phi, P, Qd, nd, m, T, U, acc6)
             if i_j >= 0 and transition[k]:
-                P[i_j, i_j] += prm[7] * ((1.0 - prm[50]) if i_r >= 0 else 1.0)
+                P[i_j, i_j] += prm[7]
             if i_r >= 0 and transition[k]:
-                P[i_r, i_r] += prm[49]
+                P[i_r, i_r] += prm[48]
             if i_e >= 0 and ve[k] > ve[k - 1]:
                 # entering a zone of larger field error: its variance at once, not after tau
                 for i in range(3):
@@ -1378,7 +1369,7 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
             nsub = nsubf(h, inertia, dt, prm[8], prm[9])
             if gap[k]:
                 t_gap = t_s[k]
-            wf = prm[48] if i_r >= 0 and t_s[k] - t_gap >= prm[51] else 0.0
+            wf = 1.0 if i_r >= 0 and t_s[k] - t_gap >= prm[49] else 0.0
             if i_j >= 0:
                 qc[i_j] = prm[2] + (1.0 - wf) * jq[k]
             if i_r >= 0:
@@ -1407,9 +1398,9 @@ def _reference_kernel(t_s, z, bref, r_km, dip, usable, gap, transition, jq, ve, 
                 par[_PR] *= np.exp(-dt / prm[47])
             P = Phi @ P @ Phi.T + Qd
             if i_j >= 0 and transition[k]:
-                P[i_j, i_j] += prm[7] * ((1.0 - prm[50]) if i_r >= 0 else 1.0)
+                P[i_j, i_j] += prm[7]
             if i_r >= 0 and transition[k]:
-                P[i_r, i_r] += prm[49]
+                P[i_r, i_r] += prm[48]
             if i_e >= 0 and ve[k] > ve[k - 1]:
                 P[i_e:i_e + 3, i_e:i_e + 3] += (ve[k] - ve[k - 1]) * np.eye(3)
             P = 0.5 * (P + P.T)
@@ -1662,10 +1653,9 @@ def rate_prior_scale(t_ns, k: int, transition, options: EstimatorOptions, transi
     ``t_ns (N,)`` gets: ``exp(-2 dt / inertia_rate_tau_s)`` for the time ``dt`` since the last eclipse
     transition at or before it (``transition (N,)`` bool, or ``transition_before_ns``, before the
     first sample), as the rate itself would have decayed since its reset; 0 outside the
-    ``inertia_window_s`` (or without resets).  The twenty-sixth session measured the full reset at
-    every start inside a window: one of 20 freja 600 s passes 0.16 -> 0.40 deg, 1800 s passes up to
-    +60 %, false alarms on the December 06Z set 4.3 -> 7.3 % (the simulator starts with the lag
-    settled)."""
+    ``inertia_window_s`` (or without resets).  Against the full reset at every start inside a window
+    (twenty-sixth session): freja 600 s seed 8 0.33 -> 0.23 deg, the other Monte Carlo passes within
+    0.05 deg."""
     if not options.eclipse_resets or options.inertia_window_s <= 0:
         return 0.0
     t = np.asarray(t_ns, np.int64)
@@ -1737,7 +1727,7 @@ def run_forward(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable,
         transition, jq = (np.asarray(a) for a in inertia_walk)
     if P0 is None:
         P0 = initial_covariance(lay, inr, att_sigma0_rad, rate_sigma0_rad_s, options, w0_body_rad_s,
-                                in_walk=1.0 if jq[0] > 0 else 0.0)
+                                in_walk=rate_prior_scale(t, 0, transition, options))
     ve = field_error_variance_nT2(bref, r, options, mag_lat_deg)
     if field_var_extra_nT2 is not None:
         ve = ve + np.asarray(field_var_extra_nT2, float)
