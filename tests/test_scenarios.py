@@ -245,6 +245,18 @@ def test_freja_alarm_after_a_crossing_to_the_pass_end_is_found_quiet(tmp_path):
     assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.95, r
 
 
+def test_freja_alarm_the_re_run_adds_after_a_crossing_is_found_quiet(tmp_path):
+    """freja seed 9, 1800 s at 8 Hz from 2024-12-21T06:00Z: the first run's alarm over the crossing
+    (650-1433 s) ends where the current ends and its tail is tested; the re-run, which bridges the
+    crossing on the flags, trips again from 1433 s to 1609 s, across an eclipse exit at 1450 s, on
+    quiet data.  That alarm is tested backward from the quiet data after it as well: measured
+    2026-12-24, 17.3 % of the quiet samples flagged before, 0.7 % after, every > 50 nT sample
+    flagged, the attitude unchanged (0.372 deg; the other Monte Carlo passes unchanged)."""
+    sc = _run_scenario(tmp_path, "freja", 9, start="2024-12-21T06:00:00Z", duration_s=1800.0, rate_hz=8.0)
+    r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
+    assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.99, r
+
+
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):
     """freja seed 4, 1800 s at 8 Hz from 2024-12-21T12:00Z: 625 s after an eclipse exit a current
     rises 20 -> 215 nT in 20 s.  With the spin-axis inertia itself random-walking after the exit

@@ -2756,6 +2756,18 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             fl[qh] = FLAG_QUIET  # found quiet by the backward test: processed as above, not reported disturbed
             # inside sheet edges (report only): reported disturbed however the re-run processed them
             fl[rep & (fl == 0)] = FLAG_REPORTED
+            if retest:
+                # the re-run's own alarms where the first run had none and flagged nothing, tested the
+                # same way: the re-run bridges the crossing on the flags, its state after it differs from
+                # the first run's and can trip on the quiet data there (freja 1800 s from
+                # 2024-12-21T06Z seed 9: the first run's alarm ended at the current's end, 1433 s, the
+                # re-run's lasted to 1609 s across an eclipse exit; 17.3 -> 0.7 % of the quiet samples
+                # flagged, the attitude unchanged; no other Monte Carlo pass changes)
+                runs3 = (_detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & ~cus1 & ~flg
+                         & ~open_end)
+                if runs3.any():
+                    q3 = _backward_quiet(tt, u0, flg, runs3, backward, det) & u0 & ~fw.used
+                    fl[q3 & ((fl == 0) | (fl == FLAG_REPORTED))] = FLAG_QUIET
             if retest and open_end.any():
                 # where the first run's alarm lasted to the segment's end (no anchor for its test), the
                 # re-run's alarms there, tested backward from the quiet data after them (backward()
