@@ -642,3 +642,59 @@ def test_reference_error_floor_options_are_validated(kw):
 
     with pytest.raises(ConfigError, match="ref_error"):
         CalibrationOptions(**kw)
+
+
+def _spin_axis_case(seed: int, d_nT: float, tilt_rad, sweep_deg: float, corr_nT: float = 20.0):
+    """A spin axis fixed in GCRS and a reference field whose direction sweeps ``sweep_deg`` over
+    1800 s at 8 Hz (a dipole's turns about twice the orbit arc: ~185 deg in 1800 s at 1180 km), the spin-axis component measured with a
+    constant error ``d_nT``, 2 nT white noise and ``corr_nT`` of 300 s Gauss-Markov reference error;
+    the estimate's axis is the true one tilted by ``tilt_rad`` (about GCRS x and y)."""
+    rng = np.random.default_rng(seed)
+    n = 14400
+    t_ns = (np.arange(n) * 0.125e9).astype(np.int64)
+    ang = np.radians(np.linspace(0.0, sweep_deg, n))
+    bref = 30000.0 * np.column_stack([np.cos(ang), 0.3 * np.ones(n), np.sin(ang)])
+    h_true = np.array([0.5, -0.8, 0.3])
+    h_true /= np.linalg.norm(h_true)
+    a = np.exp(-0.125 / 300.0)
+    gm = lfilter([math.sqrt(1 - a * a) * corr_nT], [1.0, -a], rng.standard_normal(n))
+    b_spin = bref @ h_true + d_nT + gm + 2.0 * rng.standard_normal(n)
+    h_est = R.from_rotvec([tilt_rad[0], tilt_rad[1], 0.0]).apply(h_true)
+    return t_ns, b_spin, np.tile(h_est, (n, 1)), bref
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_spin_axis_offset_fit_recovers_the_error_with_a_tilted_axis(seed):
+    """A 150 nT spin-axis error (what the magnitude fit left on freja 1800 s 2024-12-21T06Z seed 12)
+    under a 0.3 deg tilt of the estimate's axis, with 20 nT of 300 s reference error: found within
+    3 sigma, and that sigma is below 25 nT where the field sweeps 180 deg (measured 18 nT: six
+    correlation times of the reference error in the pass; the post-fit residual is 8-17 nT, the
+    fit absorbs the rest)."""
+    from recon.calibrate import spin_axis_offset_fit
+
+    t_ns, b_spin, axis, bref = _spin_axis_case(seed, 150.0, (math.radians(0.3), math.radians(-0.2)), 180.0)
+    fit = spin_axis_offset_fit(t_ns, b_spin, axis, bref, np.ones(t_ns.size), 20.0, 300.0)
+    assert fit is not None
+    assert abs(fit.error_nT - 150.0) < 3.0 * fit.sigma_nT
+    assert 5.0 < fit.sigma_nT < 25.0
+    assert fit.rms_nT < 40.0
+
+
+def test_spin_axis_offset_fit_sigma_grows_on_a_narrow_sweep():
+    """With the field direction sweeping 20 deg instead of 180 the tilt and the error trade: the
+    sigma says so (>= 3x the wide sweep's) rather than reporting the white-noise accuracy."""
+    from recon.calibrate import spin_axis_offset_fit
+
+    wide = spin_axis_offset_fit(*_spin_axis_case(4, 50.0, (0.0, 0.0), 180.0), np.ones(14400), 20.0, 300.0)
+    narrow = spin_axis_offset_fit(*_spin_axis_case(4, 50.0, (0.0, 0.0), 20.0), np.ones(14400), 20.0, 300.0)
+    assert narrow.sigma_nT > 3.0 * wide.sigma_nT
+    assert abs(narrow.error_nT - 50.0) < 3.0 * narrow.sigma_nT
+
+
+def test_spin_axis_offset_fit_needs_samples():
+    from recon.calibrate import spin_axis_offset_fit
+
+    t_ns, b_spin, axis, bref = _spin_axis_case(5, 0.0, (0.0, 0.0), 180.0)
+    w = np.zeros(t_ns.size)
+    w[:5] = 1.0
+    assert spin_axis_offset_fit(t_ns, b_spin, axis, bref, w, 20.0, 300.0) is None

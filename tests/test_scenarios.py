@@ -257,6 +257,31 @@ def test_freja_alarm_the_re_run_adds_after_a_crossing_is_found_quiet(tmp_path):
     assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.99, r
 
 
+def test_freja_spin_axis_offset_the_magnitude_missed_is_found_and_detection_rerun(tmp_path):
+    """freja seed 12, 1800 s at 8 Hz from 2024-12-21T06:00Z: the spin axis 4 deg from GCRS -y, the
+    field magnitude leaves the spin-axis offset 186 nT off (1.2 of its sigma), and the
+    attitude-dependent fit, which takes the estimate's tilt (it absorbed part of that error), finds
+    the same offset.  Every quiet sample after the crossing then tripped the test (52 % of the
+    quiet samples flagged).  The spin-axis component fitted with a free tilt finds the error to 3 nT
+    (`recon.pipeline.with_spin_axis_offset`), and the re-estimate with a calibration that moves the
+    field by 118 nT runs its own detection: measured 2026-12-24, 2.1 % flagged, every > 50 nT
+    sample flagged, spin axis 0.136 -> 0.040 deg."""
+    from recon.validation import score
+
+    sc = _run_scenario(tmp_path, "freja", 12, start="2024-12-21T06:00:00Z", duration_s=1800.0, rate_hz=8.0)
+    r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
+    assert r["false_alarm"] <= 0.04 and r["detected"] >= 0.99, r
+    cal = json.loads((sc.dir / "out" / "calibration.json").read_text())
+    assert "attitude-dependent" in cal["kind"]
+    # the spin-axis field error of the products' calibration against the truth, mean over the pass
+    err_z = float(np.mean(sc.att["b_meas_body_z_nT"] - sc.truth["b_body_z_nT"]))
+    assert abs(err_z) < 30.0, err_z
+    s = score(np.column_stack([sc.att[k] for k in ("qx", "qy", "qz", "qw")]),
+              np.column_stack([sc.truth[k] for k in ("qx", "qy", "qz", "qw")]),
+              np.column_stack([sc.att[f"sigma_{a}_deg"] for a in "xyz"]), spin_axis=2)
+    assert s["spin_axis_rms_deg"] < 0.08 and s["within_3sigma"] >= 0.99, s
+
+
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):
     """freja seed 4, 1800 s at 8 Hz from 2024-12-21T12:00Z: 625 s after an eclipse exit a current
     rises 20 -> 215 nT in 20 s.  With the spin-axis inertia itself random-walking after the exit

@@ -134,6 +134,10 @@ class CalibrationOptions:
                                         # RMS exceeds the scalar calibration's estimate's by this factor (1: any
                                         # increase rejects it; orsted, docs/validation.md: that comparison does not
                                         # rank the two runs' attitudes below ~12 %)
+    redetect_change_nT: float = 30.0    # recon run: a refined calibration that moves the calibrated body field by
+                                        # more than this (RMS over the pass) is re-estimated with its own detection,
+                                        # not the first estimate's flags (a spin-axis offset 186 nT off had tripped
+                                        # the test on every quiet sample after a crossing; docs/validation.md)
     max_samples: int = 8000             # uniform decimation above this: the reference error is correlated over
                                         # minutes, so more samples add cost (FFT covariance per iteration), not information
     min_samples: int = 30
@@ -148,7 +152,7 @@ class CalibrationOptions:
                               f"ref_error_tau_s = {self.ref_error_tau_s} > 0")
         for k in ("huber_k", "tukey_c", "ref_error_corr_time_s", "prior_offset_sigma_nT", "prior_gain_sigma_rel",
                   "prior_nonorth_sigma_deg", "prior_temp_coeff_sigma_nT_per_C", "unobservable_ratio",
-                  "refine_reject_ratio"):
+                  "refine_reject_ratio", "redetect_change_nT"):
             if not getattr(self, k) > 0:
                 raise ConfigError(f"[calibration] {k} = {getattr(self, k)}: must be > 0")
         if not 0 <= self.high_mlat_weight <= 1:
@@ -1266,9 +1270,81 @@ def spin_axis_correction(t_ns: np.ndarray, b_body_nT: np.ndarray, spin_axis: int
     return SpinAxisCorrection(q_xyzw=q, spin_axis_body=s, tilt_deg=math.degrees(ang), alignment=sa)
 
 
+
+@dataclass(frozen=True)
+class SpinAxisOffset:
+    """Result of :func:`spin_axis_offset_fit`: ``error_nT`` the constant error of the calibrated
+    spin-axis field component (body frame, nT; subtract it to correct), ``sigma_nT`` its 1-sigma
+    with the residuals' correlation, ``tilt_rad (2,)`` the constant tilt fitted with it, ``rms_nT``
+    the robust residual RMS, ``n_used`` samples with a non-zero weight."""
+
+    error_nT: float
+    sigma_nT: float
+    tilt_rad: np.ndarray
+    rms_nT: float
+    n_used: int
+
+
+def spin_axis_offset_fit(t_ns: np.ndarray, b_spin_nT: np.ndarray, axis_gcrs: np.ndarray,
+                         b_ref_gcrs_nT: np.ndarray, weights: np.ndarray, ref_sigma_nT: float, ref_tau_s: float,
+                         huber_k: float = 1.5, n_iter: int = 10) -> SpinAxisOffset | None:
+    """Constant error of a spinner's calibrated spin-axis field component, fitted jointly with a
+    constant tilt of the spin axis, from that component alone.
+
+    ``b_spin_nT (N,)`` the calibrated field along the body spin axis; ``axis_gcrs (N,3)`` unit
+    spin axis in GCRS from an estimate; ``b_ref_gcrs_nT (N,3)``; ``weights (N,)`` (0: not used).
+    Model: ``b_spin - B_ref . a = B_ref . (u e1 + v e2) + d`` with ``e1, e2`` perpendicular to the
+    mean axis; ``d`` the error (nT), ``u, v`` (rad) a tilt the estimate's axis may carry.  The
+    magnitude fit cannot see ``d`` where the field's spin-axis component varies little (thesis
+    7.2.1), and an attitude-dependent fit that takes the whole estimated attitude gets back the
+    offset the estimate's tilt absorbed; this one frees the tilt, so only a spin-axis field error
+    constant over the pass stays degenerate with ``d``.  Huber IRLS on the MAD sigma.  The sigma of
+    ``d`` is parametric (:func:`correlated_score_covariance`): the post-fit residual as white noise
+    plus a reference error of ``ref_sigma_nT`` with correlation time ``ref_tau_s`` (the estimator's
+    field-error states), because the fit absorbs the slow part of that error (it is what biases
+    ``d``) and the residual alone would not show it.  None with fewer than 10 weighted samples or a
+    singular design."""
+    t_s = (np.asarray(t_ns, np.int64) - int(np.asarray(t_ns)[0])) * 1e-9
+    a = np.asarray(axis_gcrs, float)
+    bref = np.asarray(b_ref_gcrs_nT, float)
+    y0 = np.asarray(b_spin_nT, float) - np.einsum("ij,ij->i", bref, a)
+    w0 = np.asarray(weights, float) * np.all(np.isfinite(bref), axis=1) * np.isfinite(y0) \
+        * np.all(np.isfinite(a), axis=1)
+    sel = w0 > 0
+    if np.count_nonzero(sel) < 10:
+        return None
+    h0 = a[sel].mean(axis=0)
+    h0 /= np.linalg.norm(h0)
+    e1 = np.cross(h0, np.eye(3)[int(np.argmin(np.abs(h0)))])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(h0, e1)
+    A = np.column_stack([bref[sel] @ e1, bref[sel] @ e2, np.ones(np.count_nonzero(sel))])
+    y, wp, ts = y0[sel], w0[sel], t_s[sel]
+    wr = np.ones_like(y)
+    sigma = 1.0
+    for _ in range(n_iter):
+        ww = wp * wr
+        h = (A.T * ww) @ A
+        dn = np.sqrt(np.abs(np.diag(h)))
+        if not np.all(np.isfinite(h)) or not np.all(dn > 0) or np.linalg.cond(h / np.outer(dn, dn)) > 1e12:
+            return None  # (conditioning of the column-scaled design: the columns are nT and 1)
+        x = np.linalg.solve(h, (A.T * ww) @ y)
+        r = y - A @ x
+        sigma = _mad_sigma(r, wp) or 1.0
+        wr = _robust_weights(r / sigma, "huber", huber_k)
+    ww = wp * wr
+    used = ww > 0
+    s_w = float(np.sqrt(np.sum(ww * r ** 2) / max(np.sum(ww), 1e-300)))
+    dt = float(np.median(np.diff(ts))) if ts.size > 1 else 1.0
+    hinv = np.linalg.inv((A.T * ww) @ A)
+    score = correlated_score_covariance(A * ww[:, None], max(dt, 1e-9), s_w, ref_sigma_nT, ref_tau_s)
+    cov = hinv @ score @ hinv
+    return SpinAxisOffset(error_nT=float(x[2]), sigma_nT=float(np.sqrt(cov[2, 2])), tilt_rad=x[:2].copy(),
+                          rms_nT=s_w, n_used=int(np.count_nonzero(used)))
+
 __all__ = ["CalibrationOptions", "Calibration", "calibrate_scalar", "calibrate_vector", "apply_calibration",
            "physical_parameters", "magnetic_latitude_weights", "correlation_inflation", "spin_plane_alignment",
-           "spin_axis_correction", "SpinAxisCorrection",
+           "spin_axis_correction", "SpinAxisCorrection", "spin_axis_offset_fit", "SpinAxisOffset",
            "SpinAlignment", "PARAM_NAMES"]
 
 

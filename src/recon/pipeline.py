@@ -35,6 +35,7 @@ from .calibrate import (
     internal_error_regressors,
     magnetic_latitude_weights,
     spin_axis_correction,
+    spin_axis_offset_fit,
 )
 from .config import Mission, load_mission, options_from_mapping
 from .detect import DetectorOptions
@@ -948,7 +949,49 @@ def refine_stage(inp: PassInputs, est: Estimate, scalar: Calibration) -> Calibra
         log.warning("calibration (attitude-dependent): %s", msg)
     log.info("attitude-dependent calibration: vector residual RMS %.2f nT -> %.2f nT over %d samples",
              cal.residual_rms_before_nT, cal.residual_rms_after_nT, cal.n_used)
+    if inp.mission.kind == "spinner":
+        cal = with_spin_axis_offset(inp, est, scalar, cal, opt)
     return cal
+
+
+def with_spin_axis_offset(inp: PassInputs, est: Estimate, scalar: Calibration, vec: Calibration,
+                          opt: CalibrationOptions) -> Calibration:
+    """``vec`` with its offset along a spinner's spin axis replaced by the one
+    :func:`recon.calibrate.spin_axis_offset_fit` finds (the spin-axis component against the
+    reference, with the estimate's axis and a free constant tilt) when that one has the smaller
+    sigma.  The whole-attitude fit takes the estimate's tilt as given, and the estimate tilted its
+    axis to absorb part of the scalar fit's spin-axis offset error: freja 1800 s from
+    2024-12-21T06Z seed 12, offset 186 nT off (1.2 sigma of the magnitude fit), the vector fit
+    found the same offset, this fit 3 nT from the truth (docs/validation.md, twenty-seventh
+    session).  All usable samples, Huber-weighted (a current's spin-axis part is an outlier on the
+    pass' scale).  Only where the sensor axis is the body spin axis (the offset change is then on
+    one raw axis)."""
+    s_ax = int(np.argmax(inp.mission.inertia))
+    e_s = np.eye(3)[s_ax]
+    q_sb = sensor_to_body(inp, scalar)
+    b_spin = body_field(inp, scalar)[:, s_ax]
+    axis = quat_rotate(est.q_gcrs_from_body, np.broadcast_to(e_s, inp.b_ref_gcrs_nT.shape))
+    eo = _estimator_options(inp.mission)
+    fit = spin_axis_offset_fit(inp.t_ns, b_spin, axis, inp.b_ref_gcrs_nT, inp.usable.astype(float),
+                               eo.field_error_sigma_nT, eo.field_error_tau_s)
+    if fit is None or not np.isfinite(fit.sigma_nT):
+        return vec
+    # b_body = R G (raw - o): removing an error d along the body spin axis is o -> o + G^-1 R^T e_s d
+    d_raw = np.linalg.solve(scalar.gain, quat_rotate(quat_conj(q_sb), e_s))
+    i = int(np.argmax(np.abs(d_raw)))
+    if abs(d_raw[i]) < 0.99 * np.linalg.norm(d_raw):
+        return vec
+    off_i = float(scalar.offset[i] + d_raw[i] * fit.error_nT)
+    sig_i = float(abs(d_raw[i]) * fit.sigma_nT)
+    log.info("spin-axis offset fit: calibrated spin-axis field %+.1f +- %.1f nT off (tilt %.3f/%.3f deg, residual "
+             "%.1f nT over %d samples): offset_%s %.2f +- %.2f units (attitude-dependent fit %.2f +- %.2f)",
+             fit.error_nT, fit.sigma_nT, *np.degrees(fit.tilt_rad), fit.rms_nT, fit.n_used, "xyz"[i], off_i, sig_i,
+             vec.offset[i], vec.offset_sigma[i])
+    if not sig_i < vec.offset_sigma[i]:
+        return vec
+    off, sig = np.array(vec.offset, float), np.array(vec.offset_sigma, float)
+    off[i], sig[i] = off_i, sig_i
+    return dataclasses.replace(vec, offset=off, offset_sigma=sig)
 
 
 def merge_refinement(scalar: Calibration, vec: Calibration) -> Calibration:
@@ -1058,12 +1101,21 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         # kept: a calibration change of a fraction of a sigma does not move field-aligned currents)
         what = "refined calibration" if merged is not scalar else "second iteration (same calibration)"
         k0 = est.start_index  # where the first estimate started (a quiet start inside the pass)
+        # a calibration change the test would see (well above its H0 sigma) re-runs the detection too
+        change = _rms(np.linalg.norm(body_field(inp, merged) - body_field(inp, scalar), axis=1)[inp.usable])
+        redetect = merged is not scalar and change > _options(CalibrationOptions, inp.mission,
+                                                               "calibration").redetect_change_nT
+        if redetect:
+            log.info("the refined calibration moves the body field by %.1f nT RMS: re-estimating with its own "
+                     "detection", change)
         # the re-estimate overwrites the first one's covariance buffers (its products stay)
         est, bufs = est.release_covariances()
         est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
                               w0_body_rad_s=est.w_body_rad_s[k0],
-                              exclude=reestimate_exclude(est),
-                              release=est.released, quiet_flagged=est.quiet_flagged, reported=est.reported,
+                              exclude=None if redetect else reestimate_exclude(est),
+                              release=None if redetect else est.released,
+                              quiet_flagged=None if redetect else est.quiet_flagged,
+                              reported=None if redetect else est.reported,
                               covariance_terms=False, q0_index=k0, buffers=bufs,
                               field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c,
                               alternatives=est.alternatives())
