@@ -1134,6 +1134,32 @@ def test_backward_quiet_needs_a_long_alarm_and_a_quiet_anchor(case, why):
     assert not quiet.any() and not called, why
 
 
+def test_backward_quiet_tests_a_long_alarm_with_short_re_trips_after_it_as_one():
+    """Alarms 3.3 and 5.3 s after a long one (freja 1800 s seed 10: the test re-tripped twice for a
+    few seconds after a 585 s alarm, which then had no anchor with ANCHOR_QUIET_S of quiet data
+    after it) are one run with it: tested from after the last, its samples after the backward
+    alarm are quiet, and the samples between the alarms (not in any run) are not returned."""
+    t, t_s, use, _, runs = _backward_case()
+    runs = runs | ((t_s >= 503.3) & (t_s <= 505.0)) | ((t_s >= 510.3) & (t_s <= 512.0))
+    flagged = mekf._detect.dilate(t, runs, 5.0)
+    calls = []
+
+    def backward(k, lo):
+        calls.append((k, lo))
+        return t_s[lo:k + 1] <= 440.0
+
+    det = DetectorOptions()
+    quiet = mekf._backward_quiet(t, use, flagged, runs, backward, det)
+    (k, lo), = calls
+    assert t_s[k] == pytest.approx(517.25)  # after the last re-trip's flags
+    np.testing.assert_array_equal(quiet, runs & (t_s > 440.0 + det.dilate_s))
+    # 20 s apart they are separate alarms: the long one's anchor has no quiet stretch after it
+    runs2 = _backward_case()[4] | ((t_s >= 520.0) & (t_s <= 522.0))
+    calls.clear()
+    quiet2 = mekf._backward_quiet(t, use, mekf._detect.dilate(t, runs2, 5.0), runs2, backward, det)
+    assert not quiet2.any() and not calls
+
+
 def test_backward_quiet_is_no_evidence_without_a_backward_alarm():
     """A backward run that raises no alarm may have absorbed the current: nothing is quiet."""
     t, t_s, use, flagged, runs = _backward_case()

@@ -2206,6 +2206,7 @@ def _backward_quiet(t, use, flagged, runs, backward, detector) -> np.ndarray:
     """(N,) bool: the samples of alarm runs ``runs (N,)`` that a detection run backward in time,
     from the quiet data after the run, finds quiet.
 
+    Runs less than ``2 dilate_s + 1`` s apart count as one (only samples of ``runs`` are returned).
     A run ``[a, b)`` is tested when it lasts at least ``MIN_QUIET_RUN_S``; its anchor ``k``, the
     first usable sample after it that is neither flagged nor in a run, lies within ``2 dilate_s +
     1`` s of its end; and ``ANCHOR_QUIET_S`` of data without flag or run follow the anchor.
@@ -2229,7 +2230,17 @@ def _backward_quiet(t, use, flagged, runs, backward, detector) -> np.ndarray:
     t_s = (t - t[0]) * 1e-9
     ok = np.asarray(use, bool) & ~np.asarray(flagged, bool) & ~r
     d = np.diff(np.concatenate([[0], r.astype(np.int8), [0]]))
-    for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):  # run = [a, b)
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    if starts.size > 1:
+        # runs less than 2 dilate_s + 1 s apart are one (tested from the quiet data after the last):
+        # a test that re-trips for a few seconds after a long alarm left no anchor after the long one
+        # (freja 1800 s seed 10: alarms 3.3 and 5.3 s after a 585 s one, 5.9 -> 1.1 % false alarms;
+        # Monte Carlo, twenty-seventh session: false alarms down on 8 passes, detection 1.5-1.8
+        # points lower on 4)
+        gap = t_s[starts[1:]] - t_s[ends[:-1] - 1]
+        keep = np.concatenate([[True], gap > 2.0 * detector.dilate_s + 1.0])
+        starts, ends = starts[keep], ends[np.concatenate([keep[1:], [True]])]
+    for a, b in zip(starts, ends):  # run = [a, b)
         if t_s[b - 1] - t_s[a] < MIN_QUIET_RUN_S:
             continue
         k = b + int(np.argmax(ok[b:])) if b < t.size and ok[b:].any() else -1
@@ -2249,7 +2260,7 @@ def _backward_quiet(t, use, flagged, runs, backward, detector) -> np.ndarray:
             continue
         last = lo + int(np.flatnonzero(alarm)[-1])  # the latest alarm sample in time: the current's end
         quiet[max(a, int(np.searchsorted(t_s, t_s[last] + detector.dilate_s, side="right"))):b] = True
-    return quiet
+    return quiet & r
 
 
 def _quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts: EstimatorOptions, mag_lat_deg=None,
