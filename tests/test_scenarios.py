@@ -282,6 +282,17 @@ def test_freja_spin_axis_offset_the_magnitude_missed_is_found_and_detection_reru
     assert s["spin_axis_rms_deg"] < 0.08 and s["within_3sigma"] >= 0.99, s
 
 
+def test_freja_current_plateau_between_distant_sheet_edges_is_reported(tmp_path):
+    """freja seed 14, 1800 s at 8 Hz: a 130-156 nT plateau of current (800-950 s) passes the filter's
+    own test (absorbed into the attitude and the field-error states, which fit it to 2 nT), between
+    sheet edges 165 s apart.  Reported from edge to edge only since the report-only group gap is
+    180 s (``[detector] step_report_group_gap_s``; 120 s before): measured 2026-12-24, 54.9 -> 99.5 %
+    of the > 50 nT samples flagged, 1.0 % of the quiet ones, the attitude unchanged (0.049 deg)."""
+    sc = _run_scenario(tmp_path, "freja", 14, duration_s=1800.0, rate_hz=8.0)
+    r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
+    assert r["detected"] >= 0.95 and r["false_alarm"] <= 0.02, r
+
+
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):
     """freja seed 4, 1800 s at 8 Hz from 2024-12-21T12:00Z: 625 s after an eclipse exit a current
     rises 20 -> 215 nT in 20 s.  With the spin-axis inertia itself random-walking after the exit

@@ -125,6 +125,13 @@ class DetectorOptions:
     step_threshold_nT: float = 25.0  # ... a step larger than this (and than 8 sigma of the step's noise)
     step_group_gap_s: float = 120.0  # ... steps closer than this form one crossing, flagged from its
                                      # first to its last step
+    step_report_group_gap_s: float = 180.0  # ... the same where the crossings are reported only
+                                     # ("report"): a plateau of current the filter absorbed can last
+                                     # longer between its edges, and reporting costs no attitude (freja
+                                     # 1800 s Monte Carlo, twenty-seventh session: 120 -> 180 s, seeds
+                                     # with a 150-165 s plateau 45-58 -> 99.5-100 % detected, false
+                                     # alarms +0.1-0.3 points on 2 passes; for the pointers' "on" mode
+                                     # 180 s cost orsted seed 17 0.79 -> 1.73 deg)
 
     def __post_init__(self) -> None:
         for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit",
@@ -136,7 +143,7 @@ class DetectorOptions:
             raise ValueError(f"release_min_samples must be an integer >= 1, got {self.release_min_samples!r}")
         if self.backward_test_s < 0:
             raise ValueError(f"backward_test_s must be >= 0 (0: off), got {self.backward_test_s}")
-        for name in ("step_window_s", "step_group_gap_s"):
+        for name in ("step_window_s", "step_group_gap_s", "step_report_group_gap_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.sigma1_nT <= self.sigma0_nT:

@@ -2155,7 +2155,8 @@ def _second_pass_flags(t, z, bref, use, fw, sm, noise_nT, options, detector, zon
                            / n_side)
         lim = max(detector.step_threshold_nT, 8.0 * s_step)
         report_only = _step_edges_report_only(detector, kind)
-        steps = _detect.step_crossings(t, step, zone, lim, detector.step_group_gap_s,
+        steps = _detect.step_crossings(t, step, zone, lim,
+                                       detector.step_report_group_gap_s if report_only else detector.step_group_gap_s,
                                        peak_margin_s=detector.dilate_s if report_only else None,
                                        peak_radius_s=1.25 * detector.step_window_s) & use
         if report_only:
