@@ -698,3 +698,15 @@ def test_spin_axis_offset_fit_needs_samples():
     w = np.zeros(t_ns.size)
     w[:5] = 1.0
     assert spin_axis_offset_fit(t_ns, b_spin, axis, bref, w, 20.0, 300.0) is None
+
+
+def test_spin_axis_offset_fit_says_which_input_has_the_wrong_shape():
+    from recon.calibrate import spin_axis_offset_fit
+
+    t_ns, b_spin, axis, bref = _spin_axis_case(5, 0.0, (0.0, 0.0), 180.0)
+    with pytest.raises(InputError, match=r"axis_gcrs must have shape \(14400, 3\)"):
+        spin_axis_offset_fit(t_ns, b_spin, axis[:, :2], bref, np.ones(t_ns.size), 20.0, 300.0)
+    with pytest.raises(InputError, match="weights"):
+        spin_axis_offset_fit(t_ns, b_spin, axis, bref, np.ones(3), 20.0, 300.0)
+    with pytest.raises(InputError, match="ref_tau_s"):
+        spin_axis_offset_fit(t_ns, b_spin, axis, bref, np.ones(t_ns.size), 20.0, 0.0)

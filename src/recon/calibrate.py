@@ -1304,10 +1304,21 @@ def spin_axis_offset_fit(t_ns: np.ndarray, b_spin_nT: np.ndarray, axis_gcrs: np.
     field-error states), because the fit absorbs the slow part of that error (it is what biases
     ``d``) and the residual alone would not show it.  None with fewer than 10 weighted samples or a
     singular design."""
+    y_in = np.asarray(b_spin_nT, float)
+    n = y_in.shape[0] if y_in.ndim == 1 else -1
+    for name, arr, shape in (("b_spin_nT", y_in, (n,)), ("axis_gcrs", axis_gcrs, (n, 3)),
+                             ("b_ref_gcrs_nT", b_ref_gcrs_nT, (n, 3)), ("weights", weights, (n,)),
+                             ("t_ns", t_ns, (n,))):
+        if n < 0 or np.shape(arr) != shape:
+            raise InputError(f"spin_axis_offset_fit: {name} must have shape {shape if n >= 0 else '(N,)'}, "
+                             f"got {np.shape(arr)}")
+    if not (ref_sigma_nT >= 0 and ref_tau_s > 0):
+        raise InputError(f"spin_axis_offset_fit: ref_sigma_nT = {ref_sigma_nT} must be >= 0 and ref_tau_s = "
+                         f"{ref_tau_s} > 0")
     t_s = (np.asarray(t_ns, np.int64) - int(np.asarray(t_ns)[0])) * 1e-9
     a = np.asarray(axis_gcrs, float)
     bref = np.asarray(b_ref_gcrs_nT, float)
-    y0 = np.asarray(b_spin_nT, float) - np.einsum("ij,ij->i", bref, a)
+    y0 = y_in - np.einsum("ij,ij->i", bref, a)
     w0 = np.asarray(weights, float) * np.all(np.isfinite(bref), axis=1) * np.isfinite(y0) \
         * np.all(np.isfinite(a), axis=1)
     sel = w0 > 0
