@@ -1100,6 +1100,15 @@ def _backward_case(run_s=(400.0, 500.0), quiet_after_s=None, rate_hz=4.0, durati
     return t, t_s, np.ones(t.size, bool), flagged, runs
 
 
+def _recording_backward(t_s, current_end_s, calls):
+    """A stand-in for the backward detection run: records ``(k, lo)`` and raises its alarm over
+    ``lo..`` the current's end at ``current_end_s``."""
+    def backward(k, lo):
+        calls.append((k, lo))
+        return t_s[lo:k + 1] <= current_end_s
+    return backward
+
+
 def test_backward_quiet_takes_the_run_after_the_backward_alarm():
     """A backward detection run from the quiet data after an alarm: the alarm's samples after the
     backward run's latest alarm (the current's end seen from after it, plus ``dilate_s``) are quiet,
@@ -1107,13 +1116,8 @@ def test_backward_quiet_takes_the_run_after_the_backward_alarm():
     reaches ``backward_test_s`` back."""
     t, t_s, use, flagged, runs = _backward_case()
     det = DetectorOptions()
-    calls = []
-
-    def backward(k, lo):  # the current ended at 440 s: the backward run's alarm covers lo..440 s
-        calls.append((k, lo))
-        return t_s[lo:k + 1] <= 440.0
-
-    quiet = mekf._backward_quiet(t, use, flagged, runs, backward, det)
+    calls = []  # the current ended at 440 s: the backward run's alarm covers lo..440 s
+    quiet = mekf._backward_quiet(t, use, flagged, runs, _recording_backward(t_s, 440.0, calls), det)
     (k, lo), = calls
     assert flagged[k - 1] and not flagged[k] and t_s[k] == pytest.approx(505.25)  # first sample after the flags
     assert t_s[lo] == pytest.approx(t_s[k] - det.backward_test_s, abs=0.25)
@@ -1143,11 +1147,7 @@ def test_backward_quiet_tests_a_long_alarm_with_short_re_trips_after_it_as_one()
     runs = runs | ((t_s >= 503.3) & (t_s <= 505.0)) | ((t_s >= 510.3) & (t_s <= 512.0))
     flagged = mekf._detect.dilate(t, runs, 5.0)
     calls = []
-
-    def backward(k, lo):
-        calls.append((k, lo))
-        return t_s[lo:k + 1] <= 440.0
-
+    backward = _recording_backward(t_s, 440.0, calls)
     det = DetectorOptions()
     quiet = mekf._backward_quiet(t, use, flagged, runs, backward, det)
     (k, lo), = calls
@@ -1174,13 +1174,8 @@ def test_backward_quiet_reaches_back_over_an_alarm_longer_than_backward_test_s()
     reported disturbed: 1100 s of false alarms)."""
     t, t_s, use, flagged, runs = _backward_case(run_s=(400.0, 1800.0), duration_s=2400.0)
     calls = []
-
-    def backward(k, lo):
-        calls.append((k, lo))
-        return t_s[lo:k + 1] <= 1000.0
-
     det = DetectorOptions()
-    quiet = mekf._backward_quiet(t, use, flagged, runs, backward, det)
+    quiet = mekf._backward_quiet(t, use, flagged, runs, _recording_backward(t_s, 1000.0, calls), det)
     (k, lo), = calls
     assert t_s[lo] == pytest.approx(400.0 - det.dilate_s, abs=0.25)
     np.testing.assert_array_equal(quiet, runs & (t_s > 1000.0 + det.dilate_s))
