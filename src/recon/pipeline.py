@@ -1098,13 +1098,13 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
     if (merged is not scalar or iterate) and est.converged_ns is not None:
         # re-estimate with the refined calibration (or, with [estimator] second_iteration, the same
         # one), starting from the converged state (the disturbance flags of the first estimate are
-        # kept: a calibration change of a fraction of a sigma does not move field-aligned currents)
+        # kept: a calibration change of a fraction of a sigma does not move field-aligned currents;
+        # one the test would see, well above its H0 sigma, re-runs the detection)
         what = "refined calibration" if merged is not scalar else "second iteration (same calibration)"
         k0 = est.start_index  # where the first estimate started (a quiet start inside the pass)
-        # a calibration change the test would see (well above its H0 sigma) re-runs the detection too
-        change = _rms(np.linalg.norm(body_field(inp, merged) - body_field(inp, scalar), axis=1)[inp.usable])
-        redetect = merged is not scalar and change > _options(CalibrationOptions, inp.mission,
-                                                               "calibration").redetect_change_nT
+        change = 0.0 if merged is scalar else \
+            _rms(np.linalg.norm(body_field(inp, merged) - body_field(inp, scalar), axis=1)[inp.usable])
+        redetect = change > _options(CalibrationOptions, inp.mission, "calibration").redetect_change_nT
         if redetect:
             log.info("the refined calibration moves the body field by %.1f nT RMS: re-estimating with its own "
                      "detection", change)
