@@ -293,6 +293,17 @@ def test_freja_current_plateau_between_distant_sheet_edges_is_reported(tmp_path)
     assert r["detected"] >= 0.95 and r["false_alarm"] <= 0.02, r
 
 
+def test_freja_alarm_of_the_second_iteration_after_a_crossing_is_found_quiet(tmp_path):
+    """freja seed 8, 1800 s at 8 Hz: the first estimate's test ends with the current (1095 s); its
+    second iteration, a re-estimate on those flags from the smoothed start, trips again on the
+    quiet data from 1100 to 1157 s.  That alarm is tested backward from the quiet data after it, as
+    the first estimate's are: measured 2026-12-24, 5.6 -> 1.1 % of the quiet samples flagged, every
+    > 50 nT sample flagged, the attitude unchanged (0.109 deg)."""
+    sc = _run_scenario(tmp_path, "freja", 8, duration_s=1800.0, rate_hz=8.0)
+    r = detection_rates(sc.att["disturbed"], sc.truth["fac_nT"])
+    assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.99, r
+
+
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):
     """freja seed 4, 1800 s at 8 Hz from 2024-12-21T12:00Z: 625 s after an eclipse exit a current
     rises 20 -> 215 nT in 20 s.  With the spin-axis inertia itself random-walking after the exit

@@ -2720,14 +2720,16 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         return np.concatenate([[False], trans_cum[ix[:-1]] - trans_cum[ix[1:]] > 0])
 
     def segment(idx, use_mask, zz, det, q_0, w_0, P_0, par_0=None, second=True, flags=None, out=None,
-                smooth=True, released=None):
+                smooth=True, released=None, retest=False):
         """Forward filter + smoother (+ detection second pass) over the samples ``idx`` (in
         increasing time, or decreasing: then time runs backward and the rates change sign).
         ``out``: ``(P_pred, P_filt, phi, P_smoothed)`` (idx.size, n, n) arrays the runs write
         into (the second pass overwrites the first's).  ``smooth=False``: the forward filter
         only (smoothed None, no second pass).  Returns ``(forward, smoothed, flags (idx.size,)
         int8)``: 0, FLAG_DISTURBED (flagged in the re-run) or FLAG_QUIET (found quiet by the
-        second pass's backward test: processed as the re-run decides, not reported disturbed)."""
+        second pass's backward test: processed as the re-run decides, not reported disturbed).
+        ``retest`` (with ``flags`` and no second pass: a re-estimate on an earlier estimate's flags):
+        its own alarms outside ``flags`` are tested backward the same way (FLAG_QUIET where quiet)."""
         tt = t[idx] if idx[-1] >= idx[0] else 2 * t[idx[0]] - t[idx]
         arrs = (tt, zz[idx], bref[idx], r[idx], ecl[idx])
         kw_idx = samples_kw(idx)
@@ -2789,6 +2791,16 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                 runs2 = _detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & open_end
                 q2 = _backward_quiet(tt, u0, flg, runs2, backward, det) & u0 & ~fw.used
                 fl[q2 & ((fl == 0) | (fl == FLAG_REPORTED))] = FLAG_QUIET
+        elif (retest and smooth and flags is not None and det.enabled and _release_on(det, kind)
+              and det.backward_test_s > 0):
+            # a re-estimate on an earlier estimate's flags starts elsewhere and can trip on the quiet
+            # data after a crossing the earlier one passed (freja 1800 s seed 8: its second iteration
+            # tripped 1100-1157 s, after the current ended at 1095 s, 5.6 % of the quiet samples)
+            f0 = np.asarray(flags[idx], bool)
+            runs_new = _detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & ~f0
+            if runs_new.any():
+                qn = _backward_quiet(tt, u0, f0, runs_new, backward, det) & u0 & ~fw.used
+                fl[qn] = FLAG_QUIET
         return fw, sm, fl
 
     scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
@@ -2800,7 +2812,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         return b
 
     def solve(hyp, use_mask=use, zz=z, det=detector, second=True, flags=None, step=1, joined=True, reuse=None,
-              score_only=False, released=None):
+              score_only=False, released=None, retest=False):
         """The whole pass from hypothesis ``hyp`` (at ``t[ks]``): forward from ``ks`` to the end;
         when ``ks > 0``, then from the smoothed state at ``ks`` backward in time to the start.
         ``step > 1`` keeps every step-th sample only (consider runs); returns the kept indices too.
@@ -2821,7 +2833,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             spare[0] = None
         fw, sm, fl = segment(i_f, use_mask, zz, det, hyp.q_gcrs_from_body, hyp.w_body_rad_s,
                              _hypothesis_P0(hyp, lay, inr, a0, r0, options, walk0), second=second, flags=flags,
-                             released=released,
+                             released=released, retest=retest,
                              out=tuple(a[nb:] for a in whole) if whole is not None
                              else (None if reuse is None else scratch(reuse, "f", i_f.size)),
                              smooth=joined or not score_only)
@@ -2830,7 +2842,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         if ks == 0:
             return (fw, sm, fl, i_f) if joined else (fw, sm.q_gcrs_from_body, None, i_f)
         fb, sb, flb = segment(i_b, use_mask, zz, det, *reversed_start(sm, 0), second=second, flags=flags,
-                              released=released,
+                              released=released, retest=retest,
                               out=_pass_buffers(i_b.size, lay.n) if joined
                               else (None if reuse is None else scratch(reuse, "b", i_b.size)))
         kept = np.concatenate([i_b[1:][::-1], i_f])
@@ -2876,8 +2888,9 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             # (the samples its second pass released are released again: untested, they would trip
             # the test after a long crossing as in the first run)
             rel = None if release is None or not _release_on(detector, kind) else (np.asarray(release, bool) & use & ~excl)
-            fw, sm, _, _ = solve(hyp, use, second=False, flags=excl, released=rel)
+            fw, sm, fl_new, _ = solve(hyp, use, second=False, flags=excl, released=rel, retest=True)
             codes = excl.astype(np.int8)
+            codes[(np.asarray(fl_new) == FLAG_QUIET) & ~excl] = FLAG_QUIET
             if quiet_flagged is not None:
                 codes[np.asarray(quiet_flagged, bool) & use] = FLAG_QUIET
             if reported is not None:
