@@ -2753,13 +2753,22 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         rel = None if released is None else released[idx]
         fw, sm = once(u0, None if flags is None else flags[idx], rel)
         fl = np.zeros(idx.size, np.int8)
+        test_back = det.enabled and _release_on(det, kind) and det.backward_test_s > 0
+
+        def found_quiet(among, flg_):
+            # the alarms of the current run ``fw`` among ``among``, tested backward from the quiet data
+            # after them (``backward`` starts from the current run's smoothed state)
+            runs_ = _detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & among
+            if not runs_.any():
+                return runs_
+            return _backward_quiet(tt, u0, flg_, runs_, backward, det) & u0 & ~fw.used
+
         if smooth and second and det.enabled and det.second_pass:
             flg, rel, qh, rep = _second_pass_flags(tt, zz[idx], bref[idx], u0, fw, sm, noise_nT, options, det,
                                                    zone=None if zone_all is None else zone_all[idx],
                                                    r_scale=rs_all[idx], rate_hz=rate_in, kind=kind,
                                                    backward=backward)
-            retest = _release_on(det, kind) and det.backward_test_s > 0
-            if retest:
+            if test_back:
                 # the first run's alarm that lasts to the segment's end: no quiet data after it to test from
                 cus1 = _detect.extend_to_change_points(fw.cusum_g, fw.tripped)
                 open_end = np.zeros(idx.size, bool)
@@ -2770,37 +2779,27 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             fl[qh] = FLAG_QUIET  # found quiet by the backward test: processed as above, not reported disturbed
             # inside sheet edges (report only): reported disturbed however the re-run processed them
             fl[rep & (fl == 0)] = FLAG_REPORTED
-            if retest:
+            if test_back:
                 # the re-run's own alarms where the first run had none and flagged nothing, tested the
                 # same way: the re-run bridges the crossing on the flags, its state after it differs from
                 # the first run's and can trip on the quiet data there (freja 1800 s from
                 # 2024-12-21T06Z seed 9: the first run's alarm ended at the current's end, 1433 s, the
                 # re-run's lasted to 1609 s across an eclipse exit; 17.3 -> 0.7 % of the quiet samples
                 # flagged, the attitude unchanged; no other Monte Carlo pass changes)
-                runs3 = (_detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & ~cus1 & ~flg
-                         & ~open_end)
-                if runs3.any():
-                    q3 = _backward_quiet(tt, u0, flg, runs3, backward, det) & u0 & ~fw.used
-                    fl[q3 & ((fl == 0) | (fl == FLAG_REPORTED))] = FLAG_QUIET
-            if retest and open_end.any():
+                q3 = found_quiet(~cus1 & ~flg & ~open_end, flg)
+                fl[q3 & ((fl == 0) | (fl == FLAG_REPORTED))] = FLAG_QUIET
                 # where the first run's alarm lasted to the segment's end (no anchor for its test), the
-                # re-run's alarms there, tested backward from the quiet data after them (backward()
-                # starts from the re-run's smoothed state now; freja 1800 s seed 9 at 32 Hz: the re-run
-                # stayed tripped 280 s after the current; every alarm of the re-run tested so lost
-                # 1800 s seed 4 at 8 Hz 10 % of its current samples, the backward run absorbing the end)
-                runs2 = _detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & open_end
-                q2 = _backward_quiet(tt, u0, flg, runs2, backward, det) & u0 & ~fw.used
+                # re-run's alarms there (freja 1800 s seed 9 at 32 Hz: the re-run stayed tripped 280 s
+                # after the current; every alarm of the re-run tested so lost 1800 s seed 4 at 8 Hz 10 %
+                # of its current samples, the backward run absorbing the end)
+                q2 = found_quiet(open_end, flg)
                 fl[q2 & ((fl == 0) | (fl == FLAG_REPORTED))] = FLAG_QUIET
-        elif (retest and smooth and flags is not None and det.enabled and _release_on(det, kind)
-              and det.backward_test_s > 0):
+        elif retest and smooth and flags is not None and test_back:
             # a re-estimate on an earlier estimate's flags starts elsewhere and can trip on the quiet
             # data after a crossing the earlier one passed (freja 1800 s seed 8: its second iteration
             # tripped 1100-1157 s, after the current ended at 1095 s, 5.6 % of the quiet samples)
             f0 = np.asarray(flags[idx], bool)
-            runs_new = _detect.extend_to_change_points(fw.cusum_g, fw.tripped) & ~fw.used & ~f0
-            if runs_new.any():
-                qn = _backward_quiet(tt, u0, f0, runs_new, backward, det) & u0 & ~fw.used
-                fl[qn] = FLAG_QUIET
+            fl[found_quiet(~f0, f0)] = FLAG_QUIET
         return fw, sm, fl
 
     scratch_bufs: dict = {}  # (key, part) -> (N, n, n) arrays the consider runs reuse
