@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import dataclasses
 import json
+import types
 import logging
 import math
 import os
@@ -718,6 +719,50 @@ def test_external_field_modes_are_the_fitted_ring_currents_sigma_along_the_dipol
     np.testing.assert_allclose(modes[0], added * (5.0 / -30.0), atol=1e-9)  # nT
     np.testing.assert_allclose(np.linalg.norm(modes[0], axis=1), 5.0, rtol=1e-12)
     assert pipeline.external_field_modes_gcrs(inp, _with_ring(scalar, -30.0, False)) is None
+
+
+@pytest.mark.parametrize("shift_s, sigma_s, observable, kept", [
+    (0.10, 0.20, True, True),    # determined to time_shift_max_sigma_s = 0.25 s
+    (0.50, 0.30, True, False),   # 1.7 sigma at a 0.30 s sigma: left out
+    (2.04, 0.29, True, True),    # orsted 2 orbits, element set 10 km off along track: 7 sigma
+    (3.00, 0.60, True, False),   # 5 sigma, but the sigma above time_shift_max_sigma_significant_s = 0.5 s
+    (0.10, 0.20, False, False),  # not observable
+])
+def test_reference_time_shift_kept_where_determined_or_significant(shift_s, sigma_s, observable, kept):
+    """The scalar fit's time shift of the reference is kept where the pass determines it to
+    0.25 s, or where it is at least 4 sigma from zero at a sigma under 0.5 s (defaults)."""
+    import recon.pipeline as pipeline
+    from recon.calibrate import CalibrationOptions
+
+    extra = {"external_field_nT": {pipeline.TIME_SHIFT: shift_s},
+             "external_field_sigma_nT": {pipeline.TIME_SHIFT: sigma_s},
+             "external_field_observable": {pipeline.TIME_SHIFT: observable}}
+    cal = types.SimpleNamespace(extra=extra)
+    assert pipeline._time_shift_determined(cal, CalibrationOptions()) is kept
+
+
+def test_external_field_modes_include_the_kept_time_shift(good):
+    """A kept time shift's covariance pattern is its sigma times the reference's rate along the
+    orbit: 0.3 x what a 1 s shift adds, and of the size of a numerical time derivative of the
+    reference (np.gradient on the ITRS samples, rotated to GCRS) to 1 %."""
+    import recon.pipeline as pipeline
+    from recon.frames import apply
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    scalar = pipeline.calibrate_stage(inp)
+    extra = {**scalar.extra, "external_field_nT": {pipeline.TIME_SHIFT: 1.0},
+             "external_field_sigma_nT": {pipeline.TIME_SHIFT: 0.3},
+             "external_field_observable": {pipeline.TIME_SHIFT: True}}
+    cal = dataclasses.replace(scalar, extra=extra)
+    modes = pipeline.external_field_modes_gcrs(inp, cal)
+    assert modes.shape == (1, inp.t_ns.size, 3)
+    added = pipeline.with_external_field(inp, cal).b_ref_gcrs_nT - inp.b_ref_gcrs_nT  # a 1 s shift
+    np.testing.assert_allclose(modes[0], 0.3 * added, atol=1e-9)  # nT
+    t_s = (inp.t_ns - inp.t_ns[0]) * 1e-9
+    rate = apply(inp.itrs_to_gcrs(), np.gradient(inp.b_ref_itrs_nT, t_s, axis=0))  # nT/s
+    inner = slice(1, -1)
+    np.testing.assert_allclose(np.linalg.norm(modes[0][inner], axis=1), 0.3 * np.linalg.norm(rate[inner], axis=1),
+                               rtol=0.01)
 
 
 @pytest.mark.parametrize("section", ["external_field = false", "internal_error_nmax = 0",

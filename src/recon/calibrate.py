@@ -112,6 +112,10 @@ class CalibrationOptions:
                                         # with the reference model's error in it (internal_error_*): orsted's 4
                                         # orbits 0.19-0.21 s (0.10-0.13 s without), cubesat 1 h 0.35 s (0.20 s;
                                         # 0.098 -> 0.104 deg with the shift applied)
+    time_shift_significance: float = 4.0  # ... or where it is this many sigmas from zero, its sigma under
+    time_shift_max_sigma_significant_s: float = 0.5  # this (an element set 10 km off along track on orsted's
+                                        # 2 orbits: +2.04 +- 0.29 s; ignored, 1.49 deg at 75.6 % within 3
+                                        # sigma; applied, 0.95 deg at 100 %)
     external_field: bool = True         # fit a uniform field along the dipole axis (ring current), CLI
     hold_unobservable_external: bool = True  # refit with an unobservable external-field term held at 0 nT
     internal_error_nmax: int = 9        # the reference model's own error (IGRF's Gauss coefficients of degrees

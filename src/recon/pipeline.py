@@ -337,7 +337,8 @@ def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray |
     """(K, N, 3) nT, GCRS: 1-sigma patterns of the error of the external field
     :func:`with_external_field` added to the reference, one per term it added (``sigma_k f_k(t)
     m_hat``, the calibration's marginal sigma of each term), for the estimate's covariance; None
-    when it added none.  The reference's time shift is not included."""
+    when it added none; and the time shift's when one was kept (``sigma_dt dB_ref/dt``: a shift
+    kept at a 0.3-0.5 s sigma leaves 3-20 nT of reference error along the track)."""
     coef = _added_external_terms(inp, cal)
     if coef is None:
         return None
@@ -348,7 +349,24 @@ def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray |
     rot = inp.itrs_to_gcrs()
     modes = [float(sig[n]) * f[:, i][:, None] * apply(rot, np.broadcast_to(m_hat, (t.size, 3)))
              for i, n in enumerate(names) if n in coef and np.isfinite(float(sig.get(n, np.nan)))]
+    if TIME_SHIFT in coef and np.isfinite(float(sig.get(TIME_SHIFT, np.nan))):
+        # the shift's own error: the field where the spacecraft is sigma_dt further along the track
+        modes.append(float(sig[TIME_SHIFT]) * apply(rot, _rate_along_orbit(t, inp.b_ref_itrs_nT)))
     return np.stack(modes) if modes else None
+
+
+def _time_shift_determined(cal: Calibration, opt: CalibrationOptions) -> bool:
+    """Whether the scalar fit's time shift of the reference (s) is kept: observable, and either
+    determined to ``time_shift_max_sigma_s`` or ``time_shift_significance`` sigmas from zero with a
+    sigma under ``time_shift_max_sigma_significant_s``.  A significant shift left out costs more
+    than its sigma does applied: an element set 10 km off along track on orsted's 2 orbits fits
+    +2.04 +- 0.29 s; without it 1.49 deg RMS at 75.6 % within 3 sigma, with it 0.95 deg at 100 %.
+    The applied shift's sigma enters the covariance (:func:`external_field_modes_gcrs`)."""
+    if not cal.extra["external_field_observable"][TIME_SHIFT]:
+        return False
+    dt, sig = float(cal.extra["external_field_nT"][TIME_SHIFT]), float(cal.extra["external_field_sigma_nT"][TIME_SHIFT])
+    return bool(sig <= opt.time_shift_max_sigma_s
+                or (sig <= opt.time_shift_max_sigma_significant_s and abs(dt) >= opt.time_shift_significance * sig))
 
 
 def calibrate_stage(inp: PassInputs) -> Calibration:
@@ -391,17 +409,16 @@ def calibrate_stage(inp: PassInputs) -> Calibration:
         ext.update(internal=cols, internal_prior_sigma=sig_i)
     cal = calibrate_scalar(tm.mag_raw[idx], np.linalg.norm(b, axis=1), w, inp.mission.magnetometer, opt,
                            t_ns=t, temperature_C=temp, **ext)
-    if TIME_SHIFT in ext.get("nuisance_names", ()) and (
-            not cal.extra["external_field_observable"][TIME_SHIFT]
-            or cal.extra["external_field_sigma_nT"][TIME_SHIFT] > opt.time_shift_max_sigma_s):
+    if TIME_SHIFT in ext.get("nuisance_names", ()) and not _time_shift_determined(cal, opt):
         # a short arc does not determine the shift: fit without it rather than hold it (held, its
         # 2 s prior would widen the gain and offset sigmas by tens of nT-equivalent; applied at a
         # 0.8 s sigma it took up the ring current: freja 1800 s seed 2, +1.3 s for a 1.7 km
         # element-set error, spin axis 0.023 -> 0.18 deg)
-        log.info("calibration: the reference's time shift is not determined on this pass (%+.2f +- %.2f s, above "
-                 "[calibration] time_shift_max_sigma_s = %g s); fitted without it",
+        log.info("calibration: the reference's time shift is not determined on this pass (%+.2f +- %.2f s: its "
+                 "sigma above [calibration] time_shift_max_sigma_s = %g s, and not %g sigma from zero with a sigma "
+                 "under time_shift_max_sigma_significant_s = %g s); fitted without it",
                  cal.extra["external_field_nT"][TIME_SHIFT], cal.extra["external_field_sigma_nT"][TIME_SHIFT],
-                 opt.time_shift_max_sigma_s)
+                 opt.time_shift_max_sigma_s, opt.time_shift_significance, opt.time_shift_max_sigma_significant_s)
         ext = dict(ext, nuisance=ext["nuisance"][:, :-1], nuisance_names=ext["nuisance_names"][:-1],
                    nuisance_prior_sigma=ext["nuisance_prior_sigma"][:-1])
         cal = calibrate_scalar(tm.mag_raw[idx], np.linalg.norm(b, axis=1), w, inp.mission.magnetometer, opt,
