@@ -106,13 +106,15 @@ def test_reference_time_shift_matches_the_element_set_error(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_significant_time_shift_is_kept_on_two_orbits_and_the_attitude_stays_honest(tmp_path):
-    """orsted seed 1, 2 orbits, the user's element set ~10 km off along track (truth.json's
-    ``truth_tle``): the scalar fit's shift is not determined to 0.25 s (~0.29 s) but is many sigma
-    from zero, so it is kept (``time_shift_significance``), it agrees with the along-track offset
-    between the true and the given element sets (SGP4 on both), and the attitude is within the
-    reported 3 sigma on every axis for >= 95 % of the samples (75.6 % with the shift left out,
-    2026-12-25)."""
+@pytest.mark.parametrize("scenario, duration_s", [("orsted", 11900.0), ("cubesat", 3600.0)])
+def test_a_significant_time_shift_is_kept_and_the_attitude_stays_honest(tmp_path, scenario, duration_s):
+    """Seed 1, the user's element set ~10 km off along track (truth.json's ``truth_tle``), on
+    orsted's 2 orbits and the cubesat's 0.6 orbit: the scalar fit's shift is not determined to
+    0.25 s but is many sigma from zero, so it is kept (``time_shift_significance``,
+    ``time_shift_min_orbits = 0.5``), it agrees with the along-track offset between the true and the
+    given element sets (SGP4 on both), and the attitude is within the reported 3 sigma on every
+    axis for >= 95 % of the samples (with the shift left out, 2026-12-25: orsted 75.6 %, the
+    cubesat's gyro-aided estimate 26.4 %)."""
     import json
 
     import pyarrow.parquet as pq
@@ -124,10 +126,10 @@ def test_a_significant_time_shift_is_kept_on_two_orbits_and_the_attitude_stays_h
     from recon.sim.scenarios import get
     from recon.validation import attitude_error_body_deg
 
-    sc = get("orsted")
+    sc = get(scenario)
     sc = dataclasses.replace(sc, orbit=dataclasses.replace(sc.orbit, tle_along_track_km=10.0, tle_cross_track_km=5.0))
-    d = tmp_path / "orsted"
-    write_simulation(simulate(sc, seed=1, duration_s=11900.0), d)
+    d = tmp_path / scenario
+    write_simulation(simulate(sc, seed=1, duration_s=duration_s), d)
     res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
     cal = json.loads(res.calibration_path.read_text())
     shift = cal["external_field_nT"][pipeline.TIME_SHIFT]
@@ -137,7 +139,7 @@ def test_a_significant_time_shift_is_kept_on_two_orbits_and_the_attitude_stays_h
     given, true = orbit_gcrs(inp.elements, t), orbit_gcrs(read_elements(json.loads((d / "truth.json").read_text())["truth_tle"]), t)
     v = given.v_gcrs_km_s
     dt_true = float(np.mean(np.einsum("ij,ij->i", true.r_gcrs_km - given.r_gcrs_km, v) / np.einsum("ij,ij->i", v, v)))
-    assert 0.25 < sigma < 0.5 and abs(shift) > 4 * sigma, (shift, sigma)  # s: the case this rule is for
+    assert 0.25 < sigma < 0.5 and abs(shift) > 4 * sigma, (shift, sigma)  # s: the case the rule is for
     assert abs(shift - dt_true) < 3 * sigma + 0.1, (shift, sigma, dt_true)  # s; 0.1 s for the cross-track part
     a = pq.read_table(res.attitude_path).to_pandas()
     truth = pq.read_table(d / "truth.parquet").to_pandas()

@@ -105,9 +105,10 @@ class CalibrationOptions:
     reference_time_shift: bool = True   # also fit a time shift of the reference along the orbit (an element
                                         # set's along-track error, a time-tag offset): |B| changes 10-40 nT/s
     prior_time_shift_s: float = 2.0     # its prior 1-sigma (s; 2 s ~ 15 km along track)
-    time_shift_min_orbits: float = 1.0  # ... fitted on passes spanning at least this many orbits (shorter ones
-                                        # never determined it to 0.15 s: freja 30 min 0.6-0.8 s, cubesat 1 h
-                                        # 0.20 s; the extra fit cost freja 1800 s at 16 Hz 1.5 s)
+    time_shift_min_orbits: float = 0.5  # ... fitted on passes spanning at least this many orbits (freja 30 min
+                                        # never determines it: 0.6-0.8 s; cubesat 1 h and tumble 1.5 h with an
+                                        # element set 10 km off do, to 4 sigma: within 3 sigma 26 -> 96 %,
+                                        # 40 -> 100 %, 94 -> 100 %; the extra fit costs freja 90 min 0.8 s)
     time_shift_max_sigma_s: float = 0.25  # ... kept only where the pass determines it this well (~2 km), its sigma
                                         # with the reference model's error in it (internal_error_*): orsted's 4
                                         # orbits 0.19-0.21 s (0.10-0.13 s without), cubesat 1 h 0.35 s (0.20 s;
