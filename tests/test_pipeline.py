@@ -765,6 +765,30 @@ def test_external_field_modes_include_the_kept_time_shift(good):
                                rtol=0.01)
 
 
+def test_external_field_modes_include_a_measured_time_shift_left_out(good, tmp_path):
+    """A time shift the scalar fit measured but did not keep (``time_shift_left_out_s``: estimate
+    1.2 s, sigma 0.5 s) enters the covariance as a pattern of hypot(1.2, 0.5) = 1.3 times what a
+    1 s shift of the reference adds, also where no external term was added to the reference."""
+    import recon.pipeline as pipeline
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    scalar = pipeline.calibrate_stage(inp)
+    one_s = {**scalar.extra, "external_field_nT": {pipeline.TIME_SHIFT: 1.0},
+             "external_field_sigma_nT": {pipeline.TIME_SHIFT: 0.3},
+             "external_field_observable": {pipeline.TIME_SHIFT: True}}
+    added = pipeline.with_external_field(inp, dataclasses.replace(scalar, extra=one_s)).b_ref_gcrs_nT - inp.b_ref_gcrs_nT
+    left = {**scalar.extra, "external_field_nT": {}, "external_field_sigma_nT": {}, "external_field_observable": {},
+            "time_shift_left_out_s": [1.2, 0.5]}
+    modes = pipeline.external_field_modes_gcrs(inp, dataclasses.replace(scalar, extra=left))
+    assert modes.shape == (1, inp.t_ns.size, 3)
+    np.testing.assert_allclose(modes[0], 1.3 * added, atol=1e-9)  # nT
+    # a calibration.json round trip keeps it (recon estimate's covariance is recon run's)
+    path = tmp_path / "calibration.json"
+    cal = dataclasses.replace(scalar, extra=left)
+    path.write_text(json.dumps({k: v for k, v in cal.to_dict().items() if k != "covariance"}, default=float))
+    np.testing.assert_allclose(pipeline.external_field_modes_gcrs(inp, pipeline.load_calibration(path)), modes, atol=0)
+
+
 @pytest.mark.parametrize("section", ["external_field = false", "internal_error_nmax = 0",
                                      "external_field = false\ninternal_error_nmax = 0"])
 def test_calibration_stage_runs_with_either_reference_error_term_off(good, tmp_path, section):

@@ -334,24 +334,32 @@ def with_external_field(inp: PassInputs, cal: Calibration) -> PassInputs:
 
 
 def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray | None:
-    """(K, N, 3) nT, GCRS: 1-sigma patterns of the error of the external field
-    :func:`with_external_field` added to the reference, one per term it added (``sigma_k f_k(t)
-    m_hat``, the calibration's marginal sigma of each term), for the estimate's covariance; None
-    when it added none; and the time shift's when one was kept (``sigma_dt dB_ref/dt``: a shift
-    kept at a 0.3-0.5 s sigma leaves 3-20 nT of reference error along the track)."""
+    """(K, N, 3) nT, GCRS: 1-sigma patterns of the error of the reference's fitted parts, for the
+    estimate's covariance: one per external-field term :func:`with_external_field` added
+    (``sigma_k f_k(t) m_hat``, the calibration's marginal sigma of each term); the time shift's
+    when one was kept (``sigma_dt dB_ref/dt``: kept at a 0.3-0.5 s sigma it leaves 3-20 nT of
+    reference error along the track); and one measured but left out
+    (``extra["time_shift_left_out_s"]``: ``hypot(estimate, sigma) dB_ref/dt``; freja 90 min with
+    the element set 10 km off, +1.83 +- 0.65 s: 80.8 -> 100 % within 3 sigma).  None when there
+    is none of these."""
     coef = _added_external_terms(inp, cal)
-    if coef is None:
-        return None
-    sig = (cal.extra or {}).get("external_field_sigma_nT") or {}
     t = inp.t_ns
-    t_ok = t[inp.usable]
-    m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
     rot = inp.itrs_to_gcrs()
-    modes = [float(sig[n]) * f[:, i][:, None] * apply(rot, np.broadcast_to(m_hat, (t.size, 3)))
-             for i, n in enumerate(names) if n in coef and np.isfinite(float(sig.get(n, np.nan)))]
-    if TIME_SHIFT in coef and np.isfinite(float(sig.get(TIME_SHIFT, np.nan))):
-        # the shift's own error: the field where the spacecraft is sigma_dt further along the track
-        modes.append(float(sig[TIME_SHIFT]) * apply(rot, _rate_along_orbit(t, inp.b_ref_itrs_nT)))
+    modes = []
+    if coef is not None:
+        sig = (cal.extra or {}).get("external_field_sigma_nT") or {}
+        t_ok = t[inp.usable]
+        m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
+        modes = [float(sig[n]) * f[:, i][:, None] * apply(rot, np.broadcast_to(m_hat, (t.size, 3)))
+                 for i, n in enumerate(names) if n in coef and np.isfinite(float(sig.get(n, np.nan)))]
+        if TIME_SHIFT in coef and np.isfinite(float(sig.get(TIME_SHIFT, np.nan))):
+            # the shift's own error: the field where the spacecraft is sigma_dt further along the track
+            modes.append(float(sig[TIME_SHIFT]) * apply(rot, _rate_along_orbit(t, inp.b_ref_itrs_nT)))
+    left = (cal.extra or {}).get("time_shift_left_out_s")
+    if left is not None:
+        # a shift the fit found but did not determine well enough to apply: the reference is off
+        # by about it along the track (its estimate and sigma in quadrature)
+        modes.append(math.hypot(*map(float, left)) * apply(rot, _rate_along_orbit(t, inp.b_ref_itrs_nT)))
     return np.stack(modes) if modes else None
 
 
@@ -421,8 +429,14 @@ def calibrate_stage(inp: PassInputs) -> Calibration:
                  opt.time_shift_max_sigma_s, opt.time_shift_significance, opt.time_shift_max_sigma_significant_s)
         ext = dict(ext, nuisance=ext["nuisance"][:, :-1], nuisance_names=ext["nuisance_names"][:-1],
                    nuisance_prior_sigma=ext["nuisance_prior_sigma"][:-1])
+        # a shift the pass measured (observable) but not well enough to apply: its estimate and sigma
+        # go into the covariance (one held near its prior says nothing about this element set)
+        left_out = ([float(cal.extra["external_field_nT"][TIME_SHIFT]), float(cal.extra["external_field_sigma_nT"][TIME_SHIFT])]
+                    if cal.extra["external_field_observable"][TIME_SHIFT] else [math.nan, math.nan])
         cal = calibrate_scalar(tm.mag_raw[idx], np.linalg.norm(b, axis=1), w, inp.mission.magnetometer, opt,
                                t_ns=t, temperature_C=temp, **ext)
+        if np.all(np.isfinite(left_out)):
+            cal.extra["time_shift_left_out_s"] = left_out  # (estimate, sigma) s, for the covariance
     if inp.mission.kind == "spinner":
         try:
             b_s = apply_calibration(cal, tm.mag_raw[idx], temp)
@@ -1331,6 +1345,12 @@ def load_calibration(path: str | Path) -> Calibration:
         return np.array([v.get(k, np.nan) for k in ("xy", "xz", "yz")], float)
 
     nan3 = np.full(3, np.nan)
+    left_out = {}
+    if d.get("time_shift_left_out_s") is not None:
+        v = np.asarray(d["time_shift_left_out_s"], float)
+        if v.shape != (2,):
+            raise ConfigError(f"{p}: 'time_shift_left_out_s' must be [estimate, sigma] in s, got {d['time_shift_left_out_s']!r}")
+        left_out["time_shift_left_out_s"] = v.tolist()
     return Calibration(
         gain=arr("gain_nT_per_unit", (3, 3)), offset=arr("offset_units", (3,)),
         offset_sigma=arr("offset_sigma_units", (3,), nan3),
@@ -1349,7 +1369,7 @@ def load_calibration(path: str | Path) -> Calibration:
         extra={"loaded_from": str(p),
                **{k: dict(d[k]) for k in ("external_field_nT", "external_field_sigma_nT", "external_field_observable",
                                           "spin_axis_correction")
-                  if d.get(k)}},
+                  if d.get(k)}, **left_out},
     )
 
 
