@@ -116,7 +116,8 @@ def test_one_sample_blocks_reproduce_the_every_sample_estimate(pointer_pass):
         inp, plan, z, use, pipeline._options(pipeline.EstimatorOptions, m, "estimator"),
         pipeline._options(pipeline.DetectorOptions, m, "detector"), pipeline._options(pipeline.PriorOptions, m, "prior"),
         m.magnetometer.noise_nT, bias_modes=lambda: pipeline.calibration_error_modes(inp, cal, use), q0=None, w0_body_rad_s=None,
-        exclude=None, covariance_terms=True, q0_index=0, buffers=None)
+        exclude=None, covariance_terms=True, q0_index=0, buffers=None,
+        reference_modes=lambda: pipeline.external_field_modes_gcrs(inp, cal))
     np.testing.assert_allclose(np.degrees(quat_angle_rad(one.q_gcrs_from_body, every.q_gcrs_from_body)), 0.0,
                                atol=1e-7)  # deg
     np.testing.assert_allclose(one.sigma_body_deg, every.sigma_body_deg, rtol=1e-7)
