@@ -180,6 +180,36 @@ def test_a_measured_time_shift_left_out_is_in_the_covariance(tmp_path):
     assert np.mean(np.all(np.abs(e) <= 3 * sig, axis=1)) >= 0.95
 
 
+@pytest.mark.slow
+def test_the_gyro_path_carries_a_measured_time_shift_left_out(tmp_path):
+    """cubesat seed 2 (gyro-aided estimator), 1 h, the element set ~10 km off along track: the
+    scalar fit measures the shift (-1.2 +- 0.7 s) but not to 4 sigma; the gyro-aided estimate
+    adds its effect (consider runs) to the sigmas, and >= 95 % of the samples are within 3 sigma
+    on every axis (87.5 % without, 2026-12-25)."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+    from recon.validation import attitude_error_body_deg
+
+    sc = get("cubesat")
+    sc = dataclasses.replace(sc, orbit=dataclasses.replace(sc.orbit, tle_along_track_km=10.0, tle_cross_track_km=5.0))
+    d = tmp_path / "cubesat"
+    write_simulation(simulate(sc, seed=2), d)
+    res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
+    cal = json.loads(res.calibration_path.read_text())
+    shift, sigma = cal["time_shift_left_out_s"]
+    assert abs(shift) > sigma, (shift, sigma)  # s: measured, not kept
+    a = pq.read_table(res.attitude_path).to_pandas()
+    truth = pq.read_table(d / "truth.parquet").to_pandas()
+    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), truth[["qx", "qy", "qz", "qw"]].to_numpy())
+    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
+    assert np.mean(np.all(np.abs(e) <= 3 * sig, axis=1)) >= 0.95
+
+
 def _spinner_inputs(residual_nT: float, mission_extra: dict | None = None):
     """The two fields reference_error_check reads: the mission's [estimator] table and kind, and
     the scalar calibration's residual RMS."""

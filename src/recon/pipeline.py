@@ -51,7 +51,7 @@ from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, estimate
                    whole_pass_scores)
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
-from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm
+from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm, quat_to_rotvec
 from .rotations import rotvec_to_quat as _rotvec_to_quat
 from .sun import shadow, sun_gcrs_km
 from .time import EOP, load_eop
@@ -344,23 +344,37 @@ def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray |
     is none of these."""
     coef = _added_external_terms(inp, cal)
     t = inp.t_ns
-    rot = inp.itrs_to_gcrs()
     modes = []
     if coef is not None:
         sig = (cal.extra or {}).get("external_field_sigma_nT") or {}
         t_ok = t[inp.usable]
         m_hat, f, names = _ring_current_basis(t, int(t_ok[0]), int(t_ok[-1]))
+        rot = inp.itrs_to_gcrs()
         modes = [float(sig[n]) * f[:, i][:, None] * apply(rot, np.broadcast_to(m_hat, (t.size, 3)))
                  for i, n in enumerate(names) if n in coef and np.isfinite(float(sig.get(n, np.nan)))]
-        if TIME_SHIFT in coef and np.isfinite(float(sig.get(TIME_SHIFT, np.nan))):
-            # the shift's own error: the field where the spacecraft is sigma_dt further along the track
-            modes.append(float(sig[TIME_SHIFT]) * apply(rot, _rate_along_orbit(t, inp.b_ref_itrs_nT)))
-    left = (cal.extra or {}).get("time_shift_left_out_s")
-    if left is not None:
+    shift = time_shift_modes_gcrs(inp, cal)
+    if shift is not None:
+        modes.extend(shift)
+    return np.stack(modes) if modes else None
+
+
+def time_shift_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray | None:
+    """(K, N, 3) nT, GCRS, K <= 1: the time-shift part of :func:`external_field_modes_gcrs` (an
+    element set's along-track error): ``sigma_dt dB_ref/dt`` for a kept shift, ``hypot(estimate,
+    sigma) dB_ref/dt`` for one measured and left out; None when there is neither."""
+    coef = _added_external_terms(inp, cal) or {}
+    ex = cal.extra or {}
+    sig = ex.get("external_field_sigma_nT") or {}
+    if TIME_SHIFT in coef and np.isfinite(float(sig.get(TIME_SHIFT, np.nan))):
+        # the shift's own error: the field where the spacecraft is sigma_dt further along the track
+        amp = float(sig[TIME_SHIFT])
+    elif ex.get("time_shift_left_out_s") is not None:
         # a shift the fit found but did not determine well enough to apply: the reference is off
         # by about it along the track (its estimate and sigma in quadrature)
-        modes.append(math.hypot(*map(float, left)) * apply(rot, _rate_along_orbit(t, inp.b_ref_itrs_nT)))
-    return np.stack(modes) if modes else None
+        amp = math.hypot(*map(float, ex["time_shift_left_out_s"]))
+    else:
+        return None
+    return (amp * apply(inp.itrs_to_gcrs(), _rate_along_orbit(inp.t_ns, inp.b_ref_itrs_nT)))[None]
 
 
 def _time_shift_determined(cal: Calibration, opt: CalibrationOptions) -> bool:
@@ -941,13 +955,28 @@ def gyro_estimate_stage(inp: PassInputs, cal: Calibration) -> GyroEstimate:
     sel = slice(None) if rows is None else rows.sel
     q, sig, bias = estimate_spacecraft(tm.t_ns[sel], tm.gyro_rad_s[sel], np.where(use[:, None], z, np.nan)[sel],
                                        bref[sel], tm.sun_body[sel], sun_ref[sel], method=path.method, options=sc)
+    msgs = [f"gyro-aided estimator '{path.method}' (gyro + magnetometer + Sun sensor); "
+            f"mean gyro bias {np.degrees(np.nanmean(bias, axis=0)).round(4).tolist()} deg/s",
+            "field-disturbance detection is not applied on the gyro-aided path (the gyro carries the attitude)"]
+    shift = time_shift_modes_gcrs(inp, cal)
+    if shift is not None:
+        # an element set's along-track error the scalar fit measured: a slow reference error the
+        # estimator's fixed magnetometer sigma does not carry (cubesat 1 h, 10 km off along track,
+        # the shift -1.22 +- 0.72 s left out: 87.5 % within 3 sigma without this term); consider
+        # runs by central differences, added per axis
+        runs = [estimate_spacecraft(tm.t_ns[sel], tm.gyro_rad_s[sel], np.where(use[:, None], z, np.nan)[sel],
+                                    (bref + sgn * shift[0])[sel], tm.sun_body[sel], sun_ref[sel], method=path.method,
+                                    options=sc)[0] for sgn in (1.0, -1.0)]
+        d = np.degrees(0.5 * quat_to_rotvec(quat_multiply(quat_conj(runs[1]), runs[0])))
+        sig = np.sqrt(sig ** 2 + d ** 2)
+        msgs.append(f"the reference's time shift along the orbit ({float(np.sqrt(np.nanmean(np.sum(shift[0][use] ** 2, 1)))):.1f} "
+                    f"nT RMS, 1-sigma) moves the attitude by {float(np.sqrt(np.nanmean(np.sum(d ** 2, 1)))):.3f} deg RMS: "
+                    "added to the reported sigma")
     if rows is not None:  # a repeated time tag gets the attitude of its first sample
         q, sig, bias = q[rows.back], sig[rows.back], bias[rows.back]
     res = z - quat_rotate(quat_conj(q), inp.b_ref_gcrs_nT)
     n = tm.t_ns.size
-    msgs = (f"gyro-aided estimator '{path.method}' (gyro + magnetometer + Sun sensor); "
-            f"mean gyro bias {np.degrees(np.nanmean(bias, axis=0)).round(4).tolist()} deg/s",
-            "field-disturbance detection is not applied on the gyro-aided path (the gyro carries the attitude)")
+    msgs = tuple(msgs)
     for m in msgs:
         log.info(m)
     return GyroEstimate(q_gcrs_from_body=q, w_body_rad_s=tm.gyro_rad_s - bias, sigma_body_deg=sig,
