@@ -105,6 +105,36 @@ def test_reference_time_shift_matches_the_element_set_error(tmp_path):
     assert abs(shift - dt_true) < 3 * sigma + 0.1, (shift, sigma, dt_true)  # s; 0.1 s for the cross-track part
 
 
+def _run_with_element_set_10_km_off(tmp_path, scenario: str, seed: int, **sim_kw):
+    """Simulate ``scenario`` with the user's element set ~10 km off along track (5 km across) and run
+    the pipeline: ``(pass dir, PassResult, calibration.json as a dict)``."""
+    import json
+
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+
+    sc = get(scenario)
+    sc = dataclasses.replace(sc, orbit=dataclasses.replace(sc.orbit, tle_along_track_km=10.0, tle_cross_track_km=5.0))
+    d = tmp_path / scenario
+    write_simulation(simulate(sc, seed=seed, **sim_kw), d)
+    res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
+    return d, res, json.loads(res.calibration_path.read_text())
+
+
+def _within_3sigma(d, res) -> float:
+    """Fraction of the samples whose true error is within the reported 3 sigma on every axis."""
+    import pyarrow.parquet as pq
+
+    from recon.validation import attitude_error_body_deg
+
+    a = pq.read_table(res.attitude_path).to_pandas()
+    truth = pq.read_table(d / "truth.parquet").to_pandas()
+    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), truth[["qx", "qy", "qz", "qw"]].to_numpy())
+    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
+    return float(np.mean(np.all(np.abs(e) <= 3 * sig, axis=1)))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario, duration_s", [("orsted", 11900.0), ("cubesat", 3600.0)])
 def test_a_significant_time_shift_is_kept_and_the_attitude_stays_honest(tmp_path, scenario, duration_s):
@@ -117,21 +147,11 @@ def test_a_significant_time_shift_is_kept_and_the_attitude_stays_honest(tmp_path
     cubesat's gyro-aided estimate 26.4 %)."""
     import json
 
-    import pyarrow.parquet as pq
-
     from recon import pipeline
     from recon.io.tle import read_elements
     from recon.orbit import orbit_gcrs
-    from recon.sim import simulate, write_simulation
-    from recon.sim.scenarios import get
-    from recon.validation import attitude_error_body_deg
 
-    sc = get(scenario)
-    sc = dataclasses.replace(sc, orbit=dataclasses.replace(sc.orbit, tle_along_track_km=10.0, tle_cross_track_km=5.0))
-    d = tmp_path / scenario
-    write_simulation(simulate(sc, seed=1, duration_s=duration_s), d)
-    res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
-    cal = json.loads(res.calibration_path.read_text())
+    d, res, cal = _run_with_element_set_10_km_off(tmp_path, scenario, 1, duration_s=duration_s)
     shift = cal["external_field_nT"][pipeline.TIME_SHIFT]
     sigma = cal["external_field_sigma_nT"][pipeline.TIME_SHIFT]
     inp = pipeline.prepare(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml")
@@ -141,11 +161,7 @@ def test_a_significant_time_shift_is_kept_and_the_attitude_stays_honest(tmp_path
     dt_true = float(np.mean(np.einsum("ij,ij->i", true.r_gcrs_km - given.r_gcrs_km, v) / np.einsum("ij,ij->i", v, v)))
     assert 0.25 < sigma < 0.5 and abs(shift) > 4 * sigma, (shift, sigma)  # s: the case the rule is for
     assert abs(shift - dt_true) < 3 * sigma + 0.1, (shift, sigma, dt_true)  # s; 0.1 s for the cross-track part
-    a = pq.read_table(res.attitude_path).to_pandas()
-    truth = pq.read_table(d / "truth.parquet").to_pandas()
-    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), truth[["qx", "qy", "qz", "qw"]].to_numpy())
-    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
-    assert np.mean(np.all(np.abs(e) <= 3 * sig, axis=1)) >= 0.95
+    assert _within_3sigma(d, res) >= 0.95
 
 
 @pytest.mark.slow
@@ -155,29 +171,13 @@ def test_a_measured_time_shift_left_out_is_in_the_covariance(tmp_path):
     shifted; the calibration keeps the estimate and its sigma (``time_shift_left_out_s``), and
     with them in the covariance >= 95 % of the samples are within 3 sigma on every axis (80.8 %
     without, 2026-12-25)."""
-    import json
-
-    import pyarrow.parquet as pq
-
     from recon import pipeline
-    from recon.sim import simulate, write_simulation
-    from recon.sim.scenarios import get
-    from recon.validation import attitude_error_body_deg
 
-    sc = get("freja")
-    sc = dataclasses.replace(sc, orbit=dataclasses.replace(sc.orbit, tle_along_track_km=10.0, tle_cross_track_km=5.0))
-    d = tmp_path / "freja"
-    write_simulation(simulate(sc, seed=1, duration_s=5400.0, rate_hz=8.0), d)
-    res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
-    cal = json.loads(res.calibration_path.read_text())
+    d, res, cal = _run_with_element_set_10_km_off(tmp_path, "freja", 1, duration_s=5400.0, rate_hz=8.0)
     assert pipeline.TIME_SHIFT not in cal["external_field_nT"]
     shift, sigma = cal["time_shift_left_out_s"]
     assert 0.5 < sigma < 1.0 and 2.0 * sigma < shift < 4.0 * sigma, (shift, sigma)  # s: measured, not kept
-    a = pq.read_table(res.attitude_path).to_pandas()
-    truth = pq.read_table(d / "truth.parquet").to_pandas()
-    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), truth[["qx", "qy", "qz", "qw"]].to_numpy())
-    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
-    assert np.mean(np.all(np.abs(e) <= 3 * sig, axis=1)) >= 0.95
+    assert _within_3sigma(d, res) >= 0.95
 
 
 @pytest.mark.slow
@@ -186,28 +186,10 @@ def test_the_gyro_path_carries_a_measured_time_shift_left_out(tmp_path):
     scalar fit measures the shift (-1.2 +- 0.7 s) but not to 4 sigma; the gyro-aided estimate
     adds its effect (consider runs) to the sigmas, and >= 95 % of the samples are within 3 sigma
     on every axis (87.5 % without, 2026-12-25)."""
-    import json
-
-    import pyarrow.parquet as pq
-
-    from recon import pipeline
-    from recon.sim import simulate, write_simulation
-    from recon.sim.scenarios import get
-    from recon.validation import attitude_error_body_deg
-
-    sc = get("cubesat")
-    sc = dataclasses.replace(sc, orbit=dataclasses.replace(sc.orbit, tle_along_track_km=10.0, tle_cross_track_km=5.0))
-    d = tmp_path / "cubesat"
-    write_simulation(simulate(sc, seed=2), d)
-    res = pipeline.run_pass(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml", d / "out")
-    cal = json.loads(res.calibration_path.read_text())
+    d, res, cal = _run_with_element_set_10_km_off(tmp_path, "cubesat", 2)
     shift, sigma = cal["time_shift_left_out_s"]
     assert abs(shift) > sigma, (shift, sigma)  # s: measured, not kept
-    a = pq.read_table(res.attitude_path).to_pandas()
-    truth = pq.read_table(d / "truth.parquet").to_pandas()
-    e = attitude_error_body_deg(a[["qx", "qy", "qz", "qw"]].to_numpy(), truth[["qx", "qy", "qz", "qw"]].to_numpy())
-    sig = a[["sigma_x_deg", "sigma_y_deg", "sigma_z_deg"]].to_numpy()
-    assert np.mean(np.all(np.abs(e) <= 3 * sig, axis=1)) >= 0.95
+    assert _within_3sigma(d, res) >= 0.95
 
 
 def _spinner_inputs(residual_nT: float, mission_extra: dict | None = None):
