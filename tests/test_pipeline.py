@@ -741,7 +741,7 @@ def test_reference_time_shift_kept_where_determined_or_significant(shift_s, sigm
     assert pipeline._time_shift_determined(cal, CalibrationOptions()) is kept
 
 
-def test_external_field_modes_include_the_kept_time_shift(good):
+def test_external_field_modes_include_the_kept_time_shift(good, tmp_path):
     """A kept time shift's covariance pattern is its sigma times the reference's rate along the
     orbit: 0.3 x what a 1 s shift adds, and of the size of a numerical time derivative of the
     reference (np.gradient on the ITRS samples, rotated to GCRS) to 1 %."""
@@ -758,6 +758,12 @@ def test_external_field_modes_include_the_kept_time_shift(good):
     assert modes.shape == (1, inp.t_ns.size, 3)
     added = pipeline.with_external_field(inp, cal).b_ref_gcrs_nT - inp.b_ref_gcrs_nT  # a 1 s shift
     np.testing.assert_allclose(modes[0], 0.3 * added, atol=1e-9)  # nT
+    # kept by the fit but not applied ([calibration] external_field_reference = false): all of it
+    (tmp_path / "mission.toml").write_text((good / "mission.toml").read_text()
+                                           + "\n[calibration]\nexternal_field_reference = false\n")
+    off = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", tmp_path / "mission.toml")
+    assert pipeline.with_external_field(off, cal) is off
+    np.testing.assert_allclose(pipeline.external_field_modes_gcrs(off, cal)[0], np.hypot(1.0, 0.3) * added, atol=1e-9)
     t_s = (inp.t_ns - inp.t_ns[0]) * 1e-9
     rate = apply(inp.itrs_to_gcrs(), np.gradient(inp.b_ref_itrs_nT, t_s, axis=0))  # nT/s
     inner = slice(1, -1)

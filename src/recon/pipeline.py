@@ -360,14 +360,20 @@ def external_field_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray |
 
 def time_shift_modes_gcrs(inp: PassInputs, cal: Calibration) -> np.ndarray | None:
     """(K, N, 3) nT, GCRS, K <= 1: the time-shift part of :func:`external_field_modes_gcrs` (an
-    element set's along-track error): ``sigma_dt dB_ref/dt`` for a kept shift, ``hypot(estimate,
-    sigma) dB_ref/dt`` for one measured and left out; None when there is neither."""
+    element set's along-track error): ``sigma_dt dB_ref/dt`` for a shift applied to the reference;
+    ``hypot(estimate, sigma) dB_ref/dt`` for one the fit kept but the reference did not get
+    (``[calibration] external_field_reference = false``) or one measured and left out; None when
+    there is none."""
     coef = _added_external_terms(inp, cal) or {}
     ex = cal.extra or {}
     sig = ex.get("external_field_sigma_nT") or {}
+    fit = ex.get("external_field_nT") or {}
     if TIME_SHIFT in coef and np.isfinite(float(sig.get(TIME_SHIFT, np.nan))):
         # the shift's own error: the field where the spacecraft is sigma_dt further along the track
         amp = float(sig[TIME_SHIFT])
+    elif TIME_SHIFT in fit and (ex.get("external_field_observable") or {}).get(TIME_SHIFT, False):
+        # kept by the fit, not applied to the reference: the reference is off by all of it
+        amp = math.hypot(float(fit[TIME_SHIFT]), float(sig.get(TIME_SHIFT, 0.0)))
     elif ex.get("time_shift_left_out_s") is not None:
         # a shift the fit found but did not determine well enough to apply: the reference is off
         # by about it along the track (its estimate and sigma in quadrature)
