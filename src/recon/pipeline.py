@@ -959,8 +959,13 @@ def gyro_estimate_stage(inp: PassInputs, cal: Calibration) -> GyroEstimate:
     sun_ref = inp.sun_gcrs_km / np.linalg.norm(inp.sun_gcrs_km, axis=1, keepdims=True)
     rows = _own_time_rows(inp)
     sel = slice(None) if rows is None else rows.sel
-    q, sig, bias = estimate_spacecraft(tm.t_ns[sel], tm.gyro_rad_s[sel], np.where(use[:, None], z, np.nan)[sel],
-                                       bref[sel], tm.sun_body[sel], sun_ref[sel], method=path.method, options=sc)
+    z_use = np.where(use[:, None], z, np.nan)[sel]
+
+    def run(b_ref_gcrs_nT):
+        return estimate_spacecraft(tm.t_ns[sel], tm.gyro_rad_s[sel], z_use, b_ref_gcrs_nT[sel], tm.sun_body[sel],
+                                   sun_ref[sel], method=path.method, options=sc)
+
+    q, sig, bias = run(bref)
     msgs = [f"gyro-aided estimator '{path.method}' (gyro + magnetometer + Sun sensor); "
             f"mean gyro bias {np.degrees(np.nanmean(bias, axis=0)).round(4).tolist()} deg/s",
             "field-disturbance detection is not applied on the gyro-aided path (the gyro carries the attitude)"]
@@ -970,13 +975,11 @@ def gyro_estimate_stage(inp: PassInputs, cal: Calibration) -> GyroEstimate:
         # estimator's fixed magnetometer sigma does not carry (cubesat 1 h, 10 km off along track,
         # the shift -1.22 +- 0.72 s left out: 87.5 % within 3 sigma without this term); consider
         # runs by central differences, added per axis
-        runs = [estimate_spacecraft(tm.t_ns[sel], tm.gyro_rad_s[sel], np.where(use[:, None], z, np.nan)[sel],
-                                    (bref + sgn * shift[0])[sel], tm.sun_body[sel], sun_ref[sel], method=path.method,
-                                    options=sc)[0] for sgn in (1.0, -1.0)]
-        d = np.degrees(0.5 * quat_to_rotvec(quat_multiply(quat_conj(runs[1]), runs[0])))
+        qp, qn = (run(bref + sgn * shift[0])[0] for sgn in (1.0, -1.0))
+        d = np.degrees(0.5 * quat_to_rotvec(quat_multiply(quat_conj(qn), qp)))
         sig = np.sqrt(sig ** 2 + d ** 2)
-        msgs.append(f"the reference's time shift along the orbit ({float(np.sqrt(np.nanmean(np.sum(shift[0][use] ** 2, 1)))):.1f} "
-                    f"nT RMS, 1-sigma) moves the attitude by {float(np.sqrt(np.nanmean(np.sum(d ** 2, 1)))):.3f} deg RMS: "
+        msgs.append(f"the reference's time shift along the orbit ({_rms(np.linalg.norm(shift[0][use], axis=1)):.1f} "
+                    f"nT RMS, 1-sigma) moves the attitude by {_rms(np.linalg.norm(d, axis=1)):.3f} deg RMS: "
                     "added to the reported sigma")
     if rows is not None:  # a repeated time tag gets the attitude of its first sample
         q, sig, bias = q[rows.back], sig[rows.back], bias[rows.back]
