@@ -1023,3 +1023,52 @@ def test_magnetic_east_is_the_dipole_east_in_gcrs():
     assert low.sum() > 100
     ang = np.degrees(np.arccos(np.clip(np.sum(local[low] * e[low], axis=1), -1, 1)))
     assert ang.max() < 15.0, ang.max()
+
+
+def test_transverse_moments_in_the_summary_and_the_switch_off(cli_run, good, tmp_path):
+    """The `good` pass (freja seed 3, 300 s at 4 Hz; mission moments 118.97 / 130.12 kg m^2 on the
+    transverse axes, the simulator's 118 / 131): ``recon run`` fits the transverse moments, estimates
+    with them and records both in summary.json (measured 2026-12-25: 118.11 / 131.08 kg m^2, shift
+    1.29 +- 0.32 kg m^2 formal); with ``[estimator] transverse_inertia_fit = "off"`` the mission's
+    moments are used and no fit is recorded."""
+    proc, out = cli_run
+    summary = json.loads((out / "summary.json").read_text())
+    fit = summary["transverse_inertia_fit"]
+    assert fit is not None and summary["inertia_kgm2"] == fit["fitted_inertia_kgm2"]
+    got = fit["fitted_inertia_kgm2"]
+    assert abs((got[1] - got[0]) - 13.0) < 0.5, got  # the truth's difference, 131 - 118 kg m^2
+    assert fit["shift_kgm2"] / fit["sigma_kgm2"] >= 3.0
+    p = _copy_pass(good, tmp_path / "off")
+    (p / "mission.toml").write_text((p / "mission.toml").read_text() + '\n[estimator]\ntransverse_inertia_fit = "off"\n')
+    _run_ok(p, tmp_path / "off_out")
+    off = json.loads((tmp_path / "off_out" / "summary.json").read_text())
+    assert off["transverse_inertia_fit"] is None
+    assert off["inertia_kgm2"] == fit["mission_inertia_kgm2"]
+
+
+def test_transverse_moments_used_only_when_significant(good, monkeypatch):
+    """``with_transverse_inertia``: a fit below ``[estimator] transverse_inertia_significance`` (3
+    formal sigma) keeps the PassInputs as they are; one above it changes the moments the estimator
+    uses (``PassInputs.inertia_kgm2``) and leaves the mission itself as given; a pointer is not
+    fitted."""
+    from recon import pipeline
+    from recon.inertia_fit import TransverseInertiaFit
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    prior = inp.mission.inertia
+    fitted = prior + np.array([-0.5, 0.5, 0.0])
+    u = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2.0)
+
+    def fake(significance):
+        shift = float(np.hypot(0.5, 0.5))
+        return TransverseInertiaFit(fitted, prior, u, shift, shift / significance, 10.0, ((0, 100),), 9)
+
+    monkeypatch.setattr(pipeline, "transverse_inertia_stage", lambda *a: fake(2.9))
+    assert pipeline.with_transverse_inertia(inp, None, None) is inp
+    monkeypatch.setattr(pipeline, "transverse_inertia_stage", lambda *a: fake(3.1))
+    out = pipeline.with_transverse_inertia(inp, None, None)
+    np.testing.assert_allclose(out.inertia_kgm2, fitted)
+    np.testing.assert_allclose(out.mission.inertia, prior)
+    monkeypatch.undo()
+    pointer = dataclasses.replace(inp, mission=dataclasses.replace(inp.mission, kind="gravity_gradient"))
+    assert pipeline.transverse_inertia_stage(pointer, None, None) is None

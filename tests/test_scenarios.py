@@ -304,6 +304,28 @@ def test_freja_alarm_of_the_second_iteration_after_a_crossing_is_found_quiet(tmp
     assert r["false_alarm"] <= 0.02 and r["detected"] >= 0.99, r
 
 
+def test_freja_transverse_moments_fitted_to_the_nutation(tmp_path):
+    """freja seed 3, 1800 s at 8 Hz: the mission file's transverse moments (118.97, 130.12 kg m^2)
+    are 0.8 % over and 0.7 % under the simulator's (118, 131).  The model then nutates at the wrong
+    rate, and with the field 8-30 deg from the spin axis after the eclipse entry the spin phase
+    drifted 0.5-0.65 deg (0.315 deg over the pass; 0.310 on the same pass without currents or
+    reference error).  The fit to the nutation (``recon.inertia_fit``) moves the difference of the
+    two moments to the truth within 0.3 kg m^2 and the pass is estimated again with them: measured
+    2026-12-25, (118.09, 131.10) kg m^2, 0.055 deg (spin axis 0.075 -> 0.031 deg), 100 % within 3
+    sigma; with ``transverse_inertia_fit = "off"`` the pass is as before (0.315 deg)."""
+    from conftest import score_product
+
+    sc = _run_scenario(tmp_path, "freja", 3, duration_s=1800.0, rate_hz=8.0)
+    fit = sc.summary["transverse_inertia_fit"]
+    assert fit is not None
+    true = sc.truth_json["principal_inertia_sunlit_kgm2"]
+    got = fit["fitted_inertia_kgm2"]
+    assert abs((got[1] - got[0]) - (true[1] - true[0])) < 0.3, (got, true)
+    assert sc.summary["inertia_kgm2"] == got and got[2] == fit["mission_inertia_kgm2"][2]
+    rms, within = score_product(sc.dir / "out", sc.dir)
+    assert rms < 0.1 and within >= 0.99, (rms, within)
+
+
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):
     """freja seed 4, 1800 s at 8 Hz from 2024-12-21T12:00Z: 625 s after an eclipse exit a current
     rises 20 -> 215 nT in 20 s.  With the spin-axis inertia itself random-walking after the exit

@@ -193,6 +193,12 @@ class EstimatorOptions:
                                               # quiet stretch this long after it begins, and keep the run that fits
                                               # the whole pass better (auto: gravity_gradient 1200 s, others 600 s;
                                               # 0: off; recon.pipeline.restart_after_divergence)
+    transverse_inertia_fit: str = "auto"      # recon run: fit a spinner's two transverse moments to its nutation
+                                              # after the first estimate (recon.inertia_fit) and estimate the pass
+                                              # again with them when the shift is significant; "auto"/"on":
+                                              # spinners, "off". The mission's moments 0.65-1.95 % off cost freja
+                                              # 1800 s seeds 3/7/9 0.32/0.14/0.19 deg (0.06/0.09/0.15 fitted)
+    transverse_inertia_significance: float = 3.0  # ... the least |shift| / formal sigma to re-estimate with it
     second_iteration: str = "auto"            # recon run: "on" re-estimates the pass once from the first estimate's
                                               # smoothed state at its start also when the calibration refinement
                                               # changes nothing (it always does when it adopts new offsets) and
@@ -263,6 +269,10 @@ class EstimatorOptions:
             raise ValueError(f"inertia_state must be 'auto', 'on' or 'off', got {self.inertia_state!r}")
         if self.second_iteration not in ("auto", "on", "off"):
             raise ValueError(f"second_iteration must be 'auto', 'on' or 'off', got {self.second_iteration!r}")
+        if self.transverse_inertia_fit not in ("auto", "on", "off"):
+            raise ValueError(f"transverse_inertia_fit must be 'auto', 'on' or 'off', got {self.transverse_inertia_fit!r}")
+        if not self.transverse_inertia_significance >= 0:
+            raise ValueError(f"transverse_inertia_significance must be >= 0, got {self.transverse_inertia_significance}")
         if self.dipole_states not in ("auto", "on", "off"):
             raise ValueError(f"dipole_states must be 'auto', 'on' or 'off', got {self.dipole_states!r}")
         for name in ("field_error_tau_s", "max_rot_per_substep_rad", "max_substep_s", "field_error_sigma_nT"):

@@ -83,6 +83,12 @@ class PassInputs:
     # sample (prepare's; see itrs_to_gcrs)
     eclipse_before_ns: int | None = None  # the last eclipse transition within [estimator] inertia_window_s
     # before the first sample (UTC ns, from the orbit; eclipse_transition_before), or None
+    inertia_fit: Any = None  # recon.inertia_fit.TransverseInertiaFit adopted for this pass (transverse_inertia_stage)
+
+    @property
+    def inertia_kgm2(self) -> np.ndarray:
+        """(3,) principal moments the estimator uses, kg m^2: the adopted fit's, else the mission's."""
+        return self.mission.inertia if self.inertia_fit is None else np.asarray(self.inertia_fit.inertia_kgm2, float)
 
     @property
     def t_ns(self) -> np.ndarray:
@@ -675,7 +681,7 @@ def estimate_stage(inp: PassInputs, cal: Calibration, *, detect: bool = True, q0
     k0 = q0_index if rows is None else int(rows.back[q0_index])
     k_start = None if start_at is None else (int(start_at) if rows is None else int(rows.back[start_at]))
     est = estimate(tm.t_ns[sel], np.where(use[:, None], z, np.nan)[sel], inp.b_ref_gcrs_nT[sel],
-                   inp.ephemeris.r_gcrs_km[sel], pick(inp.eclipse), use[sel], m.inertia, m.kind, noise,
+                   inp.ephemeris.r_gcrs_km[sel], pick(inp.eclipse), use[sel], inp.inertia_kgm2, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=pick(tm.dipole_Am2), q0=q0,
                    w0_body_rad_s=w0_body_rad_s, prior=prior, field_bias_modes_body_nT=lambda: modes()[:, sel],
                    mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], sheet_axis_gcrs=_sheet_axis(inp, det_opt, m.kind, sel),
@@ -749,6 +755,55 @@ def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *
     log.info("divergence reported from %s: a restart of the filter at %s fits the pass no better (robust NLL %.3f vs "
              "%.3f per innovation); the first estimate kept", at, where, s1, s0)
     return est
+
+
+def transverse_inertia_stage(inp: PassInputs, cal: Calibration, est: Estimate):
+    """A spinner's transverse principal moments fitted to the nutation in the samples ``est`` used
+    (:func:`recon.inertia_fit.fit_transverse_inertia`, each quiet stretch started from ``est``'s
+    smoothed state), or None: not a spinner, ``[estimator] transverse_inertia_fit = "off"``, block
+    means, an estimate that did not converge, or data that do not determine the moments."""
+    from .inertia_fit import fit_transverse_inertia
+
+    m = inp.mission
+    opt = _estimator_options(m)
+    if (m.kind != "spinner" or opt.transverse_inertia_fit == "off" or not isinstance(est, Estimate)
+            or est.converged_ns is None or block_plan(inp, opt, inp.usable) is not None):
+        return None
+    det = _options(DetectorOptions, m, "detector")
+    z = body_field(inp, cal)
+    rows = _own_time_rows(inp)
+    sel = slice(None) if rows is None else rows.sel
+    used = (np.asarray(est.used, bool) & np.all(np.isfinite(z), axis=1))[sel]
+    dip = inp.telemetry.dipole_Am2
+    return fit_transverse_inertia(
+        inp.t_ns[sel], z[sel], inp.b_ref_gcrs_nT[sel], inp.ephemeris.r_gcrs_km[sel], inp.eclipse[sel], used,
+        inp.inertia_kgm2, q_start=est.q_gcrs_from_body[sel], w_start_body_rad_s=est.w_body_rad_s[sel],
+        spin_inertia_start_kgm2=est.spin_inertia_kgm2[sel],
+        field_error_start_gcrs_nT=np.nan_to_num(np.asarray(est.field_error_gcrs_nT, float))[sel],
+        noise_nT=m.magnetometer.noise_nT, options=opt, detector=det,
+        mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], sheet_axis_gcrs=_sheet_axis(inp, det, m.kind, sel),
+        dipole_Am2=None if dip is None else np.asarray(dip)[sel], transition_before_ns=inp.eclipse_before_ns)
+
+
+def with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibration) -> PassInputs:
+    """``inp`` with the transverse moments :func:`transverse_inertia_stage` fits to ``est``'s
+    samples when the fit is significant (``|shift| / sigma >= [estimator]
+    transverse_inertia_significance``), else ``inp`` (the decision logged)."""
+    fit = transverse_inertia_stage(inp, cal, est)
+    if fit is None:
+        if inp.mission.kind == "spinner" and _estimator_options(inp.mission).transverse_inertia_fit != "off":
+            log.info("transverse inertia: not fitted (no quiet stretch long enough, or the data do not determine it)")
+        return inp
+    opt = _estimator_options(inp.mission)
+    what = (f"transverse inertia fitted to the nutation: {np.array2string(fit.prior_kgm2, precision=2)} -> "
+            f"{np.array2string(fit.inertia_kgm2, precision=2)} kg m^2 (shift {fit.shift_kgm2:+.2f} +- "
+            f"{fit.sigma_kgm2:.2f} kg m^2 formal along {np.array2string(fit.direction_kgm2, precision=2)}, NLL "
+            f"-{fit.nll_gain:.1f}, {len(fit.segments)} quiet stretch(es), {fit.runs} filter runs)")
+    if fit.significance < opt.transverse_inertia_significance:
+        log.info("%s: below %.1f sigma, the mission's moments kept", what, opt.transverse_inertia_significance)
+        return inp
+    log.info("%s: the pass is estimated again with them", what)
+    return dataclasses.replace(inp, inertia_fit=fit)
 
 
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
@@ -833,7 +888,7 @@ def _estimate_on_blocks(inp: PassInputs, plan, z, use, est_opt, det_opt, prior, 
            "samples; [estimator] block_max_s, recon.blocks)")
     log.info(msg)
     est = estimate(plan.t_ns, B.block_mean(zz, plan), B.block_mean(inp.b_ref_gcrs_nT, plan),
-                   B.block_mean(inp.ephemeris.r_gcrs_km, plan), ecl, np.ones(plan.size, bool), m.inertia, m.kind, noise,
+                   B.block_mean(inp.ephemeris.r_gcrs_km, plan), ecl, np.ones(plan.size, bool), inp.inertia_kgm2, m.kind, noise,
                    options=est_opt, detector=det_opt, dipole_Am2=dip, q0=q0, w0_body_rad_s=w0_body_rad_s, prior=prior,
                    field_bias_modes_body_nT=lambda: _block_modes(bias_modes(), plan),
                    reference_modes_gcrs_nT=None if reference_modes is None else lambda: _block_modes(reference_modes(), plan),
@@ -1151,6 +1206,14 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                                  field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
         est = restart_after_divergence(inp, scalar, est, detect="detect" in stages, field_error_sigma_nT=sigma_e,
                                        reference_consider_nT=ref_c)
+        fitted = with_transverse_inertia(inp, est, scalar)
+        if fitted is not inp:
+            inp = fitted
+            est, bufs = est.release_covariances()
+            est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False, buffers=bufs,
+                                 field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
+            est = restart_after_divergence(inp, scalar, est, detect="detect" in stages, field_error_sigma_nT=sigma_e,
+                                           reference_consider_nT=ref_c)
     iterate = isinstance(est, Estimate) and _estimator_options(inp.mission).second_iteration == "on"
     merged = scalar
     if "refine_calibration" in stages:
@@ -1269,6 +1332,8 @@ def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: 
         "calibration_residual_rms_nT": cal.residual_rms_after_nT,
         "scalar_calibration_residual_rms_nT": scalar.residual_rms_after_nT,
         "eclipse_fraction": float(inp.eclipse.mean()),
+        "inertia_kgm2": inp.inertia_kgm2.tolist(),
+        "transverse_inertia_fit": None if inp.inertia_fit is None else inp.inertia_fit.to_dict(),
         "elapsed_s": elapsed_s,
         "estimator_log": list(est.log),
         "ingest_log": list(inp.log),
@@ -1422,6 +1487,12 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
     # covariance terms once, on the estimate that is written (a refinement re-estimates)
     ref_c = reference_error_check(inp, cal0)  # (a calibration file without its residual: None)
     est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine, reference_consider_nT=ref_c)
+    fitted = with_transverse_inertia(inp, est, cal0)
+    if fitted is not inp:  # as recon run: the pass estimated again with the fitted transverse moments
+        inp = fitted
+        est, bufs = est.release_covariances()
+        est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine, buffers=bufs,
+                             reference_consider_nT=ref_c)
     cal = cal0
     if refine:
         vec = refine_stage(inp, est, cal0)
