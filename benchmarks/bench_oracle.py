@@ -14,7 +14,11 @@ replaced; the random streams are per component, so everything else in the pass i
   ring current's sinusoid (2-8 nT) and the element set's position error;
 * ``no_tle_error``: the user's element set is the truth's;
 * ``no_currents``: no field-aligned currents (``fac_amplitude_scale = 0``);
-* ``clean``: all of the above at once.
+* ``clean``: all of the above at once;
+* ``true_inertia`` / ``clean_true_inertia``: ``nominal`` / ``clean`` with the mission file's
+  principal moments replaced by the simulator's (sunlit) ones; the simulator's mission files are
+  0.65-1.95 % off by design (twenty-ninth session: what the transverse-moment fit,
+  ``recon.inertia_fit``, can at best recover).
 
 Every pass then goes through ``recon.pipeline.run_pass`` as shipped (unknown initial attitude,
 self-calibrated), and is scored against its truth (``recon.validation.score``): total 3-axis RMS,
@@ -37,7 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = ("nominal", "no_ring", "true_reference", "no_tle_error", "no_currents", "clean")
+VARIANTS = ("nominal", "no_ring", "true_reference", "no_tle_error", "no_currents", "clean", "true_inertia",
+            "clean_true_inertia")
+# variants that are another variant's pass with the mission file's principal moments set to the truth's
+TRUE_INERTIA = {"true_inertia": "nominal", "clean_true_inertia": "clean"}
 
 
 def scenario_variant(name: str, variant: str):
@@ -47,6 +54,7 @@ def scenario_variant(name: str, variant: str):
     sc = get(name)
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
+    variant = TRUE_INERTIA.get(variant, variant)
     rep: dict = {}
     if variant == "no_ring":
         rep["ring_current_nT"] = (0.0, 0.0)
@@ -75,8 +83,11 @@ def _one(scenario: str, variant: str, seed: int, duration_s: float | None, rate_
 
     logging.getLogger("recon").setLevel(logging.ERROR)
     d = Path(root) / f"{scenario}-{variant}-{seed}"
-    write_simulation(simulate(scenario_variant(scenario, variant), seed=seed, start=start, duration_s=duration_s,
-                              rate_hz=rate_hz), d)
+    sim = simulate(scenario_variant(scenario, variant), seed=seed, start=start, duration_s=duration_s, rate_hz=rate_hz)
+    if variant in TRUE_INERTIA:
+        sim = dataclasses.replace(sim, mission=dataclasses.replace(
+            sim.mission, principal_inertia_kgm2=tuple(float(x) for x in sim.scenario.inertia_kgm2)))
+    write_simulation(sim, d)
     if extra:
         m = d / "mission.toml"
         m.write_text(m.read_text() + "\n" + "\n".join(extra) + "\n")
