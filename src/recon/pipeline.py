@@ -792,7 +792,8 @@ def with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibration) ->
     fit = transverse_inertia_stage(inp, cal, est)
     if fit is None:
         if inp.mission.kind == "spinner" and _estimator_options(inp.mission).transverse_inertia_fit != "off":
-            log.info("transverse inertia: not fitted (no quiet stretch long enough, or the data do not determine it)")
+            log.info("transverse inertia: not fitted (no quiet stretch of 120 s, data that do not determine it, an "
+                     "estimate that did not converge, or block means); the mission's moments kept")
         return inp
     opt = _estimator_options(inp.mission)
     what = (f"transverse inertia fitted to the nutation: {np.array2string(fit.prior_kgm2, precision=2)} -> "
