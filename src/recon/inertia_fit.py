@@ -94,7 +94,7 @@ def quiet_segments(t_ns: np.ndarray, used: np.ndarray, start: int = 0, max_gap_s
 def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, used, inertia_kgm2, *,
                            q_start, w_start_body_rad_s, spin_inertia_start_kgm2, field_error_start_gcrs_nT,
                            noise_nT: float, options: mekf.EstimatorOptions = mekf.EstimatorOptions(),
-                           detector: DetectorOptions = DetectorOptions(), start: int = 0, mag_lat_deg=None,
+                           detector: DetectorOptions = DetectorOptions(), mag_lat_deg=None,
                            sheet_axis_gcrs=None, dipole_Am2=None, transition_before_ns: int | None = None,
                            rate_hz: float = 2.0, max_samples: int = 20000, step_frac: float = 0.01,
                            burn_in_s: float = 30.0, max_gap_s: float = 10.0, min_segment_s: float = 120.0,
@@ -116,7 +116,7 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     tr = [i for i in range(3) if i != s_ax]
     opts = mekf.resolve_options(options, "spinner")
     det = dataclasses.replace(detector, enabled=False)
-    segs = quiet_segments(t, used, start, max_gap_s, min_segment_s)
+    segs = quiet_segments(t, used, max_gap_s=max_gap_s, min_len_s=min_segment_s)
     if not segs:
         return None
     dt_s = float(np.median(np.diff(t))) * 1e-9 if t.size > 1 else 1.0

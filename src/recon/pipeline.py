@@ -1198,23 +1198,26 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
     else:
         # covariance terms once, on the estimate that is kept (a refinement may re-estimate)
         ref_c = reference_error_check(inp, scalar)
-        est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False,
-                             reference_consider_nT=ref_c)
+        detect = "detect" in stages
+
+        def first_estimate(inp_: PassInputs, prev: Estimate | None = None) -> Estimate:
+            # estimate (in the buffers of the estimate it replaces), then restart after a divergence
+            bufs = None
+            if prev is not None:
+                _, bufs = prev.release_covariances()
+            e = estimate_stage(inp_, scalar, detect=detect, covariance_terms=False, buffers=bufs,
+                               field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
+            return restart_after_divergence(inp_, scalar, e, detect=detect, field_error_sigma_nT=sigma_e,
+                                            reference_consider_nT=ref_c)
+
+        est = estimate_stage(inp, scalar, detect=detect, covariance_terms=False, reference_consider_nT=ref_c)
         sigma_e = field_error_check(inp, est)
-        if sigma_e is not None:
-            est, bufs = est.release_covariances()
-            est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False, buffers=bufs,
-                                 field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
-        est = restart_after_divergence(inp, scalar, est, detect="detect" in stages, field_error_sigma_nT=sigma_e,
-                                       reference_consider_nT=ref_c)
+        est = (first_estimate(inp, est) if sigma_e is not None  # again with the sigma the residuals call for
+               else restart_after_divergence(inp, scalar, est, detect=detect, reference_consider_nT=ref_c))
         fitted = with_transverse_inertia(inp, est, scalar)
-        if fitted is not inp:
+        if fitted is not inp:  # the pass estimated again with the fitted transverse moments
             inp = fitted
-            est, bufs = est.release_covariances()
-            est = estimate_stage(inp, scalar, detect="detect" in stages, covariance_terms=False, buffers=bufs,
-                                 field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c)
-            est = restart_after_divergence(inp, scalar, est, detect="detect" in stages, field_error_sigma_nT=sigma_e,
-                                           reference_consider_nT=ref_c)
+            est = first_estimate(inp, est)
     iterate = isinstance(est, Estimate) and _estimator_options(inp.mission).second_iteration == "on"
     merged = scalar
     if "refine_calibration" in stages:
