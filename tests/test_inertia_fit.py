@@ -11,6 +11,7 @@ moments' effect alone.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -62,7 +63,8 @@ def test_fit_recovers_the_difference_of_the_transverse_moments(clean_spinner):
     simulator's mission files are 0.65-1.95 % off, 0.8-2.5 kg m^2): the fit moves the difference
     ``I_y - I_x`` (true 13.0 kg m^2; the mission's 10.8) back to the truth within 0.25 kg m^2, along a
     direction that is mostly that difference, with a formal sigma below 0.25 kg m^2.  Measured
-    2026-12-25: 12.996 kg m^2, sigma 0.13, direction (-0.67, 0.74, 0), 21 filter runs."""
+    2026-12-25: 12.996 kg m^2, sigma 0.13, direction (-0.67, 0.74, 0), 21 filter runs; thirtieth
+    session (bracketing line search, sigma from the second derivative): 12.955, 0.094."""
     true = _true_moments(clean_spinner)
     mission = true + np.array([1.2, -1.0, 0.0])
     fit = _fit(clean_spinner, mission)
@@ -77,8 +79,51 @@ def test_fit_recovers_the_difference_of_the_transverse_moments(clean_spinner):
 
 def test_fit_leaves_true_moments_in_place(clean_spinner):
     """Given the true moments, the fitted shift is within 3 formal sigma of zero (and of 0.25 kg m^2):
-    measured -0.012 +- 0.13 kg m^2 on 2026-12-25."""
+    measured -0.012 +- 0.13 kg m^2 on 2026-12-25, 0.000 +- 0.094 in the thirtieth session."""
     true = _true_moments(clean_spinner)
     fit = _fit(clean_spinner, true)
     assert fit is not None
     assert abs(fit.shift_kgm2) <= max(3.0 * fit.sigma_kgm2, 0.05) and abs(fit.shift_kgm2) <= 0.25, fit
+
+
+def test_line_minimum_brackets_far_minima_and_stops_at_the_search_edge():
+    """``_line_minimum`` on analytic objectives (grid steps): a quadratic minimum 7.3 steps out is
+    bracketed by doubling steps and found within the 0.2-step tolerance; one inside the first
+    bracket (-0.4) too; one beyond ``max_steps`` returns the edge; a non-finite value counts as
+    uphill.  Each within its evaluation budget."""
+    from recon.inertia_fit import _line_minimum
+
+    def counted(fn):
+        calls = []
+
+        def f(a):
+            calls.append(a)
+            return fn(a)
+        return f, calls
+
+    for x0 in (7.3, -0.4, -12.6):
+        f, calls = counted(lambda a, x0=x0: 3.0 * (a - x0) ** 2 + 0.1 * (a - x0) ** 3 * (abs(a - x0) < 5))
+        a = _line_minimum(f, max_steps=30.0, tol_steps=0.2, max_evals=16)
+        assert abs(a - x0) <= 0.2, (x0, a, calls)
+        assert len(set(calls) - {0.0}) <= 16
+    f, _ = counted(lambda a: (a - 50.0) ** 2)
+    assert _line_minimum(f, max_steps=30.0, tol_steps=0.2, max_evals=16) == 30.0
+    f, _ = counted(lambda a: math.inf if a > 2.5 else (a - 4.0) ** 2)
+    assert _line_minimum(f, max_steps=30.0, tol_steps=0.2, max_evals=16) <= 2.5
+
+
+@pytest.mark.parametrize("factors", [(0.92, 1.08), (1.08, 0.92), (0.90, 1.10)])
+def test_fit_recovers_moments_far_off(clean_spinner, factors):
+    """Mission moments 8-10 % under and over the truth on the transverse axes (I_y - I_x 32.9, -6.9,
+    37.9 kg m^2 against the true 13.0; the simulator's mission files are 0.65-1.95 % off, a CAD
+    model's a few percent).  At 10 % off a 3 x 3 grid at the mission's moments finds no convex
+    direction (eigenvalues -28 and 0.4 NLL per step^2: the robust NLL saturates); the search along
+    the difference first, bracketed well beyond the 1 % grid, brings the grid near the minimum.  The
+    difference comes back within 0.3 kg m^2.  Measured 2026-12-25 (thirtieth session): 12.88, 12.87,
+    12.80 kg m^2, formal sigma 0.09-0.10, 32-34 filter runs."""
+    true = _true_moments(clean_spinner)
+    mission = true * np.array([factors[0], factors[1], 1.0])
+    fit = _fit(clean_spinner, mission)
+    assert fit is not None and fit.significance > 3.0
+    d_fit = fit.inertia_kgm2[1] - fit.inertia_kgm2[0]
+    assert abs(d_fit - (true[1] - true[0])) <= 0.3, (fit.inertia_kgm2, true)
