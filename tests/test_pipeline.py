@@ -1072,3 +1072,43 @@ def test_transverse_moments_used_only_when_significant(good, monkeypatch):
     monkeypatch.undo()
     pointer = dataclasses.replace(inp, mission=dataclasses.replace(inp.mission, kind="gravity_gradient"))
     assert pipeline.transverse_inertia_stage(pointer, None, None) is None
+
+
+def test_transverse_moments_fitted_again_after_a_fit_from_a_poor_estimate(good, monkeypatch):
+    """``estimate_with_transverse_inertia``: a fit adopted from a poor estimate (not converged, or
+    using under half of the usable samples) is followed by another from the re-estimate, until a
+    fit starts from a good estimate, one is not adopted, or ``FIT_ROUNDS`` (3) fits are made; each
+    adopted fit is followed by one re-estimate, and the rounds are numbered."""
+    from recon import pipeline
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    log = []
+
+    def run(poor, adopt):
+        log.clear()
+        state = {"est": 0}
+        monkeypatch.setattr(pipeline, "_poor_estimate", lambda inp_, cal, est: poor[est])
+
+        def fit(inp_, est, cal, rounds=1):
+            log.append(("fit", rounds, est))
+            return dataclasses.replace(inp_) if adopt[rounds - 1] else inp_
+
+        def again(inp_, est):
+            state["est"] += 1
+            log.append(("estimate", state["est"]))
+            return state["est"]
+
+        monkeypatch.setattr(pipeline, "with_transverse_inertia", fit)
+        return pipeline.estimate_with_transverse_inertia(inp, 0, None, again)
+
+    run([True, False], [True, True, True])
+    assert log == [("fit", 1, 0), ("estimate", 1), ("fit", 2, 1), ("estimate", 2)]
+    run([False], [True, True, True])
+    assert log == [("fit", 1, 0), ("estimate", 1)]
+    run([True, True, True, True], [True, True, True])
+    assert [e for e in log if e[0] == "fit"] == [("fit", 1, 0), ("fit", 2, 1), ("fit", 3, 2)]
+    assert pipeline.FIT_ROUNDS == 3 and log[-1] == ("estimate", 3)
+    run([True, True], [True, False, True])
+    assert log == [("fit", 1, 0), ("estimate", 1), ("fit", 2, 1)]
+    out, est = run([True], [False, True, True])
+    assert log == [("fit", 1, 0)] and out is inp and est == 0

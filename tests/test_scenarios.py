@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,17 +61,25 @@ def _columns(path: Path) -> dict:
     return {n: t.column(n).to_numpy() for n in t.column_names if not n.startswith("__")}
 
 
-def _run_scenario(root: Path, scenario: str, seed: int, mission_extra: str = "", **kw) -> Scored:
+def _run_scenario(root: Path, scenario: str, seed: int, mission_extra: str = "", mission_inertia_kgm2=None,
+                  **kw) -> Scored:
     """Simulate and run the whole pipeline; capture the final Estimate by wrapping the
     estimator entry point that ``recon.pipeline`` calls (run_pass itself is unchanged).
-    ``mission_extra``: TOML appended to the simulated mission file."""
+    ``mission_extra``: TOML appended to the simulated mission file; ``mission_inertia_kgm2``: its
+    principal moments replaced."""
     import recon.pipeline as pipeline
     from recon.sim import simulate, write_simulation
 
     d = root / f"{scenario}-{seed}"
     write_simulation(simulate(scenario, seed=seed, **kw), d)
+    m = d / "mission.toml"
+    if mission_inertia_kgm2 is not None:
+        text, n = re.subn(r"principal_inertia_kgm2 = \[[^\]]*\]",
+                          "principal_inertia_kgm2 = [%s]" % ", ".join(map(repr, map(float, mission_inertia_kgm2))),
+                          m.read_text())
+        assert n == 1  # the simulator's own mission file: one such key
+        m.write_text(text)
     if mission_extra:
-        m = d / "mission.toml"
         m.write_text(m.read_text() + "\n" + mission_extra)
     captured = []
     real = pipeline.estimate_stage
@@ -324,6 +333,48 @@ def test_freja_transverse_moments_fitted_to_the_nutation(tmp_path):
     assert sc.summary["inertia_kgm2"] == got and got[2] == fit["mission_inertia_kgm2"][2]
     rms, within = score_product(sc.dir / "out", sc.dir)
     assert rms < 0.1 and within >= 0.99, (rms, within)
+
+
+def test_freja_transverse_moments_ten_percent_off(tmp_path):
+    """freja seed 3, 1800 s at 8 Hz, the mission file's transverse moments 10 % under and over the
+    simulator's (106.2 / 144.1 kg m^2 against 118 / 131: I_y - I_x 37.9 against 13.0).  The model's own
+    nutation error then trips the detector on 94 % of the samples: the first estimate is 0.82 deg
+    off and, before the thirtieth session, the fit had no quiet stretch to run on.  It now runs on
+    the samples outside the auroral zone when the estimate used fewer than half, and searches along
+    the difference of the moments beyond its grid: measured 2026-12-25 (thirtieth session) 116.85 /
+    129.65 kg m^2 (difference 12.80), 0.058 deg, 100 % within 3 sigma (0.056 deg with the true
+    moments)."""
+    from conftest import score_product
+
+    sc = _run_scenario(tmp_path, "freja", 3, mission_inertia_kgm2=(106.2, 144.1, 159.7), duration_s=1800.0,
+                       rate_hz=8.0)
+    fit = sc.summary["transverse_inertia_fit"]
+    assert fit is not None and fit["mission_inertia_kgm2"][:2] == [106.2, 144.1]
+    true = sc.truth_json["principal_inertia_sunlit_kgm2"]
+    got = fit["fitted_inertia_kgm2"]
+    assert abs((got[1] - got[0]) - (true[1] - true[0])) < 1.0, (got, true)
+    rms, within = score_product(sc.dir / "out", sc.dir)
+    assert rms < 0.1 and within >= 0.99, (rms, within)
+
+
+def test_freja_transverse_moments_twelve_percent_off_first_estimate_lost(tmp_path):
+    """freja seed 9, 1800 s at 8 Hz, the mission file's transverse moments 12 % under and over the
+    simulator's (103.84 / 146.72 kg m^2 against 118 / 131).  The first estimate is lost: 99.6 % of the
+    samples flagged, not converged, 87 deg off (measured 2026-12-25, the thirtieth session, before the
+    change that follows; 2.5 % within 3 sigma).  The fit then starts its stretches from an estimate
+    made without detection, which follows the data, with wider start sigmas: measured (116.43, 128.93)
+    kg m^2 (difference 12.50 against 13.0), 0.148 deg, 100 % within 3 sigma (the nominal pass, its
+    mission file 0.65-1.95 % off, is 0.15 deg)."""
+    from conftest import score_product
+
+    sc = _run_scenario(tmp_path, "freja", 9, mission_inertia_kgm2=(103.84, 146.72, 157.57), duration_s=1800.0,
+                       rate_hz=8.0)
+    fit = sc.summary["transverse_inertia_fit"]
+    assert fit is not None
+    got = fit["fitted_inertia_kgm2"]
+    assert abs((got[1] - got[0]) - 13.0) < 1.5, got  # the simulator's 131 - 118 kg m^2
+    rms, within = score_product(sc.dir / "out", sc.dir)
+    assert rms < 0.25 and within >= 0.99, (rms, within)
 
 
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):

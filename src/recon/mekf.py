@@ -2274,8 +2274,8 @@ def _backward_quiet(t, use, flagged, runs, backward, detector) -> np.ndarray:
     return quiet & r
 
 
-def _quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts: EstimatorOptions, mag_lat_deg=None,
-                min_field_from_vertical_deg: float = 0.0) -> np.ndarray:
+def quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts: EstimatorOptions, mag_lat_deg=None,
+               min_field_from_vertical_deg: float = 0.0) -> np.ndarray:
     """(N,) bool: outside the auroral zone (:func:`auroral_weight` < 0.5) and, with
     ``min_field_from_vertical_deg``, the model field at least that far from the radial direction."""
     calm = auroral_weight(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg) < 0.5
@@ -2293,7 +2293,7 @@ def quiet_start_index(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorOpt
     (:func:`auroral_weight` >= 0.5) or with the model field within ``min_field_from_vertical_deg``
     of the radial direction, the first usable sample outside both -- if that leaves at least
     ``init_window_s`` (or a quarter of the pass) of data after it."""
-    calm = _quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg, min_field_from_vertical_deg)
+    calm = quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg, min_field_from_vertical_deg)
     if calm.size == 0 or calm[0]:
         return 0
     out = np.flatnonzero(calm & np.asarray(usable, bool))
@@ -2312,7 +2312,7 @@ def quiet_stretch_start(t_ns, b_ref_gcrs_nT, r_gcrs_km, usable, opts: EstimatorO
     lasts at least ``min_s`` seconds (quiet as in :func:`quiet_start_index`: outside the auroral
     zone and, with ``min_field_from_vertical_deg``, the model field that far from the radial
     direction), leaving at least ``init_window_s`` of data after it; None if there is none."""
-    calm = _quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg, min_field_from_vertical_deg)
+    calm = quiet_mask(b_ref_gcrs_nT, r_gcrs_km, opts, mag_lat_deg, min_field_from_vertical_deg)
     if calm.size == 0:
         return None
     use = np.asarray(usable, bool)

@@ -47,8 +47,8 @@ from .init import PriorOptions
 from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
-from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, estimate, quiet_stretch_start, resolve_options,
-                   whole_pass_scores)
+from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, estimate, quiet_mask, quiet_stretch_start,
+                   resolve_options, whole_pass_scores)
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
 from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm, quat_to_rotvec
@@ -757,54 +757,121 @@ def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *
     return est
 
 
-def transverse_inertia_stage(inp: PassInputs, cal: Calibration, est: Estimate):
+# the least share of the usable samples an estimate must have used, converged, for its smoothed
+# state and its own quiet stretches to be where the transverse moments are fitted; a fit made from
+# a poorer estimate is followed by another, up to FIT_ROUNDS fits in all
+FIT_MIN_USED = 0.5
+FIT_ROUNDS = 3
+
+
+def _fit_masks(inp: PassInputs, cal: Calibration, est: Estimate, sel) -> tuple[np.ndarray, np.ndarray]:
+    """``(used, usable)`` (N,) bool over ``sel``: the samples ``est`` used, and the usable ones,
+    both with a finite calibrated field."""
+    ok = np.all(np.isfinite(body_field(inp, cal)), axis=1)
+    return (np.asarray(est.used, bool) & ok)[sel], (np.asarray(inp.usable, bool) & ok)[sel]
+
+
+def _poor_estimate(inp: PassInputs, cal: Calibration, est: Estimate) -> bool:
+    """True if ``est`` did not converge or used fewer than :data:`FIT_MIN_USED` of the usable samples."""
+    if est.converged_ns is None:
+        return True
+    used, usable = _fit_masks(inp, cal, est, slice(None))
+    return bool(used.sum() < FIT_MIN_USED * usable.sum())
+
+
+def transverse_inertia_stage(inp: PassInputs, cal: Calibration, est: Estimate, rounds: int = 1):
     """A spinner's transverse principal moments fitted to the nutation in the samples ``est`` used
     (:func:`recon.inertia_fit.fit_transverse_inertia`, each quiet stretch started from ``est``'s
-    smoothed state), or None: not a spinner, ``[estimator] transverse_inertia_fit = "off"``, block
-    means, an estimate that did not converge, or data that do not determine the moments."""
+    smoothed state; from ``inp``'s moments, the prior centred on the mission's), or None: not a
+    spinner, ``[estimator] transverse_inertia_fit = "off"``, block means, or data that do not
+    determine the moments.  ``rounds``: the how-many-th fit of the pass this is.
+
+    With moments far off the model's own nutation error trips the detector everywhere (freja seed
+    3 with the transverse moments 10 % off: 94 % of the samples flagged, 0.82 deg; seed 9, 12 % off:
+    lost, 87 deg), and the flags are no guide.  When ``est`` used fewer than :data:`FIT_MIN_USED`
+    of the usable samples the fit runs on those outside the auroral zone instead; when it did not
+    converge either, its stretches start from an estimate made without detection (which follows
+    the data, currents and all) with wider start sigmas (2 deg, 1e-3 rad/s)."""
     from .inertia_fit import fit_transverse_inertia
 
     m = inp.mission
     opt = _estimator_options(m)
     if (m.kind != "spinner" or opt.transverse_inertia_fit == "off" or not isinstance(est, Estimate)
-            or est.converged_ns is None or block_plan(inp, opt, inp.usable) is not None):
+            or block_plan(inp, opt, inp.usable) is not None):
         return None
     det = _options(DetectorOptions, m, "detector")
     z = body_field(inp, cal)
     rows = _own_time_rows(inp)
     sel = slice(None) if rows is None else rows.sel
-    used = (np.asarray(est.used, bool) & np.all(np.isfinite(z), axis=1))[sel]
+    used, usable = _fit_masks(inp, cal, est, sel)
+    mag_lat = geomagnetic_latitude_deg(inp)[sel]
+    start, sig = est, {}
+    if est.converged_ns is None or used.sum() < FIT_MIN_USED * usable.sum():
+        calm = usable & quiet_mask(inp.b_ref_gcrs_nT[sel], inp.ephemeris.r_gcrs_km[sel], resolve_options(opt, m.kind),
+                                   mag_lat)
+        how = "its smoothed state"
+        if est.converged_ns is None:
+            start, _ = estimate_stage(inp, cal, detect=False, covariance_terms=False).release_covariances()
+            sig = {"start_att_sigma_deg": 2.0, "start_rate_sigma_rad_s": 1e-3}
+            how = "an estimate without detection (the estimate did not converge)"
+        log.info("transverse inertia: the estimate used %d of %d usable samples; fitted on the %d outside the "
+                 "auroral zone instead, from %s", int(used.sum()), int(usable.sum()), int(calm.sum()), how)
+        used = calm
     dip = inp.telemetry.dipole_Am2
     return fit_transverse_inertia(
         inp.t_ns[sel], z[sel], inp.b_ref_gcrs_nT[sel], inp.ephemeris.r_gcrs_km[sel], inp.eclipse[sel], used,
-        inp.inertia_kgm2, q_start=est.q_gcrs_from_body[sel], w_start_body_rad_s=est.w_body_rad_s[sel],
-        spin_inertia_start_kgm2=est.spin_inertia_kgm2[sel],
-        field_error_start_gcrs_nT=np.nan_to_num(np.asarray(est.field_error_gcrs_nT, float))[sel],
+        inp.inertia_kgm2, prior_kgm2=m.inertia, rounds=rounds, q_start=start.q_gcrs_from_body[sel],
+        w_start_body_rad_s=start.w_body_rad_s[sel], spin_inertia_start_kgm2=start.spin_inertia_kgm2[sel],
+        field_error_start_gcrs_nT=np.nan_to_num(np.asarray(start.field_error_gcrs_nT, float))[sel],
         noise_nT=m.magnetometer.noise_nT, options=opt, detector=det,
-        mag_lat_deg=geomagnetic_latitude_deg(inp)[sel], sheet_axis_gcrs=_sheet_axis(inp, det, m.kind, sel),
-        dipole_Am2=None if dip is None else np.asarray(dip)[sel], transition_before_ns=inp.eclipse_before_ns)
+        mag_lat_deg=mag_lat, sheet_axis_gcrs=_sheet_axis(inp, det, m.kind, sel),
+        dipole_Am2=None if dip is None else np.asarray(dip)[sel], transition_before_ns=inp.eclipse_before_ns, **sig)
 
 
-def with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibration) -> PassInputs:
+def with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibration, rounds: int = 1) -> PassInputs:
     """``inp`` with the transverse moments :func:`transverse_inertia_stage` fits to ``est``'s
     samples when the fit is significant (``|shift| / sigma >= [estimator]
     transverse_inertia_significance``), else ``inp`` (the decision logged)."""
-    fit = transverse_inertia_stage(inp, cal, est)
+    t0 = time.perf_counter()
+    fit = transverse_inertia_stage(inp, cal, est, rounds)
+    took = time.perf_counter() - t0
     if fit is None:
         if inp.mission.kind == "spinner" and _estimator_options(inp.mission).transverse_inertia_fit != "off":
-            log.info("transverse inertia: not fitted (no quiet stretch of 120 s, data that do not determine it, an "
-                     "estimate that did not converge, or block means); the mission's moments kept")
+            log.info("transverse inertia: not fitted (no quiet stretch of 120 s, data that do not determine it, or "
+                     "block means); the moments kept")
         return inp
     opt = _estimator_options(inp.mission)
-    what = (f"transverse inertia fitted to the nutation: {np.array2string(fit.prior_kgm2, precision=2)} -> "
+    what = (f"transverse inertia fitted to the nutation{f' (fit {rounds})' if rounds > 1 else ''}: "
+            f"{np.array2string(fit.start_kgm2, precision=2)} -> "
             f"{np.array2string(fit.inertia_kgm2, precision=2)} kg m^2 (shift {fit.shift_kgm2:+.2f} +- "
             f"{fit.sigma_kgm2:.2f} kg m^2 formal along {np.array2string(fit.direction_kgm2, precision=2)}, NLL "
-            f"-{fit.nll_gain:.1f}, {len(fit.segments)} quiet stretch(es), {fit.runs} filter runs)")
+            f"-{fit.nll_gain:.1f}, {len(fit.segments)} quiet stretch(es), {fit.runs} filter runs in {took:.1f} s)")
     if fit.significance < opt.transverse_inertia_significance:
-        log.info("%s: below %.1f sigma, the mission's moments kept", what, opt.transverse_inertia_significance)
+        log.info("%s: below %.1f sigma, the moments kept", what, opt.transverse_inertia_significance)
         return inp
     log.info("%s: the pass is estimated again with them", what)
     return dataclasses.replace(inp, inertia_fit=fit)
+
+
+def estimate_with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibration, reestimate) -> tuple:
+    """``(inp, est)`` after fitting a spinner's transverse moments (:func:`with_transverse_inertia`)
+    and, when the fit is adopted, estimating the pass again with them (``reestimate(inp, est) ->
+    Estimate``); unchanged when it is not.  A fit made from a poor estimate (not converged, or
+    using fewer than :data:`FIT_MIN_USED` of the usable samples) is followed by another from the
+    re-estimate, up to :data:`FIT_ROUNDS` fits: with the moments 12-15 % off the first fit can land
+    short or in another minimum (freja seed 3, 12 % off: I_y - I_x 9.9 against 13 kg m^2, 0.45 deg,
+    94.7 % within 3 sigma; a second fit: 0.054 deg, 100 %.  Seed 6: 1.0 kg m^2, 0.16 deg, 60 % of the
+    quiet samples flagged; its second fit, from a re-estimate still poor, 0.079 deg and 1.8 %;
+    docs/validation.md, thirtieth session)."""
+    for rnd in range(1, FIT_ROUNDS + 1):
+        poor = _poor_estimate(inp, cal, est)
+        fitted = with_transverse_inertia(inp, est, cal, rnd)
+        if fitted is inp:
+            break
+        inp, est = fitted, reestimate(fitted, est)
+        if not poor:
+            break
+    return inp, est
 
 
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
@@ -1214,10 +1281,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         sigma_e = field_error_check(inp, est)
         est = (first_estimate(inp, est) if sigma_e is not None  # again with the sigma the residuals call for
                else restart_after_divergence(inp, scalar, est, detect=detect, reference_consider_nT=ref_c))
-        fitted = with_transverse_inertia(inp, est, scalar)
-        if fitted is not inp:  # the pass estimated again with the fitted transverse moments
-            inp = fitted
-            est = first_estimate(inp, est)
+        # the pass estimated again with fitted transverse moments
+        inp, est = estimate_with_transverse_inertia(inp, est, scalar, first_estimate)
     iterate = isinstance(est, Estimate) and _estimator_options(inp.mission).second_iteration == "on"
     merged = scalar
     if "refine_calibration" in stages:
@@ -1491,12 +1556,14 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
     # covariance terms once, on the estimate that is written (a refinement re-estimates)
     ref_c = reference_error_check(inp, cal0)  # (a calibration file without its residual: None)
     est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine, reference_consider_nT=ref_c)
-    fitted = with_transverse_inertia(inp, est, cal0)
-    if fitted is not inp:  # as recon run: the pass estimated again with the fitted transverse moments
-        inp = fitted
-        est, bufs = est.release_covariances()
-        est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine, buffers=bufs,
-                             reference_consider_nT=ref_c)
+
+    def again(inp_: PassInputs, prev: Estimate) -> Estimate:
+        _, bufs = prev.release_covariances()
+        return estimate_stage(inp_, cal0, detect=detect, covariance_terms=not refine, buffers=bufs,
+                              reference_consider_nT=ref_c)
+
+    # as recon run: the pass estimated again with fitted transverse moments
+    inp, est = estimate_with_transverse_inertia(inp, est, cal0, again)
     cal = cal0
     if refine:
         vec = refine_stage(inp, est, cal0)
