@@ -4,7 +4,7 @@ containment, RMS errors (issue 5 "honest uncertainty" target), over >= 20 seeds.
 Run: ``.venv/bin/python benchmarks/bench_montecarlo.py [--seeds 20] [--quick] [--workers 1]
 [--scenarios freja,orsted] [--freja-duration-s 600] [--freja-rate-hz 8] [--orsted-duration-s 23800]
 [--per-seed] [--json FILE] [--first-seed 1] [--start ISO] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]
-[--calibration KEY=VALUE ...] [--boom-tau-s S]``.
+[--calibration KEY=VALUE ...] [--boom-tau-s S] [--transverse-inertia-error F]``.
 ``--start`` starts every pass at that UTC epoch instead of the scenario's (another season: Sun,
 eclipse and field geometry change; e.g. ``--start 2025-06-21T12:00:00Z``).
 ``--estimator`` / ``--detector`` / ``--calibration`` append those keys to every simulated mission file (ablations, e.g.
@@ -12,6 +12,9 @@ eclipse and field geometry change; e.g. ``--start 2025-06-21T12:00:00Z``).
 ``--boom-tau-s`` replaces the simulated boom's thermal lag (``ThermalSpec.boom_tau_s``, two cascaded
 first-order lags, 90 s in the scenarios): a robustness probe of the inertia walk after eclipse
 transitions (docs/validation.md, twenty-fifth session).
+``--transverse-inertia-error F`` writes the mission file's two transverse principal moments as the
+simulator's true ones times ``1 - F`` and ``1 + F`` (the spin or boom axis keeps the mission file's
+value): a mission file far off, as a CAD estimate can be (docs/validation.md, thirtieth session).
 ``--quick`` = 5 seeds, freja 300 s, orsted 2 orbits (a smoke run, not the target).
 
 Per seed ``s`` (``--first-seed`` .. +M-1): ``recon.sim.simulate(scenario, seed=s)`` -> ``recon.pipeline.run_pass``
@@ -58,11 +61,37 @@ from pathlib import Path
 import numpy as np
 
 
+def _perturb_transverse_moments(d: Path, frac: float) -> None:
+    """Rewrite ``d/mission.toml``'s principal moments: the two transverse axes (all but the largest
+    for a spinner, the smallest for a pointer's boom: the axis whose moment the filter estimates is
+    left as the file has it) become ``truth.json``'s sunlit moments times ``1 - frac``, ``1 + frac``
+    in axis order."""
+    import json
+    import re
+
+    from recon.config import load_mission
+
+    m = d / "mission.toml"
+    mission = load_mission(m)
+    inr = np.asarray(mission.inertia, float).copy()
+    true = np.asarray(json.loads((d / "truth.json").read_text())["principal_inertia_sunlit_kgm2"], float)
+    keep = int(np.argmax(inr)) if mission.kind == "spinner" else int(np.argmin(inr))
+    tr = [i for i in range(3) if i != keep]
+    inr[tr] = true[tr] * np.array([1.0 - frac, 1.0 + frac])
+    text, n = re.subn(r"principal_inertia_kgm2 = \[[^\]]*\]",
+                      "principal_inertia_kgm2 = [%s]" % ", ".join(repr(float(v)) for v in inr), m.read_text())
+    if n != 1:
+        raise ValueError(f"{m}: expected one principal_inertia_kgm2 key, found {n}")
+    m.write_text(text)
+
+
 def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | None, root: str,
-         estimator: tuple = (), start: str | None = None, boom_tau_s: float | None = None) -> dict:
+         estimator: tuple = (), start: str | None = None, boom_tau_s: float | None = None,
+         transverse_error: float | None = None) -> dict:
     """Simulate, run, score one seed (in a worker process).  ``estimator``: TOML lines (``"[section]"``
     headers and ``"key = value"``) appended to the mission file (ablations); ``boom_tau_s`` the
-    simulated boom's thermal lag instead of the scenario's."""
+    simulated boom's thermal lag instead of the scenario's; ``transverse_error`` the mission file's
+    transverse moments set to the true ones times ``1 -/+ transverse_error``."""
     import dataclasses
     import logging
 
@@ -102,6 +131,8 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
         sc = SCENARIOS[scenario]
         scen = dataclasses.replace(sc, thermal=dataclasses.replace(sc.thermal, boom_tau_s=float(boom_tau_s)))
     write_simulation(simulate(scen, seed=seed, start=start, duration_s=duration_s, rate_hz=rate_hz), d)
+    if transverse_error is not None:
+        _perturb_transverse_moments(d, float(transverse_error))
     if estimator:
         m = d / "mission.toml"
         m.write_text(m.read_text() + "\n" + "\n".join(estimator) + "\n")
@@ -314,6 +345,8 @@ def main(argv=None) -> int:
     ap.add_argument("--per-seed", action="store_true", help="also print one line per seed")
     ap.add_argument("--boom-tau-s", type=float, default=None,
                     help="the simulated boom's thermal lag, s (default: the scenario's, 90 s)")
+    ap.add_argument("--transverse-inertia-error", type=float, default=None, metavar="F",
+                    help="the mission file's transverse moments: the true ones times 1-F and 1+F")
     ap.add_argument("--json", type=Path, default=None, help="write the per-seed numbers to this JSON file")
     for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "deweight_factor=16"),
                     ("calibration", "refine_reject_ratio=1")):
@@ -341,8 +374,10 @@ def main(argv=None) -> int:
             dur, rate = setup.get(scen, (None, None))
             print(f"{scen}: {seeds} seeds, duration {dur or 'default'} s, rate {rate or 'default'} Hz"
                   + (f", starting {args.start}" if args.start else "")
-                  + (f", boom thermal lag {args.boom_tau_s:g} s" if args.boom_tau_s is not None else ""), flush=True)
-            jobs = [(scen, s, dur, rate, root, est_lines, args.start, args.boom_tau_s)
+                  + (f", boom thermal lag {args.boom_tau_s:g} s" if args.boom_tau_s is not None else "")
+                  + (f", mission transverse moments x (1 -/+ {args.transverse_inertia_error:g})"
+                     if args.transverse_inertia_error is not None else ""), flush=True)
+            jobs = [(scen, s, dur, rate, root, est_lines, args.start, args.boom_tau_s, args.transverse_inertia_error)
                     for s in range(args.first_seed, args.first_seed + seeds)]
             if args.workers > 1:
                 with ProcessPoolExecutor(args.workers) as ex:
