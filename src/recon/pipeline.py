@@ -864,10 +864,10 @@ def estimate_with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibr
     quiet samples flagged; its second fit, from a re-estimate still poor, 0.079 deg and 1.8 %;
     docs/validation.md, thirtieth session)."""
     for rnd in range(1, FIT_ROUNDS + 1):
-        poor = _poor_estimate(inp, cal, est)
         fitted = with_transverse_inertia(inp, est, cal, rnd)
         if fitted is inp:
             break
+        poor = _poor_estimate(inp, cal, est)  # the estimate this fit started from
         inp, est = fitted, reestimate(fitted, est)
         if not poor:
             break
