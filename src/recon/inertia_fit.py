@@ -51,9 +51,9 @@ class TransverseInertiaFit:
     ``start_kgm2 (3,)`` where the fit started (the mission's, or an earlier fit's: ``rounds``
     counts the fits made in turn), ``direction_kgm2 (3,)`` the fitted (stiff) direction (unit vector
     in kg m^2, zero on the spin axis), ``shift_kgm2`` the change's component along it from the
-    start, ``sigma_kgm2`` its formal 1-sigma, ``nll_gain`` the
-    objective's decrease from the mission's moments (NLL units), ``segments`` the ``(i0, i1)``
-    sample ranges used, ``runs`` the filter runs made."""
+    start, ``sigma_kgm2`` its formal 1-sigma, ``nll_gain`` the objective's decrease from the
+    start (NLL units), ``segments`` the ``(i0, i1)`` sample ranges used, ``runs`` the filter runs
+    made."""
 
     inertia_kgm2: np.ndarray
     prior_kgm2: np.ndarray
@@ -175,17 +175,19 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     body field, ``b_ref_gcrs_nT (N,3)``, ``r_gcrs_km (N,3)``, ``eclipse (N,)``, ``used (N,)`` the
     samples an estimate used at full weight; ``inertia_kgm2 (3,)`` the moments to start from (the
     spin axis is the largest), ``prior_kgm2 (3,)`` the mission's, the prior's centre (None: the
-    start); ``rounds`` is recorded (the how-many-th fit of the pass this is).  The estimate's smoothed state at every sample: ``q_start (N,4)``
-    q_gcrs_from_body, ``w_start_body_rad_s (N,3)``, ``spin_inertia_start_kgm2 (N,)``,
-    ``field_error_start_gcrs_nT (N,3)``, each stretch's filter started with ``start_att_sigma_deg``
-    and ``start_rate_sigma_rad_s`` (1-sigma per axis).  ``step_frac`` the grid step as a fraction of each
-    transverse moment; ``min_curvature`` the least curvature (NLL per grid step^2) of the stiff
-    direction to fit it.  The grid is centred on the minimum along the difference of the two moments
-    (found first from the start, as below).  Along the stiff direction the minimum is bracketed (steps doubling up to ``max_steps``
-    grid steps from the mission's moments: 30 % by default) and then found by parabolic
-    interpolation to ``tol_steps`` grid steps (:func:`_line_minimum`), in at most ``max_evals``
-    objective evaluations; the sigma comes from the curvature there.  Returns None when no segment is long enough or the data do not determine
-    the direction."""
+    start); ``rounds`` is recorded (the how-many-th fit of the pass this is).  The estimate's
+    smoothed state at every sample: ``q_start (N,4)`` q_gcrs_from_body, ``w_start_body_rad_s
+    (N,3)``, ``spin_inertia_start_kgm2 (N,)``, ``field_error_start_gcrs_nT (N,3)``; each stretch's
+    filter starts with ``start_att_sigma_deg`` and ``start_rate_sigma_rad_s`` (1-sigma per axis).
+
+    ``step_frac`` is the grid step as a fraction of each transverse moment.  The minimum along the
+    difference of the two moments is found first; the 3 x 3 grid is centred there, and
+    ``min_curvature`` is the least curvature (NLL per grid step^2) of its stiff direction to fit it.
+    Each line search (:func:`_line_minimum`) brackets its minimum by doubling steps up to
+    ``max_steps`` grid steps from where it starts (30 % by default) and refines it by parabolic
+    interpolation to ``tol_steps``, in at most ``max_evals`` objective evaluations; the sigma comes
+    from the second derivative at the minimum.  Returns None when no segment is long enough or the
+    data do not determine the direction."""
     t = np.asarray(t_ns, np.int64)
     inr0 = np.asarray(inertia_kgm2, float)
     s_ax = int(np.argmax(inr0))
@@ -291,8 +293,8 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     direction[tr] = u * step / norm
     inr = inr0.copy()
     inr[tr] += best * step
-    # the shift reported is the change's component along the stiff direction (all of it unless the
-    # first search went along the difference)
+    # the shift reported is the whole change's component along the stiff direction (the first
+    # search, along the difference, is mostly along it too)
     shift = float(np.dot(best * step, u * step) / norm)
     return TransverseInertiaFit(inertia_kgm2=inr, prior_kgm2=prior, direction_kgm2=direction,
                                 shift_kgm2=shift, sigma_kgm2=float(norm / math.sqrt(curv)),

@@ -764,10 +764,10 @@ FIT_MIN_USED = 0.5
 FIT_ROUNDS = 3
 
 
-def _fit_masks(inp: PassInputs, cal: Calibration, est: Estimate, sel) -> tuple[np.ndarray, np.ndarray]:
+def _fit_masks(inp: PassInputs, z_body_nT: np.ndarray, est: Estimate, sel) -> tuple[np.ndarray, np.ndarray]:
     """``(used, usable)`` (N,) bool over ``sel``: the samples ``est`` used, and the usable ones,
-    both with a finite calibrated field."""
-    ok = np.all(np.isfinite(body_field(inp, cal)), axis=1)
+    both with a finite calibrated field ``z_body_nT (N,3)``."""
+    ok = np.all(np.isfinite(z_body_nT), axis=1)
     return (np.asarray(est.used, bool) & ok)[sel], (np.asarray(inp.usable, bool) & ok)[sel]
 
 
@@ -775,7 +775,7 @@ def _poor_estimate(inp: PassInputs, cal: Calibration, est: Estimate) -> bool:
     """True if ``est`` did not converge or used fewer than :data:`FIT_MIN_USED` of the usable samples."""
     if est.converged_ns is None:
         return True
-    used, usable = _fit_masks(inp, cal, est, slice(None))
+    used, usable = _fit_masks(inp, body_field(inp, cal), est, slice(None))
     return bool(used.sum() < FIT_MIN_USED * usable.sum())
 
 
@@ -803,7 +803,7 @@ def transverse_inertia_stage(inp: PassInputs, cal: Calibration, est: Estimate, r
     z = body_field(inp, cal)
     rows = _own_time_rows(inp)
     sel = slice(None) if rows is None else rows.sel
-    used, usable = _fit_masks(inp, cal, est, sel)
+    used, usable = _fit_masks(inp, z, est, sel)
     mag_lat = geomagnetic_latitude_deg(inp)[sel]
     start, sig = est, {}
     if est.converged_ns is None or used.sum() < FIT_MIN_USED * usable.sum():
@@ -860,7 +860,7 @@ def estimate_with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibr
     using fewer than :data:`FIT_MIN_USED` of the usable samples) is followed by another from the
     re-estimate, up to :data:`FIT_ROUNDS` fits: with the moments 12-15 % off the first fit can land
     short or in another minimum (freja seed 3, 12 % off: I_y - I_x 9.9 against 13 kg m^2, 0.45 deg,
-    94.7 % within 3 sigma; a second fit: 0.054 deg, 100 %.  Seed 6: 1.0 kg m^2, 0.16 deg, 60 % of the
+    94.7 % within 3 sigma; a second fit: 0.053 deg, 100 %.  Seed 6: 1.0 kg m^2, 0.16 deg, 60 % of the
     quiet samples flagged; its second fit, from a re-estimate still poor, 0.079 deg and 1.8 %;
     docs/validation.md, thirtieth session)."""
     for rnd in range(1, FIT_ROUNDS + 1):
