@@ -1074,6 +1074,58 @@ def test_transverse_moments_used_only_when_significant(good, monkeypatch):
     assert pipeline.transverse_inertia_stage(pointer, None, None) is None
 
 
+def test_inertia_state_recentred_while_it_moves_significantly(good, monkeypatch):
+    """``estimate_with_inertia_recentred``: while the random-constant inertia state's estimate lies
+    at least ``min_sigma`` (default ``[estimator] inertia_recentre_sigma``, 0.5) prior sigmas from the
+    moment the estimate ran with, the pass is estimated again with the moment replaced (``PassInputs.inertia_kgm2``; the
+    mission itself as given), up to ``RECENTRE_ROUNDS`` (3) times; a re-estimate that did not
+    converge is not kept; the spinner's state (reset at eclipse transitions) is not re-centred."""
+    from recon import pipeline
+
+    inp = pipeline.prepare(good / "telemetry.parquet", good / "tle.txt", good / "mission.toml")
+    prior = inp.mission.inertia.copy()
+    log = []
+
+    def run(shifts, converged=None, min_sigma=None):
+        log.clear()
+        converged = converged or [True] * 4
+
+        def stage(inp_, est, rounds=1):
+            new = inp_.inertia_kgm2.copy()
+            new[1] += shifts[rounds - 1]
+            log.append(("stage", rounds, est))
+            return pipeline.InertiaRecentre(inp_.inertia_kgm2.copy(), new, 1, shifts[rounds - 1], 0.5, 5.0, rounds)
+
+        def again(inp_, est):
+            log.append(("estimate", est + 1, float(inp_.inertia_kgm2[1])))
+            return types.SimpleNamespace(converged_ns=1 if converged[est] else None, n=est + 1)
+
+        monkeypatch.setattr(pipeline, "inertia_recentre_stage", stage)
+        out, est = pipeline.estimate_with_inertia_recentred(inp, 0, None, lambda i, e: again(i, e if e == 0 else e.n),
+                                                            min_sigma)
+        return out, est
+
+    out, est = run([2.45, 0.3])
+    assert out is inp and est == 0 and log == [("stage", 1, 0)]  # 0.49 prior sigma: kept
+    out, est = run([9.9, 0.3], min_sigma=2.0)
+    assert out is inp and est == 0  # 1.98 prior sigma against recon run's 2 for a whole re-estimate
+    out, est = run([-14.0, -2.4])
+    assert [e[0] for e in log] == ["stage", "estimate", "stage"]
+    np.testing.assert_allclose(out.inertia_kgm2, prior + [0.0, -14.0, 0.0])
+    np.testing.assert_allclose(out.mission.inertia, prior)
+    assert out.inertia_recentre.rounds == 1 and est.n == 1
+    out, est = run([-14.0, 12.0, 11.0, 10.0])
+    assert [e[0] for e in log].count("estimate") == pipeline.RECENTRE_ROUNDS == 3
+    np.testing.assert_allclose(out.inertia_kgm2[1], prior[1] - 14.0 + 12.0 + 11.0)
+    assert out.inertia_recentre.rounds == 3  # numbered from the re-centring the inputs carry
+    out, est = run([-14.0, 12.0], converged=[True, False])
+    np.testing.assert_allclose(out.inertia_kgm2[1], prior[1] - 14.0)  # the second re-estimate is not kept
+    assert est.n == 1
+    monkeypatch.undo()
+    assert inp.mission.kind == "spinner"
+    assert pipeline.inertia_recentre_stage(inp, pipeline.estimate_stage(inp, pipeline.calibrate_stage(inp))) is None
+
+
 def test_transverse_moments_fitted_again_after_a_fit_from_a_poor_estimate(good, monkeypatch):
     """``estimate_with_transverse_inertia``: a fit adopted from a poor estimate (not converged, or
     using under half of the usable samples) is followed by another from the re-estimate, until a

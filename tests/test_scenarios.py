@@ -590,6 +590,25 @@ def test_orsted_calibration_offsets(orsted):
 # ----------------------------------------------------------------------------------------------
 # a pointer librating 10 deg: the boom-up TRIAD yaw is far off where the filter starts
 # ----------------------------------------------------------------------------------------------
+def test_orsted_transverse_moments_four_percent_off_inertia_recentred(tmp_path):
+    """orsted seed 15, 4 orbits at 1 Hz, the mission file's two transverse moments 4 % under and
+    over the simulator's (174.0 / 189.05 kg m^2 against 181.25 / 181.78 in truth.json: I_yy - I_xx
+    15.05 against 0.53, the gravity-gradient torque about the boom 28 times too large).  The
+    pointer's inertia state finds the moment (189.05 -> 174.9 kg m^2), but the pass ran on the wrong
+    torque until it had: measured 2026-12-25 (thirty-first session) before the re-centring 3.89 deg
+    (yaw 3.68), 89.1 % within 3 sigma.  Estimated again with the moment centred on that estimate:
+    0.341 deg (yaw 0.32), 100 %, the same as with the simulator's own mission file (0.344 deg)."""
+    sc = _run_scenario(tmp_path, "orsted", 15, mission_inertia_kgm2=(174.0, 189.05, 1.2659))
+    rc = sc.summary["inertia_recentre"]
+    assert rc is not None and rc["axis"] == 1, rc
+    true = sc.truth_json["principal_inertia_sunlit_kgm2"]
+    got = sc.summary["inertia_kgm2"]
+    assert got[0] == 174.0 and got[2] == 1.2659, got  # only the state's moment moves
+    assert abs((got[1] - got[0]) - (true[1] - true[0])) < 2.0, (got, true)
+    s = score(_q(sc.att), _q(sc.truth), _sigma(sc.att))
+    assert np.all(np.asarray(s["axis_rms_deg"]) <= [1.0, 1.0, 2.0]) and s["within_3sigma"] >= 0.95, s
+
+
 def test_librating_pointer_found_by_the_yaw_bank(tmp_path):
     """orsted seed 1 librating 10 deg per axis (the scenario has 3), two orbits at 1 Hz.  The
     filter starts where the field is 20 deg from the vertical, so the boom's 12 deg tilt puts the

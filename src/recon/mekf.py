@@ -199,6 +199,16 @@ class EstimatorOptions:
                                               # spinners, "off". The mission's moments 0.65-1.95 % off cost freja
                                               # 1800 s seeds 3/7/9 0.32/0.14/0.19 deg (0.06/0.09/0.15 fitted)
     transverse_inertia_significance: float = 3.0  # ... the least |shift| / formal sigma to re-estimate with it
+    inertia_recentre: str = "auto"            # recon run: when a random-constant inertia state (a pointer's, no
+                                              # eclipse resets) moved its moment by at least inertia_recentre_sigma
+                                              # prior sigmas, estimate the pass again with the mission's moment
+                                              # replaced by the estimate (recon.pipeline.estimate_with_inertia_recentred);
+                                              # "auto"/"on": such states, "off". orsted seed 15 with the transverse
+                                              # moments 4 % off: 3.89 -> 0.34 deg (nominal 0.34)
+    inertia_recentre_sigma: float = 0.5       # ... the least |shift| / inertia_sigma_kgm2 to re-centre it in the
+                                              # re-estimate after the calibration refinement
+    inertia_recentre_full_sigma: float = 2.0  # ... and to estimate the pass again with it at once (a whole
+                                              # re-estimate: 2.6 s of the one-day orsted run)
     second_iteration: str = "auto"            # recon run: "on" re-estimates the pass once from the first estimate's
                                               # smoothed state at its start also when the calibration refinement
                                               # changes nothing (it always does when it adopts new offsets) and
@@ -273,6 +283,12 @@ class EstimatorOptions:
             raise ValueError(f"transverse_inertia_fit must be 'auto', 'on' or 'off', got {self.transverse_inertia_fit!r}")
         if not self.transverse_inertia_significance >= 0:
             raise ValueError(f"transverse_inertia_significance must be >= 0, got {self.transverse_inertia_significance}")
+        if self.inertia_recentre not in ("auto", "on", "off"):
+            raise ValueError(f"inertia_recentre must be 'auto', 'on' or 'off', got {self.inertia_recentre!r}")
+        if not self.inertia_recentre_sigma > 0:
+            raise ValueError(f"inertia_recentre_sigma must be > 0, got {self.inertia_recentre_sigma}")
+        if not self.inertia_recentre_full_sigma > 0:
+            raise ValueError(f"inertia_recentre_full_sigma must be > 0, got {self.inertia_recentre_full_sigma}")
         if self.dipole_states not in ("auto", "on", "off"):
             raise ValueError(f"dipole_states must be 'auto', 'on' or 'off', got {self.dipole_states!r}")
         for name in ("field_error_tau_s", "max_rot_per_substep_rad", "max_substep_s", "field_error_sigma_nT"):

@@ -47,8 +47,8 @@ from .init import PriorOptions
 from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
-from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, estimate, quiet_mask, quiet_stretch_start,
-                   resolve_options, whole_pass_scores)
+from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, choose_layout, estimate, quiet_mask,
+                   quiet_stretch_start, resolve_options, whole_pass_scores)
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
 from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm, quat_to_rotvec
@@ -84,10 +84,14 @@ class PassInputs:
     eclipse_before_ns: int | None = None  # the last eclipse transition within [estimator] inertia_window_s
     # before the first sample (UTC ns, from the orbit; eclipse_transition_before), or None
     inertia_fit: Any = None  # recon.inertia_fit.TransverseInertiaFit adopted for this pass (transverse_inertia_stage)
+    inertia_recentre: Any = None  # InertiaRecentre adopted for this pass (recentred_inputs)
 
     @property
     def inertia_kgm2(self) -> np.ndarray:
-        """(3,) principal moments the estimator uses, kg m^2: the adopted fit's, else the mission's."""
+        """(3,) principal moments the estimator uses, kg m^2: the re-centred ones
+        (:func:`recentred_inputs`), else the adopted fit's, else the mission's."""
+        if self.inertia_recentre is not None:
+            return np.asarray(self.inertia_recentre.inertia_kgm2, float)
         return self.mission.inertia if self.inertia_fit is None else np.asarray(self.inertia_fit.inertia_kgm2, float)
 
     @property
@@ -874,6 +878,123 @@ def estimate_with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibr
     return inp, est
 
 
+@dataclass(frozen=True)
+class InertiaRecentre:
+    """A random-constant inertia state's estimate made the estimator's moment (a pointer's larger
+    transverse moment, which carries the error of ``I_yy - I_xx``, the gravity-gradient torque
+    about the boom).  ``start_kgm2 (3,)`` the moments the estimate ran with, ``inertia_kgm2 (3,)``
+    with ``axis`` replaced by the smoothed estimate, ``shift_kgm2`` their difference,
+    ``sigma_kgm2`` the smoothed 1-sigma, ``prior_sigma_kgm2`` the state's prior sigma
+    (``[estimator] inertia_sigma_kgm2``), ``rounds`` how many re-centrings led here."""
+
+    start_kgm2: np.ndarray
+    inertia_kgm2: np.ndarray
+    axis: int
+    shift_kgm2: float
+    sigma_kgm2: float
+    prior_sigma_kgm2: float
+    rounds: int = 1
+
+    @property
+    def significance(self) -> float:
+        """``|shift| / prior sigma``."""
+        return abs(self.shift_kgm2) / self.prior_sigma_kgm2
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"start_inertia_kgm2": np.asarray(self.start_kgm2, float).tolist(),
+                "inertia_kgm2": np.asarray(self.inertia_kgm2, float).tolist(), "axis": int(self.axis),
+                "shift_kgm2": float(self.shift_kgm2), "sigma_kgm2": float(self.sigma_kgm2),
+                "prior_sigma_kgm2": float(self.prior_sigma_kgm2), "rounds": int(self.rounds)}
+
+
+# at most this many re-centrings of a random-constant inertia state per pass
+RECENTRE_ROUNDS = 3
+
+
+def inertia_recentre_stage(inp: PassInputs, est: Estimate, rounds: int = 1) -> InertiaRecentre | None:
+    """The moment ``est``'s random-constant inertia state found (:class:`InertiaRecentre`, the
+    ``rounds``-th re-centring of the pass), or None:
+    ``[estimator] inertia_recentre = "off"``, no such state (spinners' states reset at eclipse
+    transitions: their moment is a time series, not a constant), or no finite estimate.
+
+    The state starts at the mission's moment with ``inertia_sigma_kgm2`` (5 kg m^2); a mission file
+    whose transverse moments are a few percent off puts ``I_yy - I_xx`` several prior sigmas away
+    (orsted, 4 % under and over: 15 kg m^2 against the true 0.53).  The state then finds the moment
+    (seed 15: 189.05 -> 175.03 kg m^2, the other 174.0), but the forward pass ran on the wrong
+    gravity-gradient torque about the boom until it had: yaw 3.7 deg, 89 % within 3 sigma.  Run
+    again from the estimate, the same data give 0.34 deg (docs/validation.md, thirty-first
+    session)."""
+    m = inp.mission
+    opt = resolve_options(_estimator_options(m), m.kind)
+    if opt.inertia_recentre == "off" or not isinstance(est, Estimate):
+        return None
+    lay = choose_layout(m.kind, inp.inertia_kgm2, opt)
+    if lay.i_j < 0 or opt.eclipse_resets or opt.inertia_sigma_kgm2 <= 0:
+        return None
+    j = np.asarray(est.spin_inertia_kgm2, float)
+    sj = np.asarray(est.spin_inertia_sigma_kgm2, float)
+    ok = np.isfinite(j) & np.isfinite(sj)
+    if not ok.any():
+        return None
+    start = inp.inertia_kgm2.copy()
+    new = start.copy()
+    new[lay.spin_axis] = float(np.median(j[ok]))
+    if not new[lay.spin_axis] > 0:
+        return None
+    return InertiaRecentre(start_kgm2=start, inertia_kgm2=new, axis=lay.spin_axis,
+                           shift_kgm2=float(new[lay.spin_axis] - start[lay.spin_axis]),
+                           sigma_kgm2=float(np.median(sj[ok])), prior_sigma_kgm2=float(opt.inertia_sigma_kgm2),
+                           rounds=rounds)
+
+
+def recentred_inputs(inp: PassInputs, est: Estimate, min_sigma: float | None = None) -> PassInputs:
+    """``inp`` with its random-constant inertia state re-centred on ``est``'s estimate of it
+    (:func:`inertia_recentre_stage`; ``est`` made with ``inp``) when that moved by at least
+    ``min_sigma`` prior sigmas (default ``[estimator] inertia_recentre_sigma``, 0.5), else ``inp``
+    itself (the decision logged)."""
+    rounds = 1 if inp.inertia_recentre is None else inp.inertia_recentre.rounds + 1
+    rc = inertia_recentre_stage(inp, est, rounds)
+    if rc is None:
+        return inp
+    least = _estimator_options(inp.mission).inertia_recentre_sigma if min_sigma is None else float(min_sigma)
+    axis = "xyz"[rc.axis]
+    what = (f"inertia state: I_{axis}{axis} {rc.start_kgm2[rc.axis]:.2f} -> {rc.inertia_kgm2[rc.axis]:.2f} kg m^2 "
+            f"(shift {rc.shift_kgm2:+.2f} +- {rc.sigma_kgm2:.2f}, {rc.significance:.1f} prior sigma of "
+            f"{rc.prior_sigma_kgm2:g})")
+    if rc.significance < least:
+        log.info("%s: below %.1f prior sigma, the moment kept", what, least)
+        return inp
+    log.info("%s: the pass is estimated again with the moment centred there%s", what,
+             f" (re-centring {rounds})" if rounds > 1 else "")
+    return dataclasses.replace(inp, inertia_recentre=rc)
+
+
+def estimate_with_inertia_recentred(inp: PassInputs, est: Estimate, cal: Calibration, reestimate,
+                                    min_sigma: float | None = None) -> tuple:
+    """``(inp, est)`` after re-centring a random-constant inertia state on its own estimate
+    (:func:`recentred_inputs`, ``min_sigma`` prior sigmas at least) and estimating the pass again
+    (``reestimate(inp, est) -> Estimate``), while the estimate moves it that far, up to
+    :data:`RECENTRE_ROUNDS` times.  A re-estimate that does not converge is not kept (the previous
+    ``(inp, est)`` is returned).
+
+    ``recon estimate`` does this from ``[estimator] inertia_recentre_sigma`` (0.5) prior sigmas on,
+    ``recon run`` from ``inertia_recentre_full_sigma`` (2);
+    a smaller shift (from ``inertia_recentre_sigma``, 0.5) is made part of the re-estimate that
+    follows the calibration refinement instead, which costs nothing extra: a whole re-estimate
+    costs the one-day orsted run 2.6 s (docs/validation.md, thirty-first session)."""
+    for _ in range(RECENTRE_ROUNDS):
+        inp2 = recentred_inputs(inp, est, min_sigma)
+        if inp2 is inp:
+            break
+        est2 = reestimate(inp2, est)
+        if est2.converged_ns is None:
+            log.warning("inertia state: the re-estimate with the re-centred moment did not converge; kept the "
+                        "previous estimate")
+            break
+        inp, est = inp2, est2
+    return inp, est
+
+
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
     """The reference-field error amplitude (nT per GCRS axis) whose effect on the attitude is added
     to the reported covariance (``[estimator] reference_consider_nT``, a consider term: the estimate
@@ -1281,8 +1402,11 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         sigma_e = field_error_check(inp, est)
         est = (first_estimate(inp, est) if sigma_e is not None  # again with the sigma the residuals call for
                else restart_after_divergence(inp, scalar, est, detect=detect, reference_consider_nT=ref_c))
-        # the pass estimated again with fitted transverse moments
+        # the pass estimated again with fitted transverse moments, or with a pointer's inertia state
+        # re-centred where the estimate moved it far
         inp, est = estimate_with_transverse_inertia(inp, est, scalar, first_estimate)
+        inp, est = estimate_with_inertia_recentred(inp, est, scalar, first_estimate,
+                                                   _estimator_options(inp.mission).inertia_recentre_full_sigma)
     iterate = isinstance(est, Estimate) and _estimator_options(inp.mission).second_iteration == "on"
     merged = scalar
     if "refine_calibration" in stages:
@@ -1300,7 +1424,10 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         # re-estimate with the refined calibration (or, with [estimator] second_iteration, the same
         # one), starting from the converged state (the disturbance flags of the first estimate are
         # kept: a calibration change of a fraction of a sigma does not move field-aligned currents;
-        # one the test would see, well above its H0 sigma, re-runs the detection)
+        # one the test would see, well above its H0 sigma, re-runs the detection), and with a
+        # pointer's inertia state re-centred on what the estimate found (a smaller shift than
+        # estimate_with_inertia_recentred's)
+        inp_rc = recentred_inputs(inp, est)
         what = "refined calibration" if merged is not scalar else "second iteration (same calibration)"
         k0 = est.start_index  # where the first estimate started (a quiet start inside the pass)
         change = 0.0 if merged is scalar else \
@@ -1311,7 +1438,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                      "detection", change)
         # the re-estimate overwrites the first one's covariance buffers (its products stay)
         est, bufs = est.release_covariances()
-        est2 = estimate_stage(inp, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
+        est2 = estimate_stage(inp_rc, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
                               w0_body_rad_s=est.w_body_rad_s[k0],
                               exclude=None if redetect else reestimate_exclude(est),
                               release=None if redetect else est.released,
@@ -1336,13 +1463,14 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                     f"after the pass start (the re-estimate{' with the refined calibration' if merged is not scalar else ''} "
                     "starts from its converged state)")
             log.info(note)
-            est, cal, first_conv = est2, merged, (conv, note)
+            est, cal, first_conv, inp = est2, merged, (conv, note), inp_rc
         else:
             why = (" (the re-estimate did not converge)" if est2.converged_ns is None
                    else f" (the re-estimate used {n2} samples, the first {n1})" if n2 < REESTIMATE_MIN_USED * n1 else "")
             log.warning(f"{what} rejected: residual RMS %.2f nT (re-estimate) vs %.2f nT (first estimate) "
                         "on %d common samples%s; keeping the first estimate%s", r2, r1, int(both.sum()), why,
-                        " and the scalar calibration" if merged is not scalar else "")
+                        (" and the scalar calibration" if merged is not scalar else "")
+                        + (" and the mission's inertia" if inp_rc is not inp else ""))
     if isinstance(est, Estimate):  # the gyro path's GyroEstimate has no deferred terms
         est = est.with_covariance_terms()
     if first_conv is not None:  # (after the deferred terms: they rebuild the estimate)
@@ -1403,6 +1531,7 @@ def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: 
         "eclipse_fraction": float(inp.eclipse.mean()),
         "inertia_kgm2": inp.inertia_kgm2.tolist(),
         "transverse_inertia_fit": None if inp.inertia_fit is None else inp.inertia_fit.to_dict(),
+        "inertia_recentre": None if inp.inertia_recentre is None else inp.inertia_recentre.to_dict(),
         "elapsed_s": elapsed_s,
         "estimator_log": list(est.log),
         "ingest_log": list(inp.log),
@@ -1562,8 +1691,9 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
         return estimate_stage(inp_, cal0, detect=detect, covariance_terms=not refine, buffers=bufs,
                               reference_consider_nT=ref_c)
 
-    # as recon run: the pass estimated again with fitted transverse moments
+    # as recon run: the pass estimated again with fitted transverse moments or a re-centred inertia state
     inp, est = estimate_with_transverse_inertia(inp, est, cal0, again)
+    inp, est = estimate_with_inertia_recentred(inp, est, cal0, again)
     cal = cal0
     if refine:
         vec = refine_stage(inp, est, cal0)
