@@ -18,6 +18,7 @@ field directions, where the minima of ``|A s - c|^2`` are known by construction.
 
 import math
 import re
+import warnings
 from dataclasses import fields, replace
 
 import numpy as np
@@ -795,6 +796,10 @@ def test_field_error_excess_counts_only_what_exceeds_the_prior():
     e[:500] = np.nan  # left out: the 60 nT half alone
     assert mekf.field_error_excess(e, usable, var) == pytest.approx(3.0, abs=1e-12)
     assert mekf.field_error_excess(e, usable & (np.arange(n) < 500), var) == 0.0  # no finite usable sample
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a lost run (field error 1e200 nT): inf, without an overflow warning
+        assert mekf.field_error_excess(np.full((n, 3), 1e200), usable, var) == np.inf
+    assert mekf.hypothesis_weights([1.0 + np.inf, 1.0], 1800.0, 300.0).tolist() == [0.0, 1.0]
     # in the weighing: two runs that fit alike, one with an excess of 1 over 1800 s at 300 s
     S = np.full((n, 3), 100.0)
     innov = np.random.default_rng(3).normal(0.0, 10.0, (n, 3))

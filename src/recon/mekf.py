@@ -2054,12 +2054,14 @@ def field_error_excess(field_error_nT: np.ndarray, usable: np.ndarray, var_nT2: 
     from a wrong spin axis tracks the field by carrying the difference in its field-error states, a
     few nT per step within their process noise (freja 600 s seed 29: a hypothesis 20 deg off fitted
     its innovations to 6.4 nT RMS against the right one's 4.4, scores 5.47 / 5.29, with m = 5.7
-    against 0.16).  Non-finite samples are left out; 0 without any."""
+    against 0.16).  Non-finite samples are left out; 0 without any; ``inf`` for a lost run whose
+    field error overflows its square (:func:`hypothesis_weights` gives it weight 0)."""
     e = np.asarray(field_error_nT, float)
     ok = np.asarray(usable, bool) & np.all(np.isfinite(e), axis=1)
     if not ok.any():
         return 0.0
-    return max(0.0, float(np.mean(e[ok] ** 2 / np.asarray(var_nT2, float)[ok, None])) - 1.0)
+    with np.errstate(over="ignore"):
+        return max(0.0, float(np.mean(e[ok] ** 2 / np.asarray(var_nT2, float)[ok, None])) - 1.0)
 
 
 def _scored_span_s(t_ns) -> float:
