@@ -844,6 +844,68 @@ def pointer_pass(tmp_path_factory) -> Path:
                      rate_hz=1.0)
 
 
+def test_pointer_estimate_from_a_state_within_its_first_consider_step(pointer_pass):
+    """A re-estimate from a given state at sample 3 of a 1 Hz pointer pass (e.g. the best-determined
+    one, ``best_determined_index``) computes its covariance terms: the consider runs keep every
+    10th sample, and their backward run from sample 3 must still reach the pass start (it had one
+    sample and raised InputError).  The reported covariance is finite on every sample."""
+    import recon.pipeline as pipeline
+
+    inp = pipeline.prepare(pointer_pass / "telemetry.parquet", pointer_pass / "tle.txt", pointer_pass / "mission.toml")
+    cal = pipeline.calibrate_stage(inp)
+    est = pipeline.estimate_stage(inp, cal, covariance_terms=False)
+    again = pipeline.estimate_stage(inp, cal, q0=est.q_gcrs_from_body[3], w0_body_rad_s=est.w_body_rad_s[3],
+                                    q0_index=3, exclude=pipeline.reestimate_exclude(est), covariance_terms=True)
+    assert again.start_index == 3
+    assert np.all(np.isfinite(again.attitude_cov_rad2)) and np.all(np.isfinite(again.sigma_body_deg))
+
+
+# the tests of the re-estimate's adoption count estimate_stage calls and scale its residuals: without
+# the restart from the best-determined state (tested on its own below), which those residuals trigger
+NO_BEST_STATE = '\n[estimator]\nbest_state_restart = "off"\n'
+
+
+def test_pointer_restart_from_the_best_determined_state_not_kept_unless_it_fits_better(pointer_pass, tmp_path,
+                                                                                       caplog):
+    """``run_pass`` on a pointer (``[estimator] best_state_restart`` auto: on): when the re-estimate
+    after the refinement fits no better than 0.95 times the scalar calibration's residual, the pass
+    is estimated once more from the first estimate's best-determined sample
+    (``best_determined_index``), and that estimate is kept only if it converged and fits the common
+    samples 5 % better.  On this one-orbit pass it does not converge (measured 2026-12-25: started
+    at t0+4436 s) and the second iteration's estimate is written; with "off" there is no third
+    estimate."""
+    import recon.pipeline as pipeline
+
+    runs = {}
+    for setting in ("auto", "off"):
+        p = tmp_path / setting
+        shutil.copytree(pointer_pass, p)
+        if setting == "off":
+            (p / "mission.toml").write_text((p / "mission.toml").read_text() + NO_BEST_STATE)
+        calls = []
+        real = pipeline.estimate_stage
+
+        def spy(*a, **k):
+            calls.append(real(*a, **k))
+            return calls[-1]
+
+        caplog.clear()
+        with pytest.MonkeyPatch.context() as mp, caplog.at_level(logging.INFO, logger="recon.pipeline"):
+            mp.setattr(pipeline, "estimate_stage", spy)
+            res = pipeline.run_pass(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml", tmp_path / f"{setting}_out")
+        runs[setting] = (calls, caplog.text, res)
+    calls, text, res = runs["auto"]
+    assert len(calls) == 3 and len(runs["off"][0]) == 2
+    first = calls[0]
+    k = pipeline.best_determined_index(first.t_ns, first.sigma_body_deg, first.used)
+    assert calls[2].start_index == k and k != first.start_index
+    assert "best-determined state (t0+" in text and ": not kept" in text
+    # the written product is the second iteration's, the same as without the restart
+    a_on = pq.read_table(res.attitude_path).to_pandas()
+    a_off = pq.read_table(runs["off"][2].attitude_path).to_pandas()
+    np.testing.assert_array_equal(a_on[["qx", "qy", "qz", "qw"]].to_numpy(), a_off[["qx", "qy", "qz", "qw"]].to_numpy())
+
+
 @pytest.mark.parametrize("factor, ratio, adopted", [(1.1, None, True), (1.1, 1.0, False), (1.4, None, False),
                                                     (0.9, 1.0, True)])
 def test_refined_calibration_kept_unless_its_fit_is_clearly_worse(pointer_pass, tmp_path, factor, ratio, adopted,
@@ -856,8 +918,9 @@ def test_refined_calibration_kept_unless_its_fit_is_clearly_worse(pointer_pass, 
 
     p = tmp_path / "pass"
     shutil.copytree(pointer_pass, p)
+    m = p / "mission.toml"
+    m.write_text(m.read_text() + NO_BEST_STATE)
     if ratio is not None:
-        m = p / "mission.toml"
         m.write_text(m.read_text() + f"\n[calibration]\nrefine_reject_ratio = {ratio}\n")
     calls = []
     real = pipeline.estimate_stage
@@ -890,9 +953,8 @@ def test_second_iteration_when_the_refinement_adopts_nothing(pointer_pass, tmp_p
 
     p = tmp_path / "pass"
     shutil.copytree(pointer_pass, p)
-    if setting != "auto":
-        m = p / "mission.toml"
-        m.write_text(m.read_text() + f'\n[estimator]\nsecond_iteration = "{setting}"\n')
+    m = p / "mission.toml"
+    m.write_text(m.read_text() + NO_BEST_STATE + (f'second_iteration = "{setting}"\n' if setting != "auto" else ""))
     calls, results = [], []
     real = pipeline.estimate_stage
 
@@ -927,6 +989,7 @@ def test_reestimate_that_drops_most_samples_is_rejected(pointer_pass, tmp_path, 
 
     p = tmp_path / "pass"
     shutil.copytree(pointer_pass, p)
+    (p / "mission.toml").write_text((p / "mission.toml").read_text() + NO_BEST_STATE)
     calls = []
     real = pipeline.estimate_stage
 
@@ -1124,6 +1187,29 @@ def test_inertia_state_recentred_while_it_moves_significantly(good, monkeypatch)
     monkeypatch.undo()
     assert inp.mission.kind == "spinner"
     assert pipeline.inertia_recentre_stage(inp, pipeline.estimate_stage(inp, pipeline.calibrate_stage(inp))) is None
+
+
+def test_best_determined_index_is_the_smallest_sigma_before_the_tail():
+    """``best_determined_index``: the used sample with the smallest norm of the smoothed attitude
+    sigma about the body axes, at least ``BEST_STATE_TAIL_S`` (600 s) before the pass end (the
+    forward run from it needs data to settle on); None without such a sample."""
+    from recon.pipeline import BEST_STATE_TAIL_S, best_determined_index
+
+    t_ns = np.arange(3600, dtype=np.int64) * 1_000_000_000  # 1 Hz, 1 h
+    sig = np.full((3600, 3), 2.0)
+    sig[:, 2] = np.linspace(20.0, 1.0, 3600)  # yaw settles over the pass
+    used = np.ones(3600, bool)
+    assert BEST_STATE_TAIL_S == 600.0
+    assert best_determined_index(t_ns, sig, used) == 2999  # the last sample 600 s before the end (3599 s)
+    sig[1200, :] = [0.1, 0.1, 0.1]
+    assert best_determined_index(t_ns, sig, used) == 1200
+    used[1200] = False  # a sample the estimate did not use is no start
+    assert best_determined_index(t_ns, sig, used) == 2999
+    sig[2000, 0] = np.nan
+    sig[2000, 1:] = 0.0  # NaN sigma: not a candidate
+    assert best_determined_index(t_ns, sig, used) == 2999
+    assert best_determined_index(t_ns, sig, used, tail_s=0.0) == 3599
+    assert best_determined_index(t_ns, sig, np.zeros(3600, bool)) is None
 
 
 def test_transverse_moments_fitted_again_after_a_fit_from_a_poor_estimate(good, monkeypatch):

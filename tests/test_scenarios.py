@@ -22,6 +22,7 @@ pays ~20-30 s, the others reuse the product. Reproduce one pass by hand with::
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
 from dataclasses import dataclass
@@ -605,6 +606,20 @@ def test_orsted_transverse_moments_four_percent_off_inertia_recentred(tmp_path):
     got = sc.summary["inertia_kgm2"]
     assert got[0] == 174.0 and got[2] == 1.2659, got  # only the state's moment moves
     assert abs((got[1] - got[0]) - (true[1] - true[0])) < 2.0, (got, true)
+    s = score(_q(sc.att), _q(sc.truth), _sigma(sc.att))
+    assert np.all(np.asarray(s["axis_rms_deg"]) <= [1.0, 1.0, 2.0]) and s["within_3sigma"] >= 0.95, s
+
+
+def test_orsted_pointer_restarted_from_its_best_determined_state(tmp_path, caplog):
+    """orsted seed 56, 4 orbits at 1 Hz: the yaw takes ~8000 s to settle (smoothed yaw errors of 5-20
+    deg in the first two orbits), and the re-estimate from the first estimate's start state keeps
+    that: measured 2026-12-25 (thirty-first session) 5.72 deg (yaw 5.48), 99.3 % within 3 sigma, body
+    field residual 12.53 nT RMS against the scalar calibration's 10.17.  Estimated again from the
+    first estimate's best-determined sample (t0+17169 s), forward to the end and backward in time
+    to the start, it fits 7.10 nT and is 0.259 deg (yaw 0.24), 100 % within 3 sigma."""
+    with caplog.at_level(logging.INFO, logger="recon.pipeline"):
+        sc = _run_scenario(tmp_path, "orsted", 56)
+    assert "best-determined state (t0+" in caplog.text and "common samples, kept" in caplog.text
     s = score(_q(sc.att), _q(sc.truth), _sigma(sc.att))
     assert np.all(np.asarray(s["axis_rms_deg"]) <= [1.0, 1.0, 2.0]) and s["within_3sigma"] >= 0.95, s
 

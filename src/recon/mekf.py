@@ -209,6 +209,15 @@ class EstimatorOptions:
                                               # re-estimate after the calibration refinement
     inertia_recentre_full_sigma: float = 2.0  # ... and to estimate the pass again with it at once (a whole
                                               # re-estimate: 2.6 s of the one-day orsted run)
+    best_state_restart: str = "auto"          # recon run: when the re-estimate after the calibration refinement fits
+                                              # the body field no better than best_state_residual_ratio times the
+                                              # scalar calibration's residual, estimate the pass again also from the
+                                              # first estimate's best-determined sample (forward to the end, backward
+                                              # to the start) and keep it if it fits best_state_gain times better;
+                                              # "auto": gravity_gradient, "on", "off" (orsted seed 56: 5.72 -> 0.26 deg;
+                                              # recon.pipeline.best_determined_index)
+    best_state_residual_ratio: float = 0.95
+    best_state_gain: float = 0.95
     second_iteration: str = "auto"            # recon run: "on" re-estimates the pass once from the first estimate's
                                               # smoothed state at its start also when the calibration refinement
                                               # changes nothing (it always does when it adopts new offsets) and
@@ -289,6 +298,11 @@ class EstimatorOptions:
             raise ValueError(f"inertia_recentre_sigma must be > 0, got {self.inertia_recentre_sigma}")
         if not self.inertia_recentre_full_sigma > 0:
             raise ValueError(f"inertia_recentre_full_sigma must be > 0, got {self.inertia_recentre_full_sigma}")
+        if self.best_state_restart not in ("auto", "on", "off"):
+            raise ValueError(f"best_state_restart must be 'auto', 'on' or 'off', got {self.best_state_restart!r}")
+        if not (self.best_state_residual_ratio > 0 and 0 < self.best_state_gain <= 1):
+            raise ValueError("best_state_residual_ratio must be > 0 and best_state_gain in (0, 1], got "
+                             f"{self.best_state_residual_ratio}, {self.best_state_gain}")
         if self.dipole_states not in ("auto", "on", "off"):
             raise ValueError(f"dipole_states must be 'auto', 'on' or 'off', got {self.dipole_states!r}")
         for name in ("field_error_tau_s", "max_rot_per_substep_rad", "max_substep_s", "field_error_sigma_nT"):
@@ -2853,6 +2867,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
         r0 = options.rate_sigma0_rad_s if options.rate_sigma0_rad_s > 0 else hyp.rate_sigma_rad_s
         i_f = np.arange(ks, t.size, step)
         i_b = np.arange(ks, -1, -step) if ks > 0 else i_f[:1]
+        if ks > 0 and i_b.size < 2:
+            i_b = np.array([ks, 0])  # a start within the first step: the backward run still reaches sample 0
         nb = i_b.size - 1
         whole = None
         if joined:

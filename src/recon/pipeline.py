@@ -995,6 +995,29 @@ def estimate_with_inertia_recentred(inp: PassInputs, est: Estimate, cal: Calibra
     return inp, est
 
 
+# the best-determined sample for a restart lies at least this long before the pass end, so that the
+# forward run from it has data to settle on
+BEST_STATE_TAIL_S = 600.0
+
+
+def best_determined_index(t_ns: np.ndarray, sigma_body_deg: np.ndarray, used: np.ndarray,
+                          tail_s: float = BEST_STATE_TAIL_S) -> int | None:
+    """Index of the sample whose smoothed attitude sigma ``sigma_body_deg (N,3)`` (deg, about the
+    body axes) has the smallest norm among the ``used (N,)`` samples at least ``tail_s`` before the
+    last of ``t_ns (N,)`` (UTC ns); None if there is none."""
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    nrm = np.sqrt(np.sum(np.asarray(sigma_body_deg, float) ** 2, axis=1))
+    ok = np.asarray(used, bool) & np.isfinite(nrm) & (t_s <= t_s[-1] - tail_s)
+    if not ok.any():
+        return None
+    return int(np.argmin(np.where(ok, nrm, np.inf)))
+
+
+def _best_state_on(inp: PassInputs) -> bool:
+    opt = _estimator_options(inp.mission)
+    return opt.best_state_restart == "on" or (opt.best_state_restart == "auto" and inp.mission.kind == "gravity_gradient")
+
+
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
     """The reference-field error amplitude (nT per GCRS axis) whose effect on the attitude is added
     to the reported covariance (``[estimator] reference_consider_nT``, a consider term: the estimate
@@ -1438,17 +1461,47 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                      "detection", change)
         # the re-estimate overwrites the first one's covariance buffers (its products stay)
         est, bufs = est.release_covariances()
-        est2 = estimate_stage(inp_rc, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k0],
-                              w0_body_rad_s=est.w_body_rad_s[k0],
-                              exclude=None if redetect else reestimate_exclude(est),
-                              release=None if redetect else est.released,
-                              quiet_flagged=None if redetect else est.quiet_flagged,
-                              reported=None if redetect else est.reported,
-                              covariance_terms=False, q0_index=k0, buffers=bufs,
-                              field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c,
-                              alternatives=est.alternatives())
+
+        def again_from(k: int, buffers=None) -> Estimate:
+            # from the first estimate's smoothed state at sample k, with its flags
+            return estimate_stage(inp_rc, merged, detect="detect" in stages, q0=est.q_gcrs_from_body[k],
+                                  w0_body_rad_s=est.w_body_rad_s[k],
+                                  exclude=None if redetect else reestimate_exclude(est),
+                                  release=None if redetect else est.released,
+                                  quiet_flagged=None if redetect else est.quiet_flagged,
+                                  reported=None if redetect else est.reported,
+                                  covariance_terms=False, q0_index=k, buffers=buffers,
+                                  field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c,
+                                  alternatives=est.alternatives())
+
+        est2 = again_from(k0, bufs)
         both = est.used & est2.used
         r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
+        est_opt = _estimator_options(inp.mission)
+        kb = best_determined_index(inp.t_ns, est.sigma_body_deg, est.used) if _best_state_on(inp) else None
+        if (kb is not None and kb != k0 and scalar.residual_rms_after_nT is not None
+                and r2 >= est_opt.best_state_residual_ratio * scalar.residual_rms_after_nT):
+            # the re-estimate fits no better than the attitude-free scalar fit: where the first
+            # estimate took long to settle (a pointer's yaw), its start state is poor, and its
+            # best-determined state, run forward and backward in time from there, may do better
+            est3 = again_from(kb)
+            b23 = est2.used & est3.used
+            r2c, r3c = _rms(est2.residual_body_nT[b23]), _rms(est3.residual_body_nT[b23])
+            t_b = (int(inp.t_ns[kb]) - int(inp.t_ns[0])) * 1e-9
+            if (est3.converged_ns is not None and int(est3.used.sum()) >= REESTIMATE_MIN_USED * int(est2.used.sum())
+                    and r3c < est_opt.best_state_gain * r2c):
+                log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; estimated again from the first "
+                         "estimate's best-determined state (t0+%.0f s, forward and backward in time): %.2f -> %.2f nT on "
+                         "%d common samples, kept", what, r2, scalar.residual_rms_after_nT, t_b, r2c, r3c, int(b23.sum()))
+                est2 = est3
+                both = est.used & est2.used
+                r2 = _rms(est2.residual_body_nT[both])
+            else:
+                log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
+                         "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
+                         scalar.residual_rms_after_nT, t_b, r3c, r2c,
+                         "" if est3.converged_ns is not None else " and did not converge")
+            del est3
         ratio = _options(CalibrationOptions, inp.mission, "calibration").refine_reject_ratio
         n1, n2 = int(est.used.sum()), int(est2.used.sum())
         if est2.converged_ns is not None and r2 <= ratio * r1 and n2 >= REESTIMATE_MIN_USED * n1:
