@@ -200,9 +200,10 @@ class EstimatorOptions:
                                               # 1800 s seeds 3/7/9 0.32/0.14/0.19 deg (0.06/0.09/0.15 fitted)
     transverse_inertia_significance: float = 3.0  # ... the least |shift| / formal sigma to re-estimate with it
     inertia_recentre: str = "auto"            # recon run: when a random-constant inertia state (a pointer's, no
-                                              # eclipse resets) moved its moment by at least inertia_recentre_sigma
+                                              # eclipse resets) moved its moment by at least inertia_recentre_full_sigma
                                               # prior sigmas, estimate the pass again with the mission's moment
-                                              # replaced by the estimate (recon.pipeline.estimate_with_inertia_recentred);
+                                              # replaced by the estimate (recon.pipeline.estimate_with_inertia_recentred;
+                                              # from inertia_recentre_sigma, in the second iteration);
                                               # "auto"/"on": such states, "off". orsted seed 15 with the transverse
                                               # moments 4 % off: 3.89 -> 0.34 deg (nominal 0.34)
     inertia_recentre_sigma: float = 0.5       # ... the least |shift| / inertia_sigma_kgm2 to re-centre it in the
@@ -214,7 +215,8 @@ class EstimatorOptions:
                                               # scalar calibration's residual, estimate the pass again also from the
                                               # first estimate's best-determined sample (forward to the end, backward
                                               # to the start) and keep it if it fits best_state_gain times better;
-                                              # "auto": gravity_gradient, "on", "off" (orsted seed 56: 5.72 -> 0.26 deg;
+                                              # "auto": gravity_gradient and spinner, "on", "off" (orsted seed 56:
+                                              # 5.72 -> 0.26 deg; freja 1800 s from 2025-06-21 seed 2: 0.48 -> 0.12;
                                               # recon.pipeline.best_determined_index)
     best_state_residual_ratio: float = 0.95
     best_state_gain: float = 0.95

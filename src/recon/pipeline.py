@@ -1015,7 +1015,11 @@ def best_determined_index(t_ns: np.ndarray, sigma_body_deg: np.ndarray, used: np
 
 def _best_state_on(inp: PassInputs) -> bool:
     opt = _estimator_options(inp.mission)
-    return opt.best_state_restart == "on" or (opt.best_state_restart == "auto" and inp.mission.kind == "gravity_gradient")
+    # auto: pointers and spinners (freja 1800 s from 2024-12-21T06Z / 2025-06-21T12Z, 12 seeds:
+    # pooled 0.235 -> 0.224 / 0.493 -> 0.473 deg; six other freja sets within 0.002 deg); not
+    # measured on a free tumbler
+    return opt.best_state_restart == "on" or (opt.best_state_restart == "auto"
+                                              and inp.mission.kind in ("gravity_gradient", "spinner"))
 
 
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
