@@ -870,10 +870,10 @@ def test_pointer_restart_from_the_best_determined_state_not_kept_unless_it_fits_
     """``run_pass`` on a pointer (``[estimator] best_state_restart`` auto: on): when the re-estimate
     after the refinement fits no better than 0.95 times the scalar calibration's residual, the pass
     is estimated once more from the first estimate's best-determined sample
-    (``best_determined_index``), and that estimate is kept only if it converged and fits the common
-    samples 5 % better.  On this one-orbit pass it does not converge (measured 2026-12-25: started
-    at t0+4436 s) and the second iteration's estimate is written; with "off" there is no third
-    estimate."""
+    (``best_determined_index`` over the samples it used and did not report disturbed), and that
+    estimate is kept only if it converged and fits the common samples 5 % better.  On this
+    one-orbit pass it does not converge (measured 2026-12-25: it starts in the last quarter) and
+    the second iteration's estimate is written; with "off" there is no third estimate."""
     import recon.pipeline as pipeline
 
     runs = {}
@@ -897,7 +897,7 @@ def test_pointer_restart_from_the_best_determined_state_not_kept_unless_it_fits_
     calls, text, res = runs["auto"]
     assert len(calls) == 3 and len(runs["off"][0]) == 2
     first = calls[0]
-    k = pipeline.best_determined_index(first.t_ns, first.sigma_body_deg, first.used)
+    k = pipeline.best_determined_index(first.t_ns, first.sigma_body_deg, first.used & ~first.disturbed)
     assert calls[2].start_index == k and k != first.start_index
     assert "best-determined state (t0+" in text and ": not kept" in text
     # the written product is the second iteration's, the same as without the restart

@@ -215,8 +215,7 @@ class EstimatorOptions:
                                               # scalar calibration's residual, estimate the pass again also from the
                                               # first estimate's best-determined sample (forward to the end, backward
                                               # to the start) and keep it if it fits best_state_gain times better;
-                                              # "auto": gravity_gradient and spinner, "on", "off" (orsted seed 56:
-                                              # 5.72 -> 0.26 deg; freja 1800 s from 2025-06-21 seed 2: 0.48 -> 0.12;
+                                              # "auto": gravity_gradient, "on", "off" (orsted seed 56: 5.72 -> 0.26 deg;
                                               # recon.pipeline.best_determined_index)
     best_state_residual_ratio: float = 0.95
     best_state_gain: float = 0.95

@@ -1015,11 +1015,10 @@ def best_determined_index(t_ns: np.ndarray, sigma_body_deg: np.ndarray, used: np
 
 def _best_state_on(inp: PassInputs) -> bool:
     opt = _estimator_options(inp.mission)
-    # auto: pointers and spinners (freja 1800 s from 2024-12-21T06Z / 2025-06-21T12Z, 12 seeds:
-    # pooled 0.235 -> 0.224 / 0.493 -> 0.473 deg; six other freja sets within 0.002 deg); not
-    # measured on a free tumbler
-    return opt.best_state_restart == "on" or (opt.best_state_restart == "auto"
-                                              and inp.mission.kind in ("gravity_gradient", "spinner"))
+    # auto: pointers.  On a spinner a lower residual is no guide: restarts outside the reported
+    # disturbances fit freja seed 1 (1800 s at 16 Hz) 7.28 -> 5.38 nT but are 0.052 -> 0.062 deg
+    # (docs/validation.md, thirty-first session); a free tumbler is not measured
+    return opt.best_state_restart == "on" or (opt.best_state_restart == "auto" and inp.mission.kind == "gravity_gradient")
 
 
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
@@ -1482,7 +1481,9 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         both = est.used & est2.used
         r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
         est_opt = _estimator_options(inp.mission)
-        kb = best_determined_index(inp.t_ns, est.sigma_body_deg, est.used) if _best_state_on(inp) else None
+        # (not inside a reported disturbance: a start there re-runs the detection inside a current)
+        kb = (best_determined_index(inp.t_ns, est.sigma_body_deg, est.used & ~np.asarray(est.disturbed, bool))
+              if _best_state_on(inp) else None)
         if (kb is not None and kb != k0 and scalar.residual_rms_after_nT is not None
                 and r2 >= est_opt.best_state_residual_ratio * scalar.residual_rms_after_nT):
             # the re-estimate fits no better than the attitude-free scalar fit: where the first
