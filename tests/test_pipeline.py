@@ -1164,7 +1164,7 @@ def test_inertia_state_recentred_while_it_moves_significantly(good, monkeypatch)
             return types.SimpleNamespace(converged_ns=1 if converged[est] else None, n=est + 1)
 
         monkeypatch.setattr(pipeline, "inertia_recentre_stage", stage)
-        out, est = pipeline.estimate_with_inertia_recentred(inp, 0, None, lambda i, e: again(i, e if e == 0 else e.n),
+        out, est = pipeline.estimate_with_inertia_recentred(inp, 0, lambda i, e: again(i, e if e == 0 else e.n),
                                                             min_sigma)
         return out, est
 

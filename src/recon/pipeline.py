@@ -969,8 +969,7 @@ def recentred_inputs(inp: PassInputs, est: Estimate, min_sigma: float | None = N
     return dataclasses.replace(inp, inertia_recentre=rc)
 
 
-def estimate_with_inertia_recentred(inp: PassInputs, est: Estimate, cal: Calibration, reestimate,
-                                    min_sigma: float | None = None) -> tuple:
+def estimate_with_inertia_recentred(inp: PassInputs, est: Estimate, reestimate, min_sigma: float | None = None) -> tuple:
     """``(inp, est)`` after re-centring a random-constant inertia state on its own estimate
     (:func:`recentred_inputs`, ``min_sigma`` prior sigmas at least) and estimating the pass again
     (``reestimate(inp, est) -> Estimate``), while the estimate moves it that far, up to
@@ -1014,11 +1013,52 @@ def best_determined_index(t_ns: np.ndarray, sigma_body_deg: np.ndarray, used: np
 
 
 def _best_state_on(inp: PassInputs) -> bool:
+    """Whether ``[estimator] best_state_restart`` is on for this pass's kind."""
     opt = _estimator_options(inp.mission)
     # auto: pointers.  On a spinner a lower residual is no guide: restarts outside the reported
     # disturbances fit freja seed 1 (1800 s at 16 Hz) 7.28 -> 5.38 nT but are 0.052 -> 0.062 deg
     # (docs/validation.md, thirty-first session); a free tumbler is not measured
     return opt.best_state_restart == "on" or (opt.best_state_restart == "auto" and inp.mission.kind == "gravity_gradient")
+
+
+def restart_from_best_state(inp: PassInputs, scalar: Calibration, first: Estimate, again: Estimate, again_from,
+                            what: str) -> Estimate:
+    """``again`` (the re-estimate after the calibration refinement, from ``first``'s start state), or
+    the pass estimated from ``first``'s best-determined sample (``again_from(k) -> Estimate``, the
+    same re-estimate started from ``first``'s smoothed state at sample ``k``, forward to the end and
+    backward in time to the start) when that fits better.
+
+    Tried only with ``[estimator] best_state_restart`` on (auto: pointers) and when ``again`` fits
+    the body field no better than ``best_state_residual_ratio`` (0.95) times the scalar
+    calibration's residual RMS: where ``first`` took long to settle (a pointer's yaw), its start
+    state is poor and ``again`` repeats that (orsted seed 56: 12.53 nT against the scalar 10.17,
+    5.72 deg; from t0+17169 s 7.10 nT, 0.26 deg).  The sample is :func:`best_determined_index` among
+    those ``first`` used and did not report disturbed (a start inside a current re-runs the
+    detection there).  Kept when it converged, used at least :data:`REESTIMATE_MIN_USED` as many
+    samples and fits the common samples ``best_state_gain`` (0.95) times better; ``what`` names the
+    re-estimate in the log."""
+    opt = _estimator_options(inp.mission)
+    if not _best_state_on(inp) or scalar.residual_rms_after_nT is None:
+        return again
+    both = first.used & again.used
+    r2 = _rms(again.residual_body_nT[both])
+    kb = best_determined_index(inp.t_ns, first.sigma_body_deg, first.used & ~np.asarray(first.disturbed, bool))
+    if kb is None or kb == first.start_index or r2 < opt.best_state_residual_ratio * scalar.residual_rms_after_nT:
+        return again
+    alt = again_from(kb)
+    common = again.used & alt.used
+    r2c, r3c = _rms(again.residual_body_nT[common]), _rms(alt.residual_body_nT[common])
+    t_b = (int(inp.t_ns[kb]) - int(inp.t_ns[0])) * 1e-9
+    if (alt.converged_ns is not None and int(alt.used.sum()) >= REESTIMATE_MIN_USED * int(again.used.sum())
+            and r3c < opt.best_state_gain * r2c):
+        log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; estimated again from the first "
+                 "estimate's best-determined state (t0+%.0f s, forward and backward in time): %.2f -> %.2f nT on "
+                 "%d common samples, kept", what, r2, scalar.residual_rms_after_nT, t_b, r2c, r3c, int(common.sum()))
+        return alt
+    log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
+             "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
+             scalar.residual_rms_after_nT, t_b, r3c, r2c, "" if alt.converged_ns is not None else " and did not converge")
+    return again
 
 
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
@@ -1431,7 +1471,7 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         # the pass estimated again with fitted transverse moments, or with a pointer's inertia state
         # re-centred where the estimate moved it far
         inp, est = estimate_with_transverse_inertia(inp, est, scalar, first_estimate)
-        inp, est = estimate_with_inertia_recentred(inp, est, scalar, first_estimate,
+        inp, est = estimate_with_inertia_recentred(inp, est, first_estimate,
                                                    _estimator_options(inp.mission).inertia_recentre_full_sigma)
     iterate = isinstance(est, Estimate) and _estimator_options(inp.mission).second_iteration == "on"
     merged = scalar
@@ -1477,36 +1517,9 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
                                   field_error_sigma_nT=sigma_e, reference_consider_nT=ref_c,
                                   alternatives=est.alternatives())
 
-        est2 = again_from(k0, bufs)
+        est2 = restart_from_best_state(inp, scalar, est, again_from(k0, bufs), again_from, what)
         both = est.used & est2.used
         r1, r2 = _rms(est.residual_body_nT[both]), _rms(est2.residual_body_nT[both])
-        est_opt = _estimator_options(inp.mission)
-        # (not inside a reported disturbance: a start there re-runs the detection inside a current)
-        kb = (best_determined_index(inp.t_ns, est.sigma_body_deg, est.used & ~np.asarray(est.disturbed, bool))
-              if _best_state_on(inp) else None)
-        if (kb is not None and kb != k0 and scalar.residual_rms_after_nT is not None
-                and r2 >= est_opt.best_state_residual_ratio * scalar.residual_rms_after_nT):
-            # the re-estimate fits no better than the attitude-free scalar fit: where the first
-            # estimate took long to settle (a pointer's yaw), its start state is poor, and its
-            # best-determined state, run forward and backward in time from there, may do better
-            est3 = again_from(kb)
-            b23 = est2.used & est3.used
-            r2c, r3c = _rms(est2.residual_body_nT[b23]), _rms(est3.residual_body_nT[b23])
-            t_b = (int(inp.t_ns[kb]) - int(inp.t_ns[0])) * 1e-9
-            if (est3.converged_ns is not None and int(est3.used.sum()) >= REESTIMATE_MIN_USED * int(est2.used.sum())
-                    and r3c < est_opt.best_state_gain * r2c):
-                log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; estimated again from the first "
-                         "estimate's best-determined state (t0+%.0f s, forward and backward in time): %.2f -> %.2f nT on "
-                         "%d common samples, kept", what, r2, scalar.residual_rms_after_nT, t_b, r2c, r3c, int(b23.sum()))
-                est2 = est3
-                both = est.used & est2.used
-                r2 = _rms(est2.residual_body_nT[both])
-            else:
-                log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
-                         "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
-                         scalar.residual_rms_after_nT, t_b, r3c, r2c,
-                         "" if est3.converged_ns is not None else " and did not converge")
-            del est3
         ratio = _options(CalibrationOptions, inp.mission, "calibration").refine_reject_ratio
         n1, n2 = int(est.used.sum()), int(est2.used.sum())
         if est2.converged_ns is not None and r2 <= ratio * r1 and n2 >= REESTIMATE_MIN_USED * n1:
@@ -1751,7 +1764,7 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
 
     # as recon run: the pass estimated again with fitted transverse moments or a re-centred inertia state
     inp, est = estimate_with_transverse_inertia(inp, est, cal0, again)
-    inp, est = estimate_with_inertia_recentred(inp, est, cal0, again)
+    inp, est = estimate_with_inertia_recentred(inp, est, again)
     cal = cal0
     if refine:
         vec = refine_stage(inp, est, cal0)
