@@ -897,7 +897,8 @@ def test_pointer_restart_from_the_best_determined_state_not_kept_unless_it_fits_
     calls, text, res = runs["auto"]
     assert len(calls) == 3 and len(runs["off"][0]) == 2
     first = calls[0]
-    k = pipeline.best_determined_index(first.t_ns, first.sigma_body_deg, first.used & ~first.disturbed)
+    k = pipeline.best_determined_index(first.t_ns, first.sigma_filt_deg, first.used & ~first.disturbed,
+                                       first.start_index)
     assert calls[2].start_index == k and k != first.start_index
     assert "best-determined state (t0+" in text and ": not kept" in text
     # the written product is the second iteration's, the same as without the restart
@@ -1189,17 +1190,20 @@ def test_inertia_state_recentred_while_it_moves_significantly(good, monkeypatch)
     assert pipeline.inertia_recentre_stage(inp, pipeline.estimate_stage(inp, pipeline.calibrate_stage(inp))) is None
 
 
-def test_best_determined_index_is_the_smallest_sigma_before_the_tail():
-    """``best_determined_index``: the used sample with the smallest norm of the smoothed attitude
-    sigma about the body axes, at least ``BEST_STATE_TAIL_S`` (600 s) before the pass end (the
-    forward run from it needs data to settle on); None without such a sample."""
-    from recon.pipeline import BEST_STATE_TAIL_S, best_determined_index
+def test_best_determined_index_is_the_smallest_filtered_sigma_between_head_and_tail():
+    """``best_determined_index``: the used sample with the smallest norm of the forward filter's
+    attitude sigma about the body axes, at least ``BEST_STATE_HEAD_S`` (600 s) after the filter's
+    start sample (a bank start collapses its covariance on its first updates; before the start is
+    the run backward in time, whose covariance starts from the smoothed one) and
+    ``BEST_STATE_TAIL_S`` (600 s) before the pass end (the forward run from it needs data to settle
+    on); None without such a sample."""
+    from recon.pipeline import BEST_STATE_HEAD_S, BEST_STATE_TAIL_S, best_determined_index
 
     t_ns = np.arange(3600, dtype=np.int64) * 1_000_000_000  # 1 Hz, 1 h
     sig = np.full((3600, 3), 2.0)
     sig[:, 2] = np.linspace(20.0, 1.0, 3600)  # yaw settles over the pass
     used = np.ones(3600, bool)
-    assert BEST_STATE_TAIL_S == 600.0
+    assert BEST_STATE_TAIL_S == 600.0 and BEST_STATE_HEAD_S == 600.0
     assert best_determined_index(t_ns, sig, used) == 2999  # the last sample 600 s before the end (3599 s)
     sig[1200, :] = [0.1, 0.1, 0.1]
     assert best_determined_index(t_ns, sig, used) == 1200
@@ -1210,6 +1214,12 @@ def test_best_determined_index_is_the_smallest_sigma_before_the_tail():
     assert best_determined_index(t_ns, sig, used) == 2999
     assert best_determined_index(t_ns, sig, used, tail_s=0.0) == 3599
     assert best_determined_index(t_ns, sig, np.zeros(3600, bool)) is None
+    # the filter started at 1000 s: samples before 1600 s are not candidates
+    sig[300, :] = sig[1500, :] = [0.05, 0.05, 0.05]
+    assert best_determined_index(t_ns, sig, used, start_index=1000) == 2999
+    assert best_determined_index(t_ns, sig, used, start_index=900) == 1500
+    assert best_determined_index(t_ns, sig, used) == 1500  # from the pass start: 600 s on
+    assert best_determined_index(t_ns, sig, used, start_index=3000) is None  # 600 s later is the tail
 
 
 def test_transverse_moments_fitted_again_after_a_fit_from_a_poor_estimate(good, monkeypatch):

@@ -630,7 +630,9 @@ def test_librating_pointer_found_by_the_yaw_bank(tmp_path):
     boom-up TRIAD yaw about 55 deg off, and the filter settles on a wrong attitude with small
     sigmas: with the TRIAD yaw alone the pass was 25.9 deg RMS at 62.2 % within 3 sigma (measured
     2026-12-21).  The yaw bank, weighed on the whole pass with the TRIAD yaw's prior, finds it:
-    measured 4.1 deg, 100 % within 3 sigma."""
+    measured 4.1 deg, 100 % within 3 sigma.  Since the restart from the forward filter's
+    best-determined state (thirty-second session, 2026-12-25: the pass re-estimated from t0+7621
+    s) 0.31 deg, 99.9 %."""
     from dataclasses import replace
 
     from conftest import score_product
@@ -642,7 +644,31 @@ def test_librating_pointer_found_by_the_yaw_bank(tmp_path):
     pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml", tmp_path / "out")
     rms_deg, within = score_product(tmp_path / "out", tmp_path)
     assert within >= 0.95, (rms_deg, within)
-    assert rms_deg <= 8.0, (rms_deg, within)  # 25.9 deg with the TRIAD yaw alone
+    assert rms_deg <= 2.0, (rms_deg, within)  # 25.9 deg with the TRIAD yaw alone, 4.1 with the bank
+
+
+def test_librating_pointer_restarted_where_its_filter_settled(tmp_path, caplog):
+    """orsted seed 4 librating 6 deg (the scenario has 3), 4 orbits at 1 Hz.  The yaw bank's start
+    collapses its covariance on the first updates, and the first estimate's smoothed yaw is 13-21
+    deg off over its first 3000 s at sigmas of 4-6 deg; its smallest smoothed sigma (0.33 deg at
+    t0+157 s, 4.7 deg off) lies in that stretch, so a restart from it repeated the error: measured
+    2026-12-25 (thirty-second session) 5.71 deg RMS, 86.9 % within 3 sigma.  The restart from the
+    forward filter's smallest sigma at least 600 s after its start (t0+6357 s, 0.2 deg off) fits
+    12.19 -> 7.10 nT and is 0.238 deg, 100 % within 3 sigma."""
+    from dataclasses import replace
+
+    from conftest import score_product
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+
+    write_simulation(simulate(replace(get("orsted"), libration_deg=6.0), seed=4), tmp_path)
+    with caplog.at_level(logging.INFO, logger="recon.pipeline"):
+        pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                          tmp_path / "out")
+    assert "best-determined state (t0+" in caplog.text and "common samples, kept" in caplog.text
+    rms_deg, within = score_product(tmp_path / "out", tmp_path)
+    assert rms_deg <= 1.0 and within >= 0.95, (rms_deg, within)
 
 
 # ----------------------------------------------------------------------------------------------

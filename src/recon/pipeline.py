@@ -997,16 +997,29 @@ def estimate_with_inertia_recentred(inp: PassInputs, est: Estimate, reestimate, 
 # the best-determined sample for a restart lies at least this long before the pass end, so that the
 # forward run from it has data to settle on
 BEST_STATE_TAIL_S = 600.0
+# ... and at least this long after the first estimate's filter start: a pointer's bank start collapses
+# its covariance on its first updates however far off it is (orsted seed 1 librating 6 deg: 27 deg off
+# at a 0.5 deg yaw sigma 1 s after the start)
+BEST_STATE_HEAD_S = 600.0
 
 
-def best_determined_index(t_ns: np.ndarray, sigma_body_deg: np.ndarray, used: np.ndarray,
-                          tail_s: float = BEST_STATE_TAIL_S) -> int | None:
-    """Index of the sample whose smoothed attitude sigma ``sigma_body_deg (N,3)`` (deg, about the
-    body axes) has the smallest norm among the ``used (N,)`` samples at least ``tail_s`` before the
-    last of ``t_ns (N,)`` (UTC ns); None if there is none."""
-    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
-    nrm = np.sqrt(np.sum(np.asarray(sigma_body_deg, float) ** 2, axis=1))
-    ok = np.asarray(used, bool) & np.isfinite(nrm) & (t_s <= t_s[-1] - tail_s)
+def best_determined_index(t_ns: np.ndarray, sigma_filt_deg: np.ndarray, used: np.ndarray, start_index: int = 0,
+                          tail_s: float = BEST_STATE_TAIL_S, head_s: float = BEST_STATE_HEAD_S) -> int | None:
+    """Index of the sample whose forward-filter attitude sigma ``sigma_filt_deg (N,3)`` (deg, about
+    the body axes) has the smallest norm among the ``used (N,)`` samples at least ``head_s`` after
+    the filter's start sample ``start_index`` and ``tail_s`` before the last of ``t_ns (N,)`` (UTC
+    ns); None if there is none.
+
+    The filtered sigma, not the smoothed one: the smoother's is smallest right where a poor start
+    left the attitude wrong (orsted seed 4 librating 6 deg: 0.33 deg at t0+157 s, 4.7 deg off),
+    while the forward filter's is smallest once it has settled (t0+6357 s, 0.2 deg off).  Samples
+    before ``start_index`` (a run backward in time, started from the smoothed state) are not
+    candidates."""
+    t = np.asarray(t_ns, np.int64)
+    t_s = (t - int(t[0])) * 1e-9
+    since = (t - int(t[int(start_index)])) * 1e-9
+    nrm = np.sqrt(np.sum(np.asarray(sigma_filt_deg, float) ** 2, axis=1))
+    ok = np.asarray(used, bool) & np.isfinite(nrm) & (t_s <= t_s[-1] - tail_s) & (since >= head_s)
     if not ok.any():
         return None
     return int(np.argmin(np.where(ok, nrm, np.inf)))
@@ -1032,7 +1045,8 @@ def restart_from_best_state(inp: PassInputs, scalar: Calibration, first: Estimat
     the body field no better than ``best_state_residual_ratio`` (0.95) times the scalar
     calibration's residual RMS: where ``first`` took long to settle (a pointer's yaw), its start
     state is poor and ``again`` repeats that (orsted seed 56: 12.53 nT against the scalar 10.17,
-    5.72 deg; from t0+17169 s 7.10 nT, 0.26 deg).  The sample is :func:`best_determined_index` among
+    5.72 deg; from t0+17169 s 7.10 nT, 0.26 deg, thirty-first session; orsted seed 4 librating 6 deg,
+    thirty-second: 12.19 nT, 5.71 deg; from t0+6357 s 7.10 nT, 0.24 deg).  The sample is :func:`best_determined_index` among
     those ``first`` used and did not report disturbed (a start inside a current re-runs the
     detection there).  Kept when it converged, used at least :data:`REESTIMATE_MIN_USED` as many
     samples and fits the common samples ``best_state_gain`` (0.95) times better; ``what`` names the
@@ -1042,7 +1056,8 @@ def restart_from_best_state(inp: PassInputs, scalar: Calibration, first: Estimat
         return again
     both = first.used & again.used
     r2 = _rms(again.residual_body_nT[both])
-    kb = best_determined_index(inp.t_ns, first.sigma_body_deg, first.used & ~np.asarray(first.disturbed, bool))
+    kb = best_determined_index(inp.t_ns, first.sigma_filt_deg, first.used & ~np.asarray(first.disturbed, bool),
+                               first.start_index)
     if kb is None or kb == first.start_index or r2 < opt.best_state_residual_ratio * scalar.residual_rms_after_nT:
         return again
     alt = again_from(kb)
