@@ -4,7 +4,7 @@ containment, RMS errors (issue 5 "honest uncertainty" target), over >= 20 seeds.
 Run: ``.venv/bin/python benchmarks/bench_montecarlo.py [--seeds 20] [--quick] [--workers 1]
 [--scenarios freja,orsted] [--freja-duration-s 600] [--freja-rate-hz 8] [--orsted-duration-s 23800]
 [--per-seed] [--json FILE] [--first-seed 1] [--start ISO] [--estimator KEY=VALUE ...] [--detector KEY=VALUE ...]
-[--calibration KEY=VALUE ...] [--boom-tau-s S] [--transverse-inertia-error F]``.
+[--calibration KEY=VALUE ...] [--boom-tau-s S] [--transverse-inertia-error F] [--libration-deg A]``.
 ``--start`` starts every pass at that UTC epoch instead of the scenario's (another season: Sun,
 eclipse and field geometry change; e.g. ``--start 2025-06-21T12:00:00Z``).
 ``--estimator`` / ``--detector`` / ``--calibration`` append those keys to every simulated mission file (ablations, e.g.
@@ -15,6 +15,9 @@ transitions (docs/validation.md, twenty-fifth session).
 ``--transverse-inertia-error F`` writes the mission file's two transverse principal moments as the
 simulator's true ones times ``1 - F`` and ``1 + F`` (the spin or boom axis keeps the mission file's
 value): a mission file far off, as a CAD estimate can be (docs/validation.md, thirtieth session).
+``--libration-deg A`` replaces a pointer's simulated libration amplitude (``Scenario.libration_deg``,
+3 deg for orsted): a probe of the start from no prior attitude (docs/validation.md, thirty-second
+session).
 ``--quick`` = 5 seeds, freja 300 s, orsted 2 orbits (a smoke run, not the target).
 
 Per seed ``s`` (``--first-seed`` .. +M-1): ``recon.sim.simulate(scenario, seed=s)`` -> ``recon.pipeline.run_pass``
@@ -87,11 +90,12 @@ def _perturb_transverse_moments(d: Path, frac: float) -> None:
 
 def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | None, root: str,
          estimator: tuple = (), start: str | None = None, boom_tau_s: float | None = None,
-         transverse_error: float | None = None) -> dict:
+         transverse_error: float | None = None, libration_deg: float | None = None) -> dict:
     """Simulate, run, score one seed (in a worker process).  ``estimator``: TOML lines (``"[section]"``
     headers and ``"key = value"``) appended to the mission file (ablations); ``boom_tau_s`` the
     simulated boom's thermal lag instead of the scenario's; ``transverse_error`` the mission file's
-    transverse moments set to the true ones times ``1 -/+ transverse_error``."""
+    transverse moments set to the true ones times ``1 -/+ transverse_error``; ``libration_deg`` the
+    simulated libration amplitude instead of the scenario's."""
     import dataclasses
     import logging
 
@@ -125,11 +129,14 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     pipe_log.setLevel(logging.INFO)
     t0 = time.perf_counter()
     scen = scenario
-    if boom_tau_s is not None:
+    if boom_tau_s is not None or libration_deg is not None:
         from recon.sim.scenarios import SCENARIOS
 
-        sc = SCENARIOS[scenario]
-        scen = dataclasses.replace(sc, thermal=dataclasses.replace(sc.thermal, boom_tau_s=float(boom_tau_s)))
+        scen = SCENARIOS[scenario]
+        if boom_tau_s is not None:
+            scen = dataclasses.replace(scen, thermal=dataclasses.replace(scen.thermal, boom_tau_s=float(boom_tau_s)))
+        if libration_deg is not None:
+            scen = dataclasses.replace(scen, libration_deg=float(libration_deg))
     write_simulation(simulate(scen, seed=seed, start=start, duration_s=duration_s, rate_hz=rate_hz), d)
     if transverse_error is not None:
         _perturb_transverse_moments(d, float(transverse_error))
@@ -347,6 +354,8 @@ def main(argv=None) -> int:
                     help="the simulated boom's thermal lag, s (default: the scenario's, 90 s)")
     ap.add_argument("--transverse-inertia-error", type=float, default=None, metavar="F",
                     help="the mission file's transverse moments: the true ones times 1-F and 1+F")
+    ap.add_argument("--libration-deg", type=float, default=None, metavar="A",
+                    help="a pointer's simulated libration amplitude, deg (default: the scenario's, 3 deg)")
     ap.add_argument("--json", type=Path, default=None, help="write the per-seed numbers to this JSON file")
     for sec, eg in (("estimator", "auroral_consider_nT=50"), ("detector", "deweight_factor=16"),
                     ("calibration", "refine_reject_ratio=1")):
@@ -376,8 +385,10 @@ def main(argv=None) -> int:
                   + (f", starting {args.start}" if args.start else "")
                   + (f", boom thermal lag {args.boom_tau_s:g} s" if args.boom_tau_s is not None else "")
                   + (f", mission transverse moments x (1 -/+ {args.transverse_inertia_error:g})"
-                     if args.transverse_inertia_error is not None else ""), flush=True)
-            jobs = [(scen, s, dur, rate, root, est_lines, args.start, args.boom_tau_s, args.transverse_inertia_error)
+                     if args.transverse_inertia_error is not None else "")
+                  + (f", libration {args.libration_deg:g} deg" if args.libration_deg is not None else ""), flush=True)
+            jobs = [(scen, s, dur, rate, root, est_lines, args.start, args.boom_tau_s, args.transverse_inertia_error,
+                     args.libration_deg)
                     for s in range(args.first_seed, args.first_seed + seeds)]
             if args.workers > 1:
                 with ProcessPoolExecutor(args.workers) as ex:
