@@ -869,11 +869,12 @@ def test_pointer_restart_from_the_best_determined_state_not_kept_unless_it_fits_
                                                                                        caplog):
     """``run_pass`` on a pointer (``[estimator] best_state_restart`` auto: on): when the re-estimate
     after the refinement fits no better than 0.95 times the scalar calibration's residual, the pass
-    is estimated once more from the first estimate's best-determined sample
-    (``best_determined_index`` over the samples it used and did not report disturbed), and that
-    estimate is kept only if it converged and fits the common samples 5 % better.  On this
-    one-orbit pass it does not converge (measured 2026-12-25: it starts in the last quarter) and
-    the second iteration's estimate is written; with "off" there is no third estimate."""
+    is estimated once more from each of the first estimate's best-determined samples (the forward
+    filter's, ``best_determined_index``, and the smoothed one's, over the samples it used and did
+    not report disturbed), and such an estimate is kept only if it converged and fits the common
+    samples 5 % better.  On this one-orbit pass neither converges (measured 2026-12-25, thirty-second
+    session: they start in the last quarter, t0+4399 and t0+4436 s) and the second iteration's
+    estimate is written; with "off" there is no third estimate."""
     import recon.pipeline as pipeline
 
     runs = {}
@@ -895,11 +896,15 @@ def test_pointer_restart_from_the_best_determined_state_not_kept_unless_it_fits_
             res = pipeline.run_pass(p / "telemetry.parquet", p / "tle.txt", p / "mission.toml", tmp_path / f"{setting}_out")
         runs[setting] = (calls, caplog.text, res)
     calls, text, res = runs["auto"]
-    assert len(calls) == 3 and len(runs["off"][0]) == 2
     first = calls[0]
-    k = pipeline.best_determined_index(first.t_ns, first.sigma_filt_deg, first.used & ~first.disturbed,
-                                       first.start_index)
-    assert calls[2].start_index == k and k != first.start_index
+    cand = first.used & ~first.disturbed
+    starts = []  # the forward filter's best-determined sample, then the smoothed one's
+    for k in (pipeline.best_determined_index(first.t_ns, first.sigma_filt_deg, cand, first.start_index),
+              pipeline.best_determined_index(first.t_ns, first.sigma_body_deg, cand, head_s=0.0)):
+        if k is not None and k != first.start_index and k not in starts:
+            starts.append(k)
+    assert starts and len(calls) == 2 + len(starts) and len(runs["off"][0]) == 2
+    assert [c.start_index for c in calls[2:]] == starts
     assert "best-determined state (t0+" in text and ": not kept" in text
     # the written product is the second iteration's, the same as without the restart
     a_on = pq.read_table(res.attitude_path).to_pandas()

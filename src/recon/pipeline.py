@@ -1037,43 +1037,57 @@ def _best_state_on(inp: PassInputs) -> bool:
 def restart_from_best_state(inp: PassInputs, scalar: Calibration, first: Estimate, again: Estimate, again_from,
                             what: str) -> Estimate:
     """``again`` (the re-estimate after the calibration refinement, from ``first``'s start state), or
-    the pass estimated from ``first``'s best-determined sample (``again_from(k) -> Estimate``, the
-    same re-estimate started from ``first``'s smoothed state at sample ``k``, forward to the end and
-    backward in time to the start) when that fits better.
+    the pass estimated from one of ``first``'s best-determined samples (``again_from(k) -> Estimate``,
+    the same re-estimate started from ``first``'s smoothed state at sample ``k``, forward to the end
+    and backward in time to the start) when that fits better.
 
     Tried only with ``[estimator] best_state_restart`` on (auto: pointers) and when ``again`` fits
     the body field no better than ``best_state_residual_ratio`` (0.95) times the scalar
     calibration's residual RMS: where ``first`` took long to settle (a pointer's yaw), its start
     state is poor and ``again`` repeats that (orsted seed 56: 12.53 nT against the scalar 10.17,
-    5.72 deg; from t0+17169 s 7.10 nT, 0.26 deg, thirty-first session; orsted seed 4 librating 6 deg,
-    thirty-second: 12.19 nT, 5.71 deg; from t0+6357 s 7.10 nT, 0.24 deg).  The sample is :func:`best_determined_index` among
-    those ``first`` used and did not report disturbed (a start inside a current re-runs the
-    detection there).  Kept when it converged, used at least :data:`REESTIMATE_MIN_USED` as many
-    samples and fits the common samples ``best_state_gain`` (0.95) times better; ``what`` names the
+    5.72 deg; from t0+17169 s 7.10 nT, 0.26 deg).  Two starts, among the samples ``first`` used and
+    did not report disturbed (a start inside a current re-runs the detection there): where the
+    forward filter's sigma is smallest 600 s or more after its start (:func:`best_determined_index`;
+    orsted seed 4 librating 6 deg: t0+6357 s, 12.19 -> 7.10 nT, 5.71 -> 0.24 deg), and where the
+    smoothed sigma is smallest (the thirty-first session's start: that one lay at t0+157 s, in the
+    stretch the bank's start left wrong, and fitted 12.62 nT; on orsted seed 30 librating 6 deg over
+    two orbits the filtered one fitted 62.9 nT against 12.05, the smoothed one 0.22 deg against the
+    second iteration's 3.48).  Each is kept when it converged, used at least
+    :data:`REESTIMATE_MIN_USED` as many samples and fits the common samples ``best_state_gain`` (0.95)
+    times better; of two kept, the one with the smaller ratio.  ``what`` names the
     re-estimate in the log."""
     opt = _estimator_options(inp.mission)
     if not _best_state_on(inp) or scalar.residual_rms_after_nT is None:
         return again
     both = first.used & again.used
     r2 = _rms(again.residual_body_nT[both])
-    kb = best_determined_index(inp.t_ns, first.sigma_filt_deg, first.used & ~np.asarray(first.disturbed, bool),
-                               first.start_index)
-    if kb is None or kb == first.start_index or r2 < opt.best_state_residual_ratio * scalar.residual_rms_after_nT:
+    if r2 < opt.best_state_residual_ratio * scalar.residual_rms_after_nT:
         return again
-    alt = again_from(kb)
-    common = again.used & alt.used
-    r2c, r3c = _rms(again.residual_body_nT[common]), _rms(alt.residual_body_nT[common])
-    t_b = (int(inp.t_ns[kb]) - int(inp.t_ns[0])) * 1e-9
-    if (alt.converged_ns is not None and int(alt.used.sum()) >= REESTIMATE_MIN_USED * int(again.used.sum())
-            and r3c < opt.best_state_gain * r2c):
-        log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; estimated again from the first "
-                 "estimate's best-determined state (t0+%.0f s, forward and backward in time): %.2f -> %.2f nT on "
-                 "%d common samples, kept", what, r2, scalar.residual_rms_after_nT, t_b, r2c, r3c, int(common.sum()))
-        return alt
-    log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
-             "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
-             scalar.residual_rms_after_nT, t_b, r3c, r2c, "" if alt.converged_ns is not None else " and did not converge")
-    return again
+    cand = first.used & ~np.asarray(first.disturbed, bool)
+    starts = []
+    for k in (best_determined_index(inp.t_ns, first.sigma_filt_deg, cand, first.start_index),
+              best_determined_index(inp.t_ns, first.sigma_body_deg, cand, head_s=0.0)):
+        if k is not None and k != first.start_index and k not in starts:
+            starts.append(k)
+    best = None  # (ratio, estimate)
+    for kb in starts:
+        alt = again_from(kb)
+        common = again.used & alt.used
+        r2c, r3c = _rms(again.residual_body_nT[common]), _rms(alt.residual_body_nT[common])
+        t_b = (int(inp.t_ns[kb]) - int(inp.t_ns[0])) * 1e-9
+        if (alt.converged_ns is not None and int(alt.used.sum()) >= REESTIMATE_MIN_USED * int(again.used.sum())
+                and r3c < opt.best_state_gain * r2c):
+            log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; estimated again from the first "
+                     "estimate's best-determined state (t0+%.0f s, forward and backward in time): %.2f -> %.2f nT on "
+                     "%d common samples, kept%s", what, r2, scalar.residual_rms_after_nT, t_b, r2c, r3c, int(common.sum()),
+                     "" if best is None else " if it fits better than the other start")
+            if best is None or r3c / r2c < best[0]:
+                best = (r3c / r2c, alt)
+            continue
+        log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
+                 "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
+                 scalar.residual_rms_after_nT, t_b, r3c, r2c, "" if alt.converged_ns is not None else " and did not converge")
+    return again if best is None else best[1]
 
 
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
