@@ -1024,17 +1024,20 @@ def test_refine_reject_ratio_must_be_positive():
         CalibrationOptions(refine_reject_ratio=0.0)
 
 
-@pytest.mark.parametrize("better", [True, False])
-def test_a_divergence_is_answered_by_a_restart_kept_if_it_fits_better(pointer_pass, tmp_path, better, caplog,
+@pytest.mark.parametrize("better, lost", [(True, False), (False, False), (True, True)])
+def test_a_divergence_is_answered_by_a_restart_kept_if_it_fits_better(pointer_pass, tmp_path, better, lost, caplog,
                                                                       monkeypatch):
     """When the first estimate reports a divergence (here an injected forced-resume event at
-    t0+100 s), ``run_pass`` estimates the pass again with the filter started at the first quiet
+    t0+100 s, or t0+2000 s), ``run_pass`` estimates the pass again with the filter started at the first quiet
     stretch of ``restart_quiet_s`` (1200 s for a pointer) after it, and keeps the run with the lower
-    whole-pass robust NLL (here set by a stand-in score)."""
+    whole-pass robust NLL (here set by a stand-in score).  ``lost``: also a stretch from the pass
+    start where the smoother gave no finite attitude (``mekf.LOST_DETAIL``), which runs back to
+    the start whatever broke it and does not move the restart."""
     import recon.pipeline as pipeline
-    from recon.mekf import Event, quiet_stretch_start, resolve_options
+    from recon.mekf import LOST_DETAIL, Event, quiet_stretch_start, resolve_options
 
     p = pointer_pass
+    resume_ns = (2000 if lost else 100) * 1_000_000_000  # with the lost stretch: a resume far from the start
     calls = []
     real = pipeline.estimate_stage
 
@@ -1042,8 +1045,10 @@ def test_a_divergence_is_answered_by_a_restart_kept_if_it_fits_better(pointer_pa
         est = real(*a, **k)
         if not calls:
             t0 = int(est.t_ns[0])
-            est = dataclasses.replace(est, events=est.events + (Event("resume", t0 + 100_000_000_000,
-                                                                      t0 + 100_000_000_000, "injected"),))
+            extra = (Event("resume", t0 + resume_ns, t0 + resume_ns, "injected"),)
+            if lost:
+                extra = (Event("divergence", t0, t0 + 4000_000_000_000, LOST_DETAIL + ": injected"),) + extra
+            est = dataclasses.replace(est, events=est.events + extra)
         calls.append((k.get("start_at"), est))
         return est
 
@@ -1055,9 +1060,13 @@ def test_a_divergence_is_answered_by_a_restart_kept_if_it_fits_better(pointer_pa
     inp = pipeline.with_external_field(inp, pipeline.calibrate_stage(inp))  # as run_pass: its reference field
     opt = resolve_options(pipeline._options(pipeline.EstimatorOptions, inp.mission, "estimator"), "gravity_gradient")
     k = quiet_stretch_start(inp.t_ns, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt,
-                            pipeline.geomagnetic_latitude_deg(inp), after_index=100, min_s=1200.0,
+                            pipeline.geomagnetic_latitude_deg(inp),
+                            after_index=int(np.searchsorted(inp.t_ns, int(inp.t_ns[0]) + resume_ns)), min_s=1200.0,
                             min_field_from_vertical_deg=opt.pointer_start_field_deg)
-    assert k is not None and calls[1][0] == k
+    k_start = quiet_stretch_start(inp.t_ns, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt,
+                                  pipeline.geomagnetic_latitude_deg(inp), after_index=0, min_s=1200.0,
+                                  min_field_from_vertical_deg=opt.pointer_start_field_deg)
+    assert k is not None and calls[1][0] == k and (k != k_start or not lost)
     assert calls[1][1].start_index == k
     assert ("fits the whole pass better" in caplog.text) is better
     assert ("fits the pass no better" in caplog.text) is (not better)

@@ -671,6 +671,30 @@ def test_librating_pointer_restarted_where_its_filter_settled(tmp_path, caplog):
     assert rms_deg <= 1.0 and within >= 0.95, (rms_deg, within)
 
 
+def test_a_failed_smoother_does_not_set_the_divergence_restart(tmp_path, caplog):
+    """orsted seed 9 librating 10 deg, 4 orbits at 1 Hz: the filter loses the attitude coasting
+    through a crossing at t0+1500-2400 s, is forced to resume at t0+4775 s, and its smoother gives
+    no finite attitude from t0+23092 s back to the pass start (the NaN runs back through the RTS
+    recursion).  That stretch set the divergence restart at t0+0 s, which fitted no better, and the
+    pass was 106 deg off (measured 2026-12-25, thirty-second session).  Restarted at the quiet
+    stretch after the first forced resume (t0+5270 s) it fits the whole pass better (robust NLL 6.54
+    against 14.66) and is 0.42 deg, 100 % within 3 sigma."""
+    from dataclasses import replace
+
+    from conftest import score_product
+    from recon import pipeline
+    from recon.sim import simulate, write_simulation
+    from recon.sim.scenarios import get
+
+    write_simulation(simulate(replace(get("orsted"), libration_deg=10.0), seed=9), tmp_path)
+    with caplog.at_level(logging.INFO, logger="recon.pipeline"):
+        pipeline.run_pass(tmp_path / "telemetry.parquet", tmp_path / "tle.txt", tmp_path / "mission.toml",
+                          tmp_path / "out")
+    assert "divergence reported from t0+4775 s: the filter restarted at" in caplog.text
+    rms_deg, within = score_product(tmp_path / "out", tmp_path)
+    assert rms_deg <= 2.0 and within >= 0.95, (rms_deg, within)
+
+
 # ----------------------------------------------------------------------------------------------
 # a spinner nutating 1 deg: its axis cones about the angular momentum at ~1.3 rad/s
 # ----------------------------------------------------------------------------------------------

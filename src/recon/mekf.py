@@ -680,6 +680,8 @@ def linearisation_variance_nT2(zhat, P, out):
 RATE_CAP_FACTOR = 5.0
 RATE_CAP_MIN_RAD_S = 0.2
 ATT_VAR_CAP_RAD2 = math.pi ** 2
+# the detail of the divergence event over samples where the smoother gave no finite attitude
+LOST_DETAIL = "no finite smoothed attitude"
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -3202,8 +3204,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
                                                "inconsistent with the predicted covariance"))
         msgs.append(f"WARNING: innovation inconsistency {(b - a) * 1e-9:.0f} s from t0+{(a - t[0]) * 1e-9:.0f} s")
     for a, b in _detect.intervals(t, lost):
-        events.append(Event("divergence", a, b, "no finite smoothed attitude: the filtered or nearest attitude, "
-                                                "180 deg sigma"))
+        events.append(Event("divergence", a, b, LOST_DETAIL + ": the filtered or nearest attitude, 180 deg sigma"))
     for k in np.flatnonzero(fw.forced):
         events.append(Event("resume", int(t[k]), int(t[k]), f"updates resumed after > {detector.max_outage_s:.0f} s "
                                                              "of rejected data (possible divergence)"))

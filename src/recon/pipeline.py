@@ -47,8 +47,8 @@ from .init import PriorOptions
 from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
-from .mekf import (Estimate, EstimatorOptions, adapt_field_error_sigma, choose_layout, estimate, quiet_mask,
-                   quiet_stretch_start, resolve_options, whole_pass_scores)
+from .mekf import (LOST_DETAIL, Estimate, EstimatorOptions, adapt_field_error_sigma, choose_layout, estimate,
+                   quiet_mask, quiet_stretch_start, resolve_options, whole_pass_scores)
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
 from .rotations import quat_conj, quat_multiply, quat_rotate, quat_to_dcm, quat_to_rotvec
@@ -727,7 +727,14 @@ def restart_after_divergence(inp: PassInputs, cal: Calibration, est: Estimate, *
     covariance buffers are reused (its products stay valid).  Covariance terms deferred."""
     m = inp.mission
     opt = _estimator_options(m)
-    bad = sorted(e.start_ns for e in est.events if e.kind in ("divergence", "resume"))
+    events = [e for e in est.events if e.kind in ("divergence", "resume")]
+    # a smoother that failed leaves no finite attitude from its failure back to the pass start (the
+    # recursion runs backward): that stretch says where the smoother broke, not where the filter
+    # lost the attitude, so the other events, if any, set the restart (orsted seed 9 librating 10
+    # deg: lost in a crossing at t0+1500 s, the first forced resume at t0+4775 s, the smoother's
+    # stretch from t0: restarted at t0+0 s 106 deg, at t0+5270 s 0.42 deg)
+    found = [e for e in events if not e.detail.startswith(LOST_DETAIL)]
+    bad = sorted(e.start_ns for e in (found or events))
     if (not bad or opt.restart_quiet_s <= 0 or _options(PriorOptions, m, "prior").has_attitude
             or block_plan(inp, opt, inp.usable) is not None):
         return est
