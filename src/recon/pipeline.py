@@ -1010,14 +1010,15 @@ BEST_STATE_TAIL_S = 600.0
 BEST_STATE_HEAD_S = 600.0
 
 
-def best_determined_index(t_ns: np.ndarray, sigma_filt_deg: np.ndarray, used: np.ndarray, start_index: int = 0,
+def best_determined_index(t_ns: np.ndarray, sigma_deg: np.ndarray, used: np.ndarray, start_index: int = 0,
                           tail_s: float = BEST_STATE_TAIL_S, head_s: float = BEST_STATE_HEAD_S) -> int | None:
-    """Index of the sample whose forward-filter attitude sigma ``sigma_filt_deg (N,3)`` (deg, about
-    the body axes) has the smallest norm among the ``used (N,)`` samples at least ``head_s`` after
-    the filter's start sample ``start_index`` and ``tail_s`` before the last of ``t_ns (N,)`` (UTC
-    ns); None if there is none.
+    """Index of the sample whose attitude sigma ``sigma_deg (N,3)`` (deg, about the body axes) has
+    the smallest norm among the ``used (N,)`` samples at least ``head_s`` after the filter's start
+    sample ``start_index`` and ``tail_s`` before the last of ``t_ns (N,)`` (UTC ns); None if there
+    is none.
 
-    The filtered sigma, not the smoothed one: the smoother's is smallest right where a poor start
+    For a restart, the forward filter's sigma first (:func:`restart_from_best_state`), not only the
+    smoothed one: the smoother's is smallest right where a poor start
     left the attitude wrong (orsted seed 4 librating 6 deg: 0.33 deg at t0+157 s, 4.7 deg off),
     while the forward filter's is smallest once it has settled (t0+6357 s, 0.2 deg off).  Samples
     before ``start_index`` (a run backward in time, started from the smoothed state) are not
@@ -1025,7 +1026,7 @@ def best_determined_index(t_ns: np.ndarray, sigma_filt_deg: np.ndarray, used: np
     t = np.asarray(t_ns, np.int64)
     t_s = (t - int(t[0])) * 1e-9
     since = (t - int(t[int(start_index)])) * 1e-9
-    nrm = np.sqrt(np.sum(np.asarray(sigma_filt_deg, float) ** 2, axis=1))
+    nrm = np.sqrt(np.sum(np.asarray(sigma_deg, float) ** 2, axis=1))
     ok = np.asarray(used, bool) & np.isfinite(nrm) & (t_s <= t_s[-1] - tail_s) & (since >= head_s)
     if not ok.any():
         return None
@@ -1094,6 +1095,7 @@ def restart_from_best_state(inp: PassInputs, scalar: Calibration, first: Estimat
         log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
                  "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
                  scalar.residual_rms_after_nT, t_b, r3c, r2c, "" if alt.converged_ns is not None else " and did not converge")
+        alt = None  # its whole-pass covariances are released before the next start's estimate
     return again if best is None else best[1]
 
 
