@@ -1077,26 +1077,31 @@ def restart_from_best_state(inp: PassInputs, scalar: Calibration, first: Estimat
               best_determined_index(inp.t_ns, first.sigma_body_deg, cand, head_s=0.0)):
         if k is not None and k != first.start_index and k not in starts:
             starts.append(k)
-    best = None  # (ratio, estimate)
+    tried = []  # (t0 offset s, r2c, r3c, common samples, converged, the estimate if it passes the test)
     for kb in starts:
         alt = again_from(kb)
         common = again.used & alt.used
         r2c, r3c = _rms(again.residual_body_nT[common]), _rms(alt.residual_body_nT[common])
-        t_b = (int(inp.t_ns[kb]) - int(inp.t_ns[0])) * 1e-9
-        if (alt.converged_ns is not None and int(alt.used.sum()) >= REESTIMATE_MIN_USED * int(again.used.sum())
-                and r3c < opt.best_state_gain * r2c):
+        ok = (alt.converged_ns is not None and int(alt.used.sum()) >= REESTIMATE_MIN_USED * int(again.used.sum())
+              and r3c < opt.best_state_gain * r2c)
+        # one that fails is released before the next start's estimate (whole-pass covariances)
+        tried.append(((int(inp.t_ns[kb]) - int(inp.t_ns[0])) * 1e-9, r2c, r3c, int(common.sum()),
+                      alt.converged_ns is not None, alt if ok else None))
+        alt = None
+    passed = [x for x in tried if x[5] is not None]
+    best = min(passed, key=lambda x: x[2] / x[1]) if passed else None
+    for x in tried:
+        t_b, r2c, r3c, n_c, conv, alt = x
+        if x is best:
             log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; estimated again from the first "
                      "estimate's best-determined state (t0+%.0f s, forward and backward in time): %.2f -> %.2f nT on "
-                     "%d common samples, kept%s", what, r2, scalar.residual_rms_after_nT, t_b, r2c, r3c, int(common.sum()),
-                     "" if best is None else " if it fits better than the other start")
-            if best is None or r3c / r2c < best[0]:
-                best = (r3c / r2c, alt)
-            continue
-        log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
-                 "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
-                 scalar.residual_rms_after_nT, t_b, r3c, r2c, "" if alt.converged_ns is not None else " and did not converge")
-        alt = None  # its whole-pass covariances are released before the next start's estimate
-    return again if best is None else best[1]
+                     "%d common samples, kept", what, r2, scalar.residual_rms_after_nT, t_b, r2c, r3c, n_c)
+        else:
+            log.info("%s: residual RMS %.2f nT against the scalar calibration's %.2f; the estimate from the first "
+                     "estimate's best-determined state (t0+%.0f s) fits %.2f against %.2f nT%s: not kept", what, r2,
+                     scalar.residual_rms_after_nT, t_b, r3c, r2c,
+                     " and did not converge" if not conv else " (the other start fits better)" if alt is not None else "")
+    return again if best is None else best[5]
 
 
 def reference_error_check(inp: PassInputs, scalar: Calibration) -> float | None:
