@@ -3027,7 +3027,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
             w_mix = hypothesis_weights(sc_full + np.asarray(fe_x), span, corr_full, priors)
             if any(x > 0 for x in fe_x):
                 msgs.append("field error beyond its prior (field_error_excess), in the mixture's weights: "
-                            + ", ".join(f"{h_.label}={x:.2f}" for (h_, _), x in zip(runs, fe_x)))
+                            + ", ".join(f"{h_.label}={x:.3g}" for (h_, _), x in zip(runs, fe_x)))
         for i, (hyp, (_, sm_a, _)) in enumerate(runs):
             if i == b:
                 continue
