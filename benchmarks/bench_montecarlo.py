@@ -58,6 +58,7 @@ import math
 import sys
 import tempfile
 import time
+import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -367,6 +368,13 @@ def main(argv=None) -> int:
         kvs = getattr(args, sec)
         if any("=" not in kv for kv in kvs):
             ap.error(f"--{sec} takes KEY=VALUE")
+        for kv in kvs:
+            # fail here, once, rather than as a TOML error in every seed's mission file
+            k, v = (x.strip() for x in kv.split("=", 1))
+            try:
+                tomllib.loads(f"{k} = {v}")
+            except tomllib.TOMLDecodeError:
+                ap.error(f"--{sec} {kv}: {v!r} is not a TOML value; quote a string, e.g. --{sec} '{k}=\"{v}\"'")
         if kvs:
             lines = tuple(f"{kv.split('=', 1)[0].strip()} = {kv.split('=', 1)[1].strip()}" for kv in kvs)
             print(f"[{sec}] overrides: " + "; ".join(lines))
