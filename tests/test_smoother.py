@@ -271,3 +271,61 @@ def test_chunked_and_two_thread_backward_pass_are_bit_identical(forward):
     xr, Pr, nr = smoother._rts_reference(xf, fw.P_filt, xp, Pp, fw.phi, True, lay, cut=cut, drop=drop)
     assert nr == 1
     np.testing.assert_allclose(runs[2][1] / np.abs(Pr).max(), Pr / np.abs(Pr).max(), atol=1e-9)
+
+
+def test_covariance_not_above_takes_only_the_excess_down():
+    """``covariance_not_above``: ``bound - P'`` and ``P - P'`` positive semi-definite, ``P`` kept
+    where it is already not above; a covariance 30 % above its bound along one rotated direction
+    comes down to the bound there and stays along the others."""
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    bound = Q @ np.diag([4.0, 2.0, 1.0]) @ Q.T  # rad^2 (any unit: the test is scale-free)
+    over = Q @ np.diag([4.0, 2.6, 0.5]) @ Q.T   # 30 % above along the second axis, below along the third
+    under = 0.5 * bound
+    P = np.stack([over, under, np.full((3, 3), np.nan)])
+    B = np.stack([bound, bound, bound])
+    out, n = smoother.covariance_not_above(P, B)
+    assert n == 1
+    np.testing.assert_allclose(out[0], Q @ np.diag([4.0, 2.0, 0.5]) @ Q.T, atol=1e-12)
+    np.testing.assert_array_equal(out[1], under)
+    assert np.all(np.isnan(out[2]))
+    assert np.linalg.eigvalsh(bound - out[0]).min() > -1e-12
+    assert np.linalg.eigvalsh(over - out[0]).min() > -1e-12
+    # a bound narrow along one axis and a covariance narrow along a diagonal (jun seed 9's shape):
+    # clipping the eigenvalues of bound - P leaves [[0.40, 0.25], [0.25, -0.09]], indefinite; the
+    # result must stay a covariance, below both
+    b2 = np.diag([1.0, 0.01])
+    p2 = np.array([[0.5, 0.49], [0.49, 0.5]])
+    o2, n2 = smoother.covariance_not_above(p2[None], b2[None])
+    assert n2 == 1
+    assert np.linalg.eigvalsh(o2[0]).min() >= -1e-15
+    assert np.linalg.eigvalsh(b2 - o2[0]).min() > -1e-12
+    assert np.linalg.eigvalsh(p2 - o2[0]).min() > -1e-12
+    # nothing above: the same array back
+    same, n0 = smoother.covariance_not_above(P[1:2], B[1:2])
+    assert n0 == 0 and same is not None and np.array_equal(same, P[1:2])
+
+
+def test_estimate_reports_a_smoothed_attitude_covariance_not_above_the_filtered(monkeypatch):
+    """A smoother whose attitude covariance comes out above the filtered one (a spinner's Schmidt
+    H1 updates do that on freja passes, by up to 28 % in variance; here forced by scaling the smoother's own
+    output by 1.3) is reported no higher than the filtered covariance, and the attitude is the
+    smoother's, unchanged."""
+    d = synth_spinner(duration_s=300.0)
+    real = smoother.rts
+
+    def inflated(fw, *a, **k):
+        s = real(fw, *a, **k)
+        s.P[:, 0:3, 0:3] *= 1.3
+        return s
+
+    args = (d["t_ns"], d["z"], d["b"], d["r"], d["eclipse"], None, INERTIA, "spinner", 1.5)
+    ref = mekf.estimate(*args, covariance_terms=False)
+    monkeypatch.setattr(smoother, "rts", inflated)
+    est = mekf.estimate(*args, covariance_terms=False)
+    np.testing.assert_array_equal(est.q_gcrs_from_body, ref.q_gcrs_from_body)
+    Pf = est.forward.P_filt[:, 0:3, 0:3]
+    lam = np.linalg.eigvalsh(Pf - est.attitude_cov_rad2)
+    assert np.all(lam.min(axis=1) > -1e-9 * np.max(np.diagonal(Pf, axis1=1, axis2=2), axis=1))
+    assert np.all(est.sigma_body_deg <= est.sigma_filt_deg * (1 + 1e-9))
+    assert any("taken down to it" in m for m in est.log)

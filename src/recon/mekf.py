@@ -2600,7 +2600,7 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     start inside its thermal-lag window (:func:`inertia_walk_psd`).
     """
     from . import init as _init
-    from .smoother import rts
+    from .smoother import covariance_not_above, rts
 
     t, z, bref, r, ecl, use, inr, dip = _check_inputs(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse,
                                                       usable, inertia_kgm2, dipole_Am2)
@@ -3158,10 +3158,19 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     q_s = sm.q_gcrs_from_body
     sig_s = sm.sigma_body_deg
     w_s = sm.w_body_rad_s
-    cov_s = sm.P[:, 0:3, 0:3].copy()
-    cov_s, n_split = smoother_filter_split(fw.q_filt, fw.P_filt[:, 0:3, 0:3], q_s, cov_s)
+    cov_raw = sm.P[:, 0:3, 0:3].copy()
+    # the smoothed attitude covariance not above the filtered one (a spinner's Schmidt H1 updates
+    # break the RTS premise); the split test below still compares the smoother's own covariance
+    cov_s, n_above = covariance_not_above(cov_raw, fw.P_filt[:, 0:3, 0:3])
+    cov_x, n_split = smoother_filter_split(fw.q_filt, fw.P_filt[:, 0:3, 0:3], q_s, cov_raw)
     if n_split:
+        cov_s = cov_s + (cov_x - cov_raw)
+    if n_above or n_split:
         sig_s = np.degrees(np.sqrt(np.maximum(np.stack([cov_s[:, i, i] for i in range(3)], 1), 0.0)))
+    if n_above:
+        msgs.append(f"smoothed attitude covariance above the filtered one at {n_above} samples (a spinner's H1 "
+                    "updates are not the optimal update the RTS smoother assumes): taken down to it")
+    if n_split:
         msgs.append(f"WARNING: at {n_split} samples the smoothed attitude lies further from the filtered one than "
                     "their covariances allow (3 sigma; a model mismatch, e.g. an inertia change the random walk "
                     "follows poorly): their difference is added to the reported covariance")

@@ -419,6 +419,46 @@ def rts_linear_reference(x_filt, P_filt, x_pred, P_pred, phi):
     return xs, Ps
 
 
+def covariance_not_above(P: np.ndarray, bound: np.ndarray, rtol: float = 1e-9) -> tuple[np.ndarray, int]:
+    """``(P', n)``: the ``(N, m, m)`` covariances ``P`` brought down to not above ``bound (N, m, m)``
+    in the Loewner order, and the number of samples changed.  In the metric of the bound
+    (``bound = L L^T``, ``W = L^-1 P L^-T = U diag(mu) U^T``) every eigenvalue above 1 is taken to 1:
+    ``P' = L U diag(min(mu, 1)) U^T L^T``.  So ``P'`` is positive semi-definite, ``P' <= P`` and
+    ``P' <= bound``, and ``P`` is unchanged along every direction in which it is already below
+    (clipping the eigenvalues of ``bound - P`` instead can leave ``P'`` indefinite).  ``P`` is
+    returned where it is not above (``mu <= 1 + rtol``) and where either is not finite or the bound
+    not positive definite.  The RTS covariance of the optimal smoother never exceeds the filtered
+    one (Rauch, Tung and Striebel 1965: ``P^s_k - P_k = C (P^s_k+1 - P-_k+1) C^T <= 0``); a forward
+    pass whose H1 updates are Schmidt updates is not that filter: on freja passes up to 3 % of the
+    samples came out above, by up to 28 % in variance (docs/validation.md, thirty-fourth to
+    thirty-sixth sessions)."""
+    P = np.asarray(P, float)
+    B = np.asarray(bound, float)
+    ok = np.all(np.isfinite(P.reshape(P.shape[0], -1)), axis=1) & np.all(np.isfinite(B.reshape(B.shape[0], -1)), axis=1)
+    if ok.any():
+        Bs = 0.5 * (B[ok] + np.swapaxes(B[ok], 1, 2))
+        lam_b = np.linalg.eigvalsh(Bs)
+        idx = np.flatnonzero(ok)
+        pd = lam_b[:, 0] > 0.0
+        idx, Bs = idx[pd], Bs[pd]
+    else:
+        idx = np.zeros(0, int)
+    if idx.size == 0:
+        return P, 0
+    L = np.linalg.cholesky(Bs)
+    Li = np.linalg.inv(L)
+    Pk = P[idx]
+    W = Li @ (0.5 * (Pk + np.swapaxes(Pk, 1, 2))) @ np.swapaxes(Li, 1, 2)
+    mu, U = np.linalg.eigh(W)
+    above = mu[:, -1] > 1.0 + rtol
+    if not above.any():
+        return P, 0
+    LU = L[above] @ U[above]
+    out = P.copy()
+    out[idx[above]] = np.einsum("nij,nj,nkj->nik", LU, np.minimum(mu[above], 1.0), LU)
+    return out, int(above.sum())
+
+
 def _pack(q, h, par):
     return np.ascontiguousarray(np.concatenate([q, h, par], axis=1))
 
