@@ -57,6 +57,12 @@ class DetectorOptions:
                                    # pointer's yaw absorbs the FAC, a spinner loses its phase without it)
     deweight_after_s: float = 0.0  # ... once no full-weight update for this long
     deweight_factor: float = 4.0   # ... with variance R + factor * max(s1^2, innovation^2)
+    deweight_rate_hz: float = 1e9  # the H1 variance above per sample up to this rate, growing with the
+                                   # rate above it (x rate / this, a fixed power spectral density: a
+                                   # current is correlated over seconds).  Off (1e9) by default: at 2 Hz
+                                   # freja 12 x 1800 s at 8 Hz went median 0.079 -> 0.056 deg, but the
+                                   # 06Z set 0.142 -> 0.168 with one pass's alarm to its end (0 -> 35 %
+                                   # false alarms; docs/validation.md, thirty-sixth session)
     deweight_hold_axis: bool = True  # ... and, for a spinner, only on phase and spin rate: minutes of
                                      # FAC pulled the spin axis 0.1-0.2 deg otherwise, and the smoother
                                      # spread that over the whole pass (freja 600 s seed 15)
@@ -136,7 +142,7 @@ class DetectorOptions:
     def __post_init__(self) -> None:
         for name in ("sigma0_nT", "sigma1_nT", "threshold", "gate_sigma", "g_max_factor", "nis_limit",
                      "deweight_factor", "gap_reset_s", "step_threshold_nT", "release_floor_nT",
-                     "release_min_s"):
+                     "release_min_s", "deweight_rate_hz"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not (isinstance(self.release_min_samples, int) and self.release_min_samples >= 1):

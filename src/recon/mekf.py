@@ -583,6 +583,23 @@ def white_reference_variance_nT2(opts: EstimatorOptions, rate_hz: float) -> floa
     return opts.ref_white_nT ** 2 * max(1.0, rate_hz / opts.ref_white_rate_hz)
 
 
+def deweight_rate_scale(det: DetectorOptions, rate_hz: float) -> float:
+    """Factor (>= 1) on a spinner's alarm-time H1 update variance (``deweight_factor * max(s1^2,
+    innovation^2)``, kernel parameter 27): ``max(1, rate_hz / deweight_rate_hz)``; 1 with the default
+    ``deweight_rate_hz = 1e9``.  Inside a current the innovation along the current's direction is
+    its perturbation, correlated over seconds to minutes; as independent samples it carries
+    information in proportion to the rate, and above ``deweight_rate_hz`` the per-sample variance
+    grows with the rate instead (a fixed power spectral density, as for the white reference part,
+    :func:`white_reference_variance_nT2`).  The sheet frame's cross terms (north and along B) are
+    not scaled: scaling them too cost the spin axis (freja 12 x 1800 s seeds 13-24, spin-axis median
+    0.060 -> 0.080 deg).  Measured with ``deweight_rate_hz = 2`` (docs/validation.md, thirty-sixth
+    session): freja 12 x 1800 s at 8 Hz median / pooled 0.079 / 0.090 -> 0.056 / 0.078 deg (every
+    fourth sample alone: 0.057 / 0.073), the 600 s sets 0.124 -> 0.117 / 0.121; but the 06Z set
+    0.142 -> 0.168 deg with one pass's alarm lasting to its end (0 -> 35 % of its quiet samples
+    flagged), so it is off by default."""
+    return max(1.0, float(rate_hz) / det.deweight_rate_hz)
+
+
 def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_gg: bool, inertia: np.ndarray,
             spin_axis: int, kind: str = "free", rate_hz: float = 1.0) -> np.ndarray:
     """Flat float64 parameter vector of the compiled kernel (documented by the names below)."""
@@ -615,7 +632,7 @@ def _params(opts: EstimatorOptions, det: DetectorOptions, noise_nT: float, use_g
         opts.outage_att_noise_rad_rtHz**2,                # 24 extra attitude noise while data are rejected
         det.deweight_after_s if _deweight_on(det, kind) else -1.0,  # 25 tripped longer than this: H1-variance update
         0.0 if kind == "spinner" else 1.0,                # 26 weight of the gyroscopic inertia-error torque
-        det.deweight_factor,                              # 27 H1-update variance multiplier
+        det.deweight_factor * deweight_rate_scale(det, rate_hz),  # 27 H1-update variance multiplier
         *_aero_psd(opts, inertia),                        # 28-30 slow torque PSD per body axis
         1.0 if kind == "spinner" and det.deweight_hold_axis else 0.0,  # 31 H1 updates hold the spin axis
         opts.linearisation_variance,                      # 32 scale of the second-order measurement variance
