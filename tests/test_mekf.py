@@ -809,6 +809,10 @@ def test_mahalanobis3_matches_a_pseudo_inverse_also_where_singular():
     d = rng.standard_normal((n, 3)) * 1e-3
     ref = np.einsum("ni,nij,nj->n", d, np.linalg.pinv(S, hermitian=True), d)
     np.testing.assert_allclose(mekf._mahalanobis3(S, d), ref, rtol=1e-6)
+    # a lost filter's covariance, 1e200 rad^2 (the freja 12 %-off scenario's first estimate reaches
+    # that): the same distances / 1e200, without overflow (cofactors of 1e200 entries are 1e400)
+    with np.errstate(over="raise", invalid="raise"):
+        np.testing.assert_allclose(mekf._mahalanobis3(S[200:] * 1e200, d[200:] * 1e100), ref[200:], rtol=1e-6)
 
 
 def test_consider_runs_on_threads_match_one_thread(monkeypatch):

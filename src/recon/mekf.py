@@ -1967,9 +1967,14 @@ def _mahalanobis3(S: np.ndarray, d: np.ndarray) -> np.ndarray:
     """``d^T S^-1 d`` for symmetric ``S (N,3,3)`` and ``d (N,3)``: the adjugate over the
     determinant where ``S`` is well conditioned (det > 1e-9 (tr S / 3)^3), a pseudo-inverse
     elsewhere (a singular covariance tests the directions it has, not none).  The closed form is
-    ~20x faster than a batched SVD over a day of samples."""
-    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
-    e, f, i = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    ~20x faster than a batched SVD over a day of samples.  ``S`` is taken in units of its largest
+    element first (the test is scale-free), so that a lost filter's covariance (1e100 rad^2 and
+    more) does not overflow the cofactors."""
+    big = np.max(np.abs(S.reshape(S.shape[0], -1)), axis=1)
+    unit = np.where(np.isfinite(big) & (big > 0), big, 1.0)
+    Sn = S / unit[:, None, None]
+    a, b, c = Sn[:, 0, 0], Sn[:, 0, 1], Sn[:, 0, 2]
+    e, f, i = Sn[:, 1, 1], Sn[:, 1, 2], Sn[:, 2, 2]
     A, B, C = e * i - f * f, c * f - b * i, b * f - c * e  # cofactors (symmetric adjugate)
     E, F, I = a * i - c * c, b * c - a * f, a * e - b * b
     det = a * A + b * B + c * C
@@ -1978,7 +1983,7 @@ def _mahalanobis3(S: np.ndarray, d: np.ndarray) -> np.ndarray:
     tr = (a + e + i) / 3.0
     good = (det > 1e-9 * tr ** 3) & (tr > 0)
     out = np.empty(d.shape[0])
-    out[good] = q[good] / det[good]
+    out[good] = q[good] / det[good] / unit[good]
     if not good.all():
         Pi = np.linalg.pinv(S[~good], hermitian=True)
         out[~good] = np.einsum("ni,nij,nj->n", d[~good], Pi, d[~good])
