@@ -1256,22 +1256,22 @@ def test_rate_prior_scale_decays_from_the_last_transition():
 
 
 def test_h1_variance_grows_with_the_rate_above_deweight_rate_hz():
-    """``[detector] deweight_rate_hz``: a spinner's alarm-time H1 variance is per sample up to that
-    rate and grows with the rate above it, so a current carries the same information per second at
-    8 or 32 Hz as at the chosen rate.  With 2 Hz, kernel parameter 27 (the H1 multiplier) is
-    ``deweight_factor`` at 1 and 2 Hz and 4x / 16x it at 8 / 32 Hz, and the sheet frame's cross
-    terms (42, 43) do not change.  The default (1e9 Hz) leaves the H1 variance per sample at any
-    rate; zero or below is refused with the option's name."""
+    """``[detector] deweight_rate_hz`` (default 4 Hz): a spinner's alarm-time H1 variance is per
+    sample up to that rate and grows with the rate above it, so a current carries the same
+    information per second at 8 or 32 Hz as at 4 Hz.  Kernel parameter 27 (the H1 multiplier) is
+    ``deweight_factor`` at 1, 2 and 4 Hz and 2x / 8x it at 8 / 32 Hz; the sheet frame's cross terms
+    (42, 43) do not change with the rate; a higher ``deweight_rate_hz`` leaves it per sample.  Zero
+    or below is refused with the option's name."""
     opts = mekf.EstimatorOptions()
-    det = DetectorOptions(deweight_rate_hz=2.0)
+    det = DetectorOptions()
 
     def prm(d, rate_hz):
         return mekf._params(opts, d, 1.5, False, INERTIA, 2, "spinner", rate_hz)
 
-    for rate_hz, scale in ((1.0, 1.0), (2.0, 1.0), (8.0, 4.0), (32.0, 16.0)):
+    for rate_hz, scale in ((1.0, 1.0), (2.0, 1.0), (4.0, 1.0), (8.0, 2.0), (32.0, 8.0)):
         p = prm(det, rate_hz)
         assert p[27] == pytest.approx(det.deweight_factor * scale)
         assert p[42] == det.deweight_cross_factor and p[43] == pytest.approx(det.deweight_cross_east ** 2)
-        assert prm(DetectorOptions(), rate_hz)[27] == DetectorOptions().deweight_factor
+        assert prm(DetectorOptions(deweight_rate_hz=64.0), rate_hz)[27] == det.deweight_factor
     with pytest.raises(ValueError, match="deweight_rate_hz"):
         DetectorOptions(deweight_rate_hz=0.0)

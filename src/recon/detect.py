@@ -57,12 +57,13 @@ class DetectorOptions:
                                    # pointer's yaw absorbs the FAC, a spinner loses its phase without it)
     deweight_after_s: float = 0.0  # ... once no full-weight update for this long
     deweight_factor: float = 4.0   # ... with variance R + factor * max(s1^2, innovation^2)
-    deweight_rate_hz: float = 1e9  # the H1 variance above per sample up to this rate, growing with the
-                                   # rate above it (x rate / this, a fixed power spectral density: a
-                                   # current is correlated over seconds).  Off (1e9) by default: at 2 Hz
-                                   # freja 12 x 1800 s at 8 Hz went median 0.079 -> 0.056 deg, but the
-                                   # 06Z set 0.142 -> 0.168 with one pass's alarm to its end (0 -> 35 %
-                                   # false alarms; docs/validation.md, thirty-sixth session)
+    deweight_rate_hz: float = 4.0  # ... per sample up to this rate, growing with the rate above it
+                                   # (x rate / this, a fixed power spectral density: a current is a bias
+                                   # over tens of seconds, and 8 Hz does not carry twice 4 Hz's
+                                   # information about it).  Measured on nine freja sets at 8 Hz: 85
+                                   # passes better, 26 worse, 12 x 1800 s median 0.079 -> 0.059, pooled
+                                   # 0.090 -> 0.079 deg; at 2 Hz one pass's alarm lasted to its end
+                                   # (docs/validation.md, thirty-sixth session)
     deweight_hold_axis: bool = True  # ... and, for a spinner, only on phase and spin rate: minutes of
                                      # FAC pulled the spin axis 0.1-0.2 deg otherwise, and the smoother
                                      # spread that over the whole pass (freja 600 s seed 15)

@@ -585,18 +585,18 @@ def white_reference_variance_nT2(opts: EstimatorOptions, rate_hz: float) -> floa
 
 def deweight_rate_scale(det: DetectorOptions, rate_hz: float) -> float:
     """Factor (>= 1) on a spinner's alarm-time H1 update variance (``deweight_factor * max(s1^2,
-    innovation^2)``, kernel parameter 27): ``max(1, rate_hz / deweight_rate_hz)``; 1 with the default
-    ``deweight_rate_hz = 1e9``.  Inside a current the innovation along the current's direction is
-    its perturbation, correlated over seconds to minutes; as independent samples it carries
-    information in proportion to the rate, and above ``deweight_rate_hz`` the per-sample variance
-    grows with the rate instead (a fixed power spectral density, as for the white reference part,
-    :func:`white_reference_variance_nT2`).  The sheet frame's cross terms (north and along B) are
-    not scaled: scaling them too cost the spin axis (freja 12 x 1800 s seeds 13-24, spin-axis median
-    0.060 -> 0.080 deg).  Measured with ``deweight_rate_hz = 2`` (docs/validation.md, thirty-sixth
-    session): freja 12 x 1800 s at 8 Hz median / pooled 0.079 / 0.090 -> 0.056 / 0.078 deg (every
-    fourth sample alone: 0.057 / 0.073), the 600 s sets 0.124 -> 0.117 / 0.121; but the 06Z set
-    0.142 -> 0.168 deg with one pass's alarm lasting to its end (0 -> 35 % of its quiet samples
-    flagged), so it is off by default."""
+    innovation^2)``, kernel parameter 27): ``max(1, rate_hz / deweight_rate_hz)`` (default 4 Hz).
+    Inside a current the innovation along the current's direction is its perturbation, a bias over
+    tens of seconds; as independent samples it would carry information in proportion to the rate,
+    so above ``deweight_rate_hz`` the per-sample variance grows with the rate (a fixed power
+    spectral density, as for the white reference part, :func:`white_reference_variance_nT2`).  The
+    sheet frame's cross terms (north and along B) are not scaled: scaling them too cost the spin
+    axis (freja 12 x 1800 s seeds 13-24, spin-axis median 0.060 -> 0.080 deg).  Measured
+    (docs/validation.md, thirty-sixth session): the same 8 Hz freja passes (12 x 1800 s) at every
+    sample with the per-sample variance, median / pooled 0.079 / 0.090 deg; every fourth sample
+    alone 0.057 / 0.073; this scaling at every sample 0.059 / 0.079, and 85 of 116 passes of nine
+    sets better, 26 worse.  With 2 Hz instead one pass's alarm after a crossing lasted to its end
+    (0 -> 35 % of its quiet samples flagged)."""
     return max(1.0, float(rate_hz) / det.deweight_rate_hz)
 
 
