@@ -127,3 +127,26 @@ def test_fit_recovers_moments_far_off(clean_spinner, factors):
     assert fit is not None and fit.significance > 3.0
     d_fit = fit.inertia_kgm2[1] - fit.inertia_kgm2[0]
     assert abs(d_fit - (true[1] - true[0])) <= 0.3, (fit.inertia_kgm2, true)
+
+
+def test_fit_keeps_the_priors_spin_axis_when_a_transverse_moment_reached_it(clean_spinner):
+    """A fit from a lost estimate can carry a transverse moment up to the spin axis' (freja 1800 s
+    seed 9, the mission's transverse moments 15 % off: 96.1 / 157.4 / 157.6 kg m^2 after the first
+    round); a later round started from moments whose largest is now a transverse one keeps the
+    prior's spin axis, so it never moves the spin-axis moment (the filter's own state), and it
+    never fits a transverse moment up to it (a spinner spins about its largest moment).  Before
+    the fix the third round took axis 1 as the spin axis and moved axis 2 157.6 -> 141.2."""
+    true = _true_moments(clean_spinner)
+    start = np.array([true[0], true[2] + 0.5, true[2]])  # axis 1 above the spin axis' moment
+    rng = np.random.default_rng(0)
+    n = clean_spinner.t_ns.size
+    sim = clean_spinner
+    fit = fit_transverse_inertia(
+        sim.t_ns, sim.b_body_nT + rng.normal(0.0, 1.5, (n, 3)), sim.b_gcrs_nT, sim.r_gcrs_km, sim.eclipse,
+        np.ones(n, bool), start, prior_kgm2=true, q_start=sim.q_gcrs_from_body,
+        w_start_body_rad_s=sim.w_body_rad_s,
+        spin_inertia_start_kgm2=np.asarray(sim.inertia_kgm2, float).reshape(n, -1)[:, -1],
+        field_error_start_gcrs_nT=np.zeros((n, 3)), noise_nT=1.5)
+    if fit is not None:
+        assert fit.inertia_kgm2[2] == start[2], fit.inertia_kgm2
+        assert fit.direction_kgm2[2] == 0.0 and np.all(fit.inertia_kgm2[:2] < start[2]), fit

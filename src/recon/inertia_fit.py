@@ -174,9 +174,9 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     Arrays as :func:`recon.mekf.run_forward`: ``t_ns (N,)``, ``b_body_meas_nT (N,3)`` calibrated
     body field, ``b_ref_gcrs_nT (N,3)``, ``r_gcrs_km (N,3)``, ``eclipse (N,)``, ``used (N,)`` the
     samples an estimate used at full weight; ``inertia_kgm2 (3,)`` the moments to start from (the
-    spin axis is the largest), ``prior_kgm2 (3,)`` the mission's, the prior's centre (None: the
-    start); ``rounds`` is recorded (the how-many-th fit of the pass this is).  The estimate's
-    smoothed state at every sample: ``q_start (N,4)`` q_gcrs_from_body, ``w_start_body_rad_s
+    spin axis is the prior's largest; no transverse moment is fitted up to it), ``prior_kgm2 (3,)``
+    the mission's, the prior's centre (None: the start); ``rounds`` is recorded (the how-many-th
+    fit of the pass this is).  The estimate's smoothed state at every sample: ``q_start (N,4)`` q_gcrs_from_body, ``w_start_body_rad_s
     (N,3)``, ``spin_inertia_start_kgm2 (N,)``, ``field_error_start_gcrs_nT (N,3)``; each stretch's
     filter starts with ``start_att_sigma_deg`` and ``start_rate_sigma_rad_s`` (1-sigma per axis).
 
@@ -190,7 +190,11 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     data do not determine the direction."""
     t = np.asarray(t_ns, np.int64)
     inr0 = np.asarray(inertia_kgm2, float)
-    s_ax = int(np.argmax(inr0))
+    # the spin axis is the prior's (the mission's) largest moment: a fit from a lost estimate can
+    # carry a transverse moment up to the spin axis', and a later round must not swap the axes
+    # (freja 1800 s seed 9, transverse moments 15 % off: 96.1 / 157.4 / 157.6 kg m^2, then a
+    # third fit moved the spin-axis moment 157.6 -> 141.2)
+    s_ax = int(np.argmax(inr0 if prior_kgm2 is None else np.asarray(prior_kgm2, float)))
     tr = [i for i in range(3) if i != s_ax]
     opts = mekf.resolve_options(options, "spinner")
     det = dataclasses.replace(detector, enabled=False)
@@ -227,6 +231,8 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     def nll(d: np.ndarray) -> float:
         inr = inr0.copy()
         inr[tr] += d
+        if not np.all(inr[tr] < inr[s_ax]) or not np.all(inr[tr] > 0.0):
+            return math.inf  # a spinner about its largest moment: no transverse moment reaches it
         total = 0.0
         for ix, trans, par0, score, walk0 in prepared:
             lay = mekf.choose_layout("spinner", inr, opts)
