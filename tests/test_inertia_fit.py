@@ -133,9 +133,9 @@ def test_fit_keeps_the_priors_spin_axis_when_a_transverse_moment_reached_it(clea
     """A fit from a lost estimate can carry a transverse moment up to the spin axis' (freja 1800 s
     seed 9, the mission's transverse moments 15 % off: 96.1 / 157.4 / 157.6 kg m^2 after the first
     round); a later round started from moments whose largest is now a transverse one keeps the
-    prior's spin axis, so it never moves the spin-axis moment (the filter's own state), and it
-    never fits a transverse moment up to it (a spinner spins about its largest moment).  Before
-    the fix the third round took axis 1 as the spin axis and moved axis 2 157.6 -> 141.2."""
+    prior's spin axis, so it never moves the spin-axis moment (the filter's own state), and a
+    minimum at or beyond it is no fit (a spinner spins about its largest moment).  Before the fix
+    the third round took axis 1 as the spin axis and moved axis 2 157.6 -> 141.2."""
     true = _true_moments(clean_spinner)
     start = np.array([true[0], true[2] + 0.5, true[2]])  # axis 1 above the spin axis' moment
     rng = np.random.default_rng(0)

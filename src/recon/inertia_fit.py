@@ -174,7 +174,7 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     Arrays as :func:`recon.mekf.run_forward`: ``t_ns (N,)``, ``b_body_meas_nT (N,3)`` calibrated
     body field, ``b_ref_gcrs_nT (N,3)``, ``r_gcrs_km (N,3)``, ``eclipse (N,)``, ``used (N,)`` the
     samples an estimate used at full weight; ``inertia_kgm2 (3,)`` the moments to start from (the
-    spin axis is the prior's largest; no transverse moment is fitted up to it), ``prior_kgm2 (3,)``
+    spin axis is the prior's largest; a minimum at or beyond its moment is no fit: None), ``prior_kgm2 (3,)``
     the mission's, the prior's centre (None: the start); ``rounds`` is recorded (the how-many-th
     fit of the pass this is).  The estimate's smoothed state at every sample: ``q_start (N,4)`` q_gcrs_from_body, ``w_start_body_rad_s
     (N,3)``, ``spin_inertia_start_kgm2 (N,)``, ``field_error_start_gcrs_nT (N,3)``; each stretch's
@@ -231,8 +231,6 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     def nll(d: np.ndarray) -> float:
         inr = inr0.copy()
         inr[tr] += d
-        if not np.all(inr[tr] < inr[s_ax]) or not np.all(inr[tr] > 0.0):
-            return math.inf  # a spinner about its largest moment: no transverse moment reaches it
         total = 0.0
         for ix, trans, par0, score, walk0 in prepared:
             lay = mekf.choose_layout("spinner", inr, opts)
@@ -299,6 +297,8 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     direction[tr] = u * step / norm
     inr = inr0.copy()
     inr[tr] += best * step
+    if not (np.all(inr[tr] < inr[s_ax]) and np.all(inr[tr] > 0.0)):
+        return None  # a spinner spins about its largest moment: a fit that reaches it is not one
     # the shift reported is the whole change's component along the stiff direction (the first
     # search, along the difference, is mostly along it too)
     shift = float(np.dot(best * step, u * step) / norm)

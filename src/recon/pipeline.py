@@ -848,8 +848,8 @@ def with_transverse_inertia(inp: PassInputs, est: Estimate, cal: Calibration, ro
     took = time.perf_counter() - t0
     if fit is None:
         if inp.mission.kind == "spinner" and _estimator_options(inp.mission).transverse_inertia_fit != "off":
-            log.info("transverse inertia: not fitted (no quiet stretch of 120 s, data that do not determine it, or "
-                     "block means); the moments kept")
+            log.info("transverse inertia: not fitted (no quiet stretch of 120 s, data that do not determine it, a "
+                     "minimum at or beyond the spin axis' moment, or block means); the moments kept")
         return inp
     opt = _estimator_options(inp.mission)
     what = (f"transverse inertia fitted to the nutation{f' (fit {rounds})' if rounds > 1 else ''}: "
