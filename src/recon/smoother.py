@@ -419,6 +419,24 @@ def rts_linear_reference(x_filt, P_filt, x_pred, P_pred, phi):
     return xs, Ps
 
 
+def _psd(m: int, D: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """(N,) bool: the symmetric part of ``D (N, m, m)`` is positive semi-definite, for the samples
+    ``ok (N,)`` (False elsewhere).  For ``m = 3`` in closed form: every principal minor >= 0 (the
+    criterion for semi-definiteness; the leading minors alone are not enough); otherwise from the
+    smallest eigenvalue."""
+    out = np.zeros(D.shape[0], bool)
+    Dk = 0.5 * (D[ok] + np.swapaxes(D[ok], 1, 2))
+    if m != 3:
+        out[ok] = np.linalg.eigvalsh(Dk)[:, 0] >= 0.0
+        return out
+    a, b, c = Dk[:, 0, 0], Dk[:, 0, 1], Dk[:, 0, 2]
+    e, f, i = Dk[:, 1, 1], Dk[:, 1, 2], Dk[:, 2, 2]
+    det = a * (e * i - f * f) - b * (b * i - c * f) + c * (b * f - c * e)
+    out[ok] = ((a >= 0) & (e >= 0) & (i >= 0) & (a * e - b * b >= 0) & (a * i - c * c >= 0) & (e * i - f * f >= 0)
+               & (det >= 0))
+    return out
+
+
 def covariance_not_above(P: np.ndarray, bound: np.ndarray, rtol: float = 1e-9) -> tuple[np.ndarray, int]:
     """``(P', n)``: the ``(N, m, m)`` covariances ``P`` brought down to not above ``bound (N, m, m)``
     in the Loewner order, and the number of samples changed.  In the metric of the bound
@@ -435,14 +453,14 @@ def covariance_not_above(P: np.ndarray, bound: np.ndarray, rtol: float = 1e-9) -
     P = np.asarray(P, float)
     B = np.asarray(bound, float)
     ok = np.all(np.isfinite(P.reshape(P.shape[0], -1)), axis=1) & np.all(np.isfinite(B.reshape(B.shape[0], -1)), axis=1)
-    if ok.any():
-        Bs = 0.5 * (B[ok] + np.swapaxes(B[ok], 1, 2))
-        lam_b = np.linalg.eigvalsh(Bs)
-        idx = np.flatnonzero(ok)
-        pd = lam_b[:, 0] > 0.0
-        idx, Bs = idx[pd], Bs[pd]
-    else:
-        idx = np.zeros(0, int)
+    # the factorisations only where P may be above: (1 + rtol) B - P not positive semi-definite
+    # (a batched eigen-decomposition over a day of samples costs 0.27 s; most samples are below)
+    idx = np.flatnonzero(ok & ~_psd(P.shape[-1], (1.0 + rtol) * B - P, ok))
+    if idx.size == 0:
+        return P, 0
+    Bs = 0.5 * (B[idx] + np.swapaxes(B[idx], 1, 2))
+    pd = np.linalg.eigvalsh(Bs)[:, 0] > 0.0
+    idx, Bs = idx[pd], Bs[pd]
     if idx.size == 0:
         return P, 0
     L = np.linalg.cholesky(Bs)
