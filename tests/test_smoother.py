@@ -329,3 +329,23 @@ def test_estimate_reports_a_smoothed_attitude_covariance_not_above_the_filtered(
     assert np.all(lam.min(axis=1) > -1e-9 * np.max(np.diagonal(Pf, axis1=1, axis2=2), axis=1))
     assert np.all(est.sigma_body_deg <= est.sigma_filt_deg * (1 + 1e-9))
     assert any("taken down to it" in m for m in est.log)
+
+
+def test_psd_takes_every_principal_minor():
+    """``smoother._psd``, the pre-test of ``covariance_not_above``: diag(1, 0, -1) has leading
+    minors 1, 0, 0 (all >= 0) and is not positive semi-definite; a rank-2 covariance is; on 2000
+    random symmetric 3x3 matrices it agrees with numpy's smallest eigenvalue (independent path)
+    wherever that eigenvalue is not within 1e-12 of zero."""
+    assert not smoother._psd(3, np.diag([1.0, 0.0, -1.0])[None], np.array([True]))[0]
+    v = np.array([[1.0, 2.0, 0.5]])
+    rank2 = v.T @ v + np.outer([0.0, 1.0, -1.0], [0.0, 1.0, -1.0])
+    assert smoother._psd(3, rank2[None], np.array([True]))[0]
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((2000, 3, 3))
+    D = A @ np.swapaxes(A, 1, 2) - rng.uniform(0.0, 1.0, (2000, 1, 1)) * np.eye(3)
+    lam = np.linalg.eigvalsh(D)[:, 0]
+    clear = np.abs(lam) > 1e-12
+    got = smoother._psd(3, D, np.ones(2000, bool))
+    np.testing.assert_array_equal(got[clear], lam[clear] >= 0.0)
+    assert 100 < int((lam < 0).sum()) < 1900  # both kinds drawn
+    assert not smoother._psd(3, D, np.zeros(2000, bool)).any()  # samples not ok are not passed

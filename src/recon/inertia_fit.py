@@ -178,7 +178,8 @@ def fit_transverse_inertia(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclip
     ``prior_kgm2 (3,)`` the mission's, the prior's centre (None: the start); ``rounds`` is recorded
     (the how-many-th fit of the pass this is).  The estimate's smoothed state at every sample:
     ``q_start (N,4)`` q_gcrs_from_body, ``w_start_body_rad_s (N,3)``, ``spin_inertia_start_kgm2 (N,)``,
-    ``field_error_start_gcrs_nT (N,3)``; each stretch's filter starts with ``start_att_sigma_deg`` and ``start_rate_sigma_rad_s`` (1-sigma per axis).
+    ``field_error_start_gcrs_nT (N,3)``; each stretch's filter starts with ``start_att_sigma_deg``
+    and ``start_rate_sigma_rad_s`` (1-sigma per axis).
 
     ``step_frac`` is the grid step as a fraction of each transverse moment.  The minimum along the
     difference of the two moments is found first; the 3 x 3 grid is centred there, and
