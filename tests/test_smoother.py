@@ -349,3 +349,7 @@ def test_psd_takes_every_principal_minor():
     np.testing.assert_array_equal(got[clear], lam[clear] >= 0.0)
     assert 100 < int((lam < 0).sum()) < 1900  # both kinds drawn
     assert not smoother._psd(3, D, np.zeros(2000, bool)).any()  # samples not ok are not passed
+    # a lost filter's scale (1e200 rad^2; the freja 12 %-off scenario reaches it): the same answers,
+    # without overflow
+    with np.errstate(over="raise", invalid="raise"):
+        np.testing.assert_array_equal(smoother._psd(3, D * 1e200, np.ones(2000, bool))[clear], lam[clear] >= 0.0)

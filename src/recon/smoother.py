@@ -425,15 +425,22 @@ def _psd(m: int, D: np.ndarray, ok: np.ndarray) -> np.ndarray:
     criterion for semi-definiteness; the leading minors alone are not enough); otherwise from the
     smallest eigenvalue."""
     out = np.zeros(D.shape[0], bool)
+    if not ok.any():
+        return out
     Dk = 0.5 * (D[ok] + np.swapaxes(D[ok], 1, 2))
     if m != 3:
         out[ok] = np.linalg.eigvalsh(Dk)[:, 0] >= 0.0
         return out
+    # in units of the largest element (semi-definiteness is scale-free): a lost filter's 1e200 rad^2
+    # would overflow the minors
+    big = np.max(np.abs(Dk.reshape(Dk.shape[0], -1)), axis=1)
+    Dk = Dk / np.where(np.isfinite(big) & (big > 0), big, 1.0)[:, None, None]
     a, b, c = Dk[:, 0, 0], Dk[:, 0, 1], Dk[:, 0, 2]
     e, f, i = Dk[:, 1, 1], Dk[:, 1, 2], Dk[:, 2, 2]
     det = a * (e * i - f * f) - b * (b * i - c * f) + c * (b * f - c * e)
-    out[ok] = ((a >= 0) & (e >= 0) & (i >= 0) & (a * e - b * b >= 0) & (a * i - c * c >= 0) & (e * i - f * f >= 0)
-               & (det >= 0))
+    z = -1e-12  # rounding of a singular matrix (1e-12 of its largest element: far below rtol's 1e-9)
+    out[ok] = ((a >= z) & (e >= z) & (i >= z) & (a * e - b * b >= z) & (a * i - c * c >= z) & (e * i - f * f >= z)
+               & (det >= z))
     return out
 
 
