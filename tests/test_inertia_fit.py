@@ -147,6 +147,7 @@ def test_fit_keeps_the_priors_spin_axis_when_a_transverse_moment_reached_it(clea
         w_start_body_rad_s=sim.w_body_rad_s,
         spin_inertia_start_kgm2=np.asarray(sim.inertia_kgm2, float).reshape(n, -1)[:, -1],
         field_error_start_gcrs_nT=np.zeros((n, 3)), noise_nT=1.5)
-    if fit is not None:
-        assert fit.inertia_kgm2[2] == start[2], fit.inertia_kgm2
-        assert fit.direction_kgm2[2] == 0.0 and np.all(fit.inertia_kgm2[:2] < start[2]), fit
+    # measured 2026-12-25: 129.8 / 144.1 / 159.68 kg m^2 (true 118 / 131 / 159.68), significance 186
+    assert fit is not None
+    assert fit.inertia_kgm2[2] == start[2], fit.inertia_kgm2
+    assert fit.direction_kgm2[2] == 0.0 and np.all(fit.inertia_kgm2[:2] < start[2]), fit
