@@ -304,6 +304,12 @@ def test_covariance_not_above_takes_only_the_excess_down():
     # nothing above: the same array back
     same, n0 = smoother.covariance_not_above(P[1:2], B[1:2])
     assert n0 == 0 and same is not None and np.array_equal(same, P[1:2])
+    # a lost filter's covariance near the float range (freja 1800 s, transverse moments 20 % off:
+    # 3.9e307 rad^2, W overflowed and the eigen-decomposition raised): brought down to the bound
+    huge = Q @ np.diag([3e307, 1e300, 0.5]) @ Q.T
+    o3, n3 = smoother.covariance_not_above(huge[None], bound[None])
+    assert n3 == 1 and np.all(np.isfinite(o3))
+    assert np.linalg.eigvalsh(bound - o3[0]).min() > -1e-9
 
 
 def test_estimate_reports_a_smoothed_attitude_covariance_not_above_the_filtered(monkeypatch):

@@ -473,8 +473,16 @@ def covariance_not_above(P: np.ndarray, bound: np.ndarray, rtol: float = 1e-9) -
     L = np.linalg.cholesky(Bs)
     Li = np.linalg.inv(L)
     Pk = P[idx]
-    W = Li @ (0.5 * (Pk + np.swapaxes(Pk, 1, 2))) @ np.swapaxes(Li, 1, 2)
+    # W in units of P's largest element, its eigenvalues scaled back: a lost filter's 1e307 rad^2
+    # overflowed W to inf and the eigen-decomposition raised (freja 1800 s, transverse moments 20 % off)
+    u = np.max(np.abs(Pk.reshape(Pk.shape[0], -1)), axis=1)
+    u = np.where(u > 0, u, 1.0)
+    W = Li @ (0.5 * (Pk + np.swapaxes(Pk, 1, 2)) / u[:, None, None]) @ np.swapaxes(Li, 1, 2)
+    fin = np.all(np.isfinite(W.reshape(W.shape[0], -1)), axis=1)
+    idx, L, W, u = idx[fin], L[fin], W[fin], u[fin]
     mu, U = np.linalg.eigh(W)
+    with np.errstate(over="ignore"):
+        mu = mu * u[:, None]  # (inf where P is beyond the float range: clipped to 1 below)
     above = mu[:, -1] > 1.0 + rtol
     if not above.any():
         return P, 0
