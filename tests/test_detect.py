@@ -110,6 +110,37 @@ def test_nis_divergence_flags_inconsistent_stretch():
     assert div[1100:1200].all() and not div[:900].any() and not div[1400:].any()
 
 
+def test_residual_integrity_against_the_modelled_reference_error():
+    """Calm residuals of 10 nT per axis against a modelled 30 nT are consistent; 1000 nT (a lost
+    attitude) are not; 75 nT (2.5 x) is consistent while the filter used the calm samples and
+    inconsistent when it flagged most of them; samples outside ``calm`` (the auroral zone) do not
+    count; too few calm samples give no verdict."""
+    rng = np.random.default_rng(11)
+    n = 4000
+    res = rng.normal(0.0, 10.0, (n, 3))
+    calm = np.zeros(n, bool)
+    calm[:2000] = True
+    res[2000:] *= 50.0  # currents inside the zone: 500 nT, not part of the test
+    used = np.ones(n, bool)
+    ok = detect.residual_integrity(res, calm, used, 30.0, 5.0)
+    assert ok.consistent and ok.samples == 2000 and ok.unused_fraction == 0.0
+    assert ok.residual_nT == pytest.approx(10.0, rel=0.05) and ok.ratio == pytest.approx(1 / 3, rel=0.05)
+    lost = res.copy()
+    lost[:2000] *= 100.0
+    bad = detect.residual_integrity(lost, calm, used, 30.0, 5.0)
+    assert not bad.consistent and bad.ratio == pytest.approx(1000.0 / 30.0, rel=0.05)
+    assert detect.residual_integrity(lost, calm, used, 30.0, 0.0).consistent  # 0: off
+    loose = res.copy()
+    loose[:2000] *= 7.5  # 75 nT: 2.5 x the modelled error
+    assert detect.residual_integrity(loose, calm, used, 30.0, 5.0).consistent
+    used[:1900] = False  # ... with 95 % of the calm samples flagged
+    flagged = detect.residual_integrity(loose, calm, used, 30.0, 5.0)
+    assert not flagged.consistent and flagged.unused_fraction == pytest.approx(0.95)
+    assert flagged.ratio == pytest.approx(2.5, rel=0.05) and detect.INTEGRITY_FLAGGED_RATIO < 2.5
+    few = detect.residual_integrity(lost, calm & (np.arange(n) < 50), used, 30.0, 5.0)
+    assert few.consistent and math.isnan(few.ratio) and few.samples == 50
+
+
 def test_options():
     o = options_from_mapping(DetectorOptions, {"threshold": 30, "sigma1_nT": 200.0}, "detector")
     assert o.threshold == 30.0 and o.sigma1_nT == 200.0 and o.sigma0_nT == 10.0
@@ -117,6 +148,8 @@ def test_options():
         options_from_mapping(DetectorOptions, {"sigma1_nT": 5.0}, "detector")
     with pytest.raises(ConfigError, match="release_quiet"):
         options_from_mapping(DetectorOptions, {"release_quiet": True}, "detector")
+    with pytest.raises(ConfigError, match="integrity_ratio"):
+        options_from_mapping(DetectorOptions, {"integrity_ratio": 0.5}, "detector")
 
 
 def _sheet_crossing(seed=4, width_s=3.0):

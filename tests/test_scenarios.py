@@ -226,6 +226,15 @@ def test_freja_error_within_3_sigma(freja):
     assert s["within_3sigma"] >= 0.95, s
 
 
+def test_nominal_passes_pass_the_integrity_test(freja, orsted):
+    """The whole-pass integrity test (``summary["integrity"]``) finds the nominal passes consistent: measured 2026-12-25 ratios 0.15 (freja seed 1, 16 Hz) and 0.14
+    (orsted seed 1) of the modelled reference error; 108 nominal Monte Carlo passes at most 2.8."""
+    for sc in (freja, orsted):
+        chk = sc.summary["integrity"]
+        assert chk["consistent"] and chk["ratio"] < 1.0 and chk["calm_unused_fraction"] < 0.05, chk
+        assert chk["calm_samples"] > 1000, chk
+
+
 # measured 97.2 % on 2026-12-20 (93.3 % of 6497 samples at 717a41f; 86.9 % at 53ec409)
 def test_freja_detection_rate(freja):
     r = detection_rates(freja.att["disturbed"], freja.truth["fac_nT"])
@@ -362,10 +371,13 @@ def test_freja_transverse_moments_twelve_percent_off_first_estimate_lost(tmp_pat
     """freja seed 9, 1800 s at 8 Hz, the mission file's transverse moments 12 % under and over the
     simulator's (103.84 / 146.72 kg m^2 against 118 / 131).  The first estimate is lost: 99.6 % of the
     samples flagged, not converged, 87 deg off (measured 2026-12-25, the thirtieth session, before the
-    change that follows; 2.5 % within 3 sigma).  The fit then starts its stretches from an estimate
+    change that follows; 2.5 % within 3 sigma).  The fit then started its stretches from an estimate
     made without detection, which follows the data, with wider start sigmas: measured (116.43, 128.93)
     kg m^2 (difference 12.50 against 13.0), 0.148 deg, 100 % within 3 sigma (the nominal pass, its
-    mission file 0.65-1.95 % off, is 0.15 deg)."""
+    mission file 0.65-1.95 % off, is 0.15 deg).  Since the thirty-seventh session the integrity test
+    finds the first estimate lost (23167 nT outside the auroral zone against 30 nT) and estimates
+    the pass again without detection and then with it from that state, and the fit starts from
+    that: measured 2026-12-25 (115.65, 128.85) kg m^2 (difference 13.21), 0.150 deg, 100 %."""
     from conftest import score_product
 
     sc = _run_scenario(tmp_path, "freja", 9, mission_inertia_kgm2=(103.84, 146.72, 157.57), duration_s=1800.0,
@@ -376,6 +388,54 @@ def test_freja_transverse_moments_twelve_percent_off_first_estimate_lost(tmp_pat
     assert abs((got[1] - got[0]) - 13.0) < 1.5, got  # the simulator's 131 - 118 kg m^2
     rms, within = score_product(sc.dir / "out", sc.dir)
     assert rms < 0.25 and within >= 0.99, (rms, within)
+
+
+def test_freja_lost_estimate_found_by_its_calm_residual_and_estimated_again(tmp_path, caplog):
+    """freja seed 9, 1800 s at 8 Hz, the mission file's transverse moments 15 % under and over the
+    simulator's (100.3 / 150.65 kg m^2 against 118 / 131) and the alarm-time variance of before the
+    thirty-sixth session (``[detector] deweight_rate_hz = 1e9``: no growth with the rate).  The
+    first estimate is lost: it flags 99 % of the samples, and outside the auroral zone its smoothed
+    residual is thousands of nT RMS per axis against the 30 nT reference-field error the filter
+    models.  Before the thirty-seventh session the product was 11.7 deg off and said "converged"
+    with sigmas of about 2 deg (45.6 % within 3 sigma).  The integrity test
+    (``recon.pipeline.recover_lost_estimate``) estimates the pass again without detection and
+    then runs the detection again from that state; from there the transverse moments are fitted
+    (115.2 / 128.2 kg m^2): measured 2026-12-25 0.154 deg, 100 % within 3 sigma."""
+    from conftest import score_product
+
+    caplog.set_level(logging.INFO, logger="recon")
+    sc = _run_scenario(tmp_path, "freja", 9, mission_inertia_kgm2=(100.3, 150.65, 157.57), duration_s=1800.0,
+                       rate_hz=8.0, mission_extra="[detector]\ndeweight_rate_hz = 1e9\n")
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("integrity:")]
+    assert any("estimating the pass again without detection" in x for x in lines), lines
+    assert any(x.startswith("integrity: detection again") and x.endswith("kept") for x in lines), lines
+    chk = sc.summary["integrity"]
+    assert chk["consistent"] and chk["ratio"] < 2.0, chk
+    rms, within = score_product(sc.dir / "out", sc.dir)
+    assert rms < 0.25 and within >= 0.99, (rms, within)
+
+
+def test_inconsistent_estimate_reported_not_determined(freja):
+    """The reporting side of the integrity test (``recon.pipeline.integrity_check``) on the freja
+    seed-1 pass: its own estimate is consistent (ratio 0.15) and returned as it is; the same
+    estimate with every residual 200 times larger is reported not converged, with a divergence
+    event over the pass and a 180 deg sigma (covariance pi^2 I) at every sample."""
+    import dataclasses
+
+    import recon.pipeline as pipeline
+
+    d = freja.dir
+    inp = pipeline.prepare(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml")
+    est = freja.estimate.with_covariance_terms()
+    same, chk = pipeline.integrity_check(inp, est)
+    assert same is est and chk["consistent"] and chk["ratio"] < 0.5, chk
+    lost = dataclasses.replace(est, residual_body_nT=est.residual_body_nT * 200.0)
+    out, chk = pipeline.integrity_check(inp, lost)
+    assert not chk["consistent"] and chk["ratio"] > 20.0, chk
+    assert out.converged_ns is None and out.events[-1].kind == "divergence" and "integrity" in out.events[-1].detail
+    assert np.all(out.sigma_body_deg == 180.0)
+    np.testing.assert_allclose(out.attitude_cov_rad2, np.broadcast_to(np.eye(3) * np.pi ** 2, out.attitude_cov_rad2.shape))
+    np.testing.assert_array_equal(out.q_gcrs_from_body, est.q_gcrs_from_body)
 
 
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):

@@ -17,6 +17,7 @@ white-noise sigma trips permanently on the slow reference-field error.  ``g`` is
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -35,6 +36,8 @@ __all__ = [
     "extend_to_change_points",
     "run_tails",
     "nis_divergence",
+    "ResidualIntegrity",
+    "residual_integrity",
     "perpendicular_anomaly_nT",
 ]
 
@@ -89,6 +92,13 @@ class DetectorOptions:
     rewind_max_s: float = 120.0    # ... if it is at most this far back
     nis_window_s: float = 120.0    # window of the innovation-consistency (divergence) monitor
     nis_limit: float = 4.0         # mean NIS per axis above this over a window: inconsistent
+    integrity_ratio: float = 5.0   # whole-pass integrity: the smoothed residual outside the auroral zone
+                                   # above this many times the reference-field error the filter models
+                                   # declares the estimate inconsistent: estimated again, and if still
+                                   # so, reported not converged with a 180 deg sigma (0: off).  Measured
+                                   # 2026-12-25 on 108 nominal freja / orsted passes: ratio <= 2.8
+                                   # (tumblers <= 4.1); a lost freja pass (99 % flagged, 11.7 deg off,
+                                   # 46 % within 3 sigma): 38
     second_pass: bool = True       # flag anomalies against the smoothed attitude and re-run
     anomaly_sigma: float = 3.0     # second pass: |perpendicular anomaly| > this * its expected sigma
     anomaly_floor_nT: float = 30.0 # second pass: and above this many nT
@@ -171,6 +181,9 @@ class DetectorOptions:
             raise ValueError(f"step_edges must be 'auto', 'on', 'off' or 'report', got {self.step_edges!r}")
         if self.g_max_factor < 1.0:
             raise ValueError(f"g_max_factor must be >= 1, got {self.g_max_factor}")
+        if not (self.integrity_ratio == 0 or self.integrity_ratio >= 1):
+            raise ValueError(f"integrity_ratio must be 0 (off) or >= 1 (a residual that many times the modelled "
+                             f"reference-field error), got {self.integrity_ratio}")
 
 
 @numba.njit(cache=True)
@@ -350,6 +363,60 @@ def nis_divergence(t_ns: np.ndarray, nu: np.ndarray, used: np.ndarray,
     nis = np.where(ok[:, None], nu2, 0.0).mean(axis=1)
     m, cnt = _window_mean(t_s, np.where(ok, nis, 0.0), ok, options.nis_window_s)
     return (m > options.nis_limit) & (cnt >= 10)
+
+
+# the integrity test's second limit: a pass whose calm samples are mostly not used is inconsistent
+# from this ratio on (freja 1800 s, transverse moments 25 % off: a lost estimate 90 deg off with 94 %
+# of its calm samples flagged had a ratio of 4.98; 128 nominal passes flag at most 0.6 % of them)
+INTEGRITY_FLAGGED_FRACTION = 0.5
+INTEGRITY_FLAGGED_RATIO = 2.0
+
+
+@dataclass(frozen=True)
+class ResidualIntegrity:
+    """Result of :func:`residual_integrity`: ``residual_nT`` the RMS per axis of the residual over
+    the ``samples`` calm samples, ``expected_nT`` what the filter's reference-field error model
+    allows there, ``ratio`` their quotient, ``unused_fraction`` the share of the calm samples the
+    filter did not use, ``consistent`` (False: the estimate does not explain the calm data)."""
+
+    residual_nT: float
+    expected_nT: float
+    ratio: float
+    samples: int
+    unused_fraction: float
+    consistent: bool
+
+    def to_dict(self) -> dict:
+        return {"calm_residual_rms_nT": self.residual_nT, "expected_nT": self.expected_nT, "ratio": self.ratio,
+                "calm_samples": self.samples, "calm_unused_fraction": self.unused_fraction,
+                "consistent": self.consistent}
+
+
+def residual_integrity(residual_body_nT: np.ndarray, calm: np.ndarray, used: np.ndarray, expected_nT: float,
+                       limit: float, min_samples: int = 100) -> ResidualIntegrity:
+    """Whole-pass integrity of an estimate from its smoothed residual where no current is expected.
+
+    ``residual_body_nT (N,3)`` nT (measured minus reference rotated with the smoothed attitude),
+    ``calm (N,)`` bool: usable samples away from the auroral zone, where field-aligned currents do
+    not reach, so what is left is reference-field error (``expected_nT`` per axis, the filter's
+    model of it) and attitude error; ``used (N,)`` the samples the filter used.  The residual RMS
+    per axis over every calm sample, flagged or not, is compared with ``expected_nT``: a filter that
+    lost the attitude flags the data it cannot explain as disturbed, so its used samples fit and only
+    the whole calm stretch shows it (freja 1800 s, 15 % transverse-moment error with the old alarm
+    variance: 1141 nT against 30 nT, 100 % of the calm samples flagged).  Inconsistent when the
+    ratio exceeds ``limit`` (0: never), or :data:`INTEGRITY_FLAGGED_RATIO` while more than
+    :data:`INTEGRITY_FLAGGED_FRACTION` of the calm samples were not used; fewer than
+    ``min_samples`` calm samples give no verdict (consistent, NaN ratio)."""
+    r = np.asarray(residual_body_nT, float)
+    c = np.asarray(calm, bool) & np.all(np.isfinite(r), axis=1)
+    n = int(c.sum())
+    if n < min_samples or not expected_nT > 0:
+        return ResidualIntegrity(math.nan, float(expected_nT), math.nan, n, math.nan, True)
+    rms = float(np.sqrt(np.mean(np.sum(r[c] ** 2, axis=1)) / 3.0))
+    ratio = rms / float(expected_nT)
+    unused = float(1.0 - np.mean(np.asarray(used, bool)[c]))
+    bad = limit > 0 and (ratio > limit or (unused > INTEGRITY_FLAGGED_FRACTION and ratio > INTEGRITY_FLAGGED_RATIO))
+    return ResidualIntegrity(rms, float(expected_nT), ratio, n, unused, not bad)
 
 
 def perpendicular_part_nT(res_body_nT: np.ndarray, b_model_body_nT: np.ndarray) -> np.ndarray:

@@ -3186,7 +3186,8 @@ def estimate(t_ns, b_body_meas_nT, b_ref_gcrs_nT, r_gcrs_km, eclipse, usable, in
     cov_s, n_above = covariance_not_above(cov_raw, fw.P_filt[:, 0:3, 0:3])
     cov_x, n_split = smoother_filter_split(fw.q_filt, fw.P_filt[:, 0:3, 0:3], q_s, cov_raw)
     if n_split:
-        cov_s = cov_s + (cov_x - cov_raw)
+        with np.errstate(invalid="ignore"):  # inf - inf where a lost filter's covariance overflowed: NaN,
+            cov_s = cov_s + (cov_x - cov_raw)  # reported below with a 180 deg sigma
     if n_above or n_split:
         sig_s = np.degrees(np.sqrt(np.maximum(np.stack([cov_s[:, i, i] for i in range(3)], 1), 0.0)))
     if n_above:

@@ -38,7 +38,7 @@ from .calibrate import (
     spin_axis_offset_fit,
 )
 from .config import Mission, load_mission, options_from_mapping
-from .detect import DetectorOptions
+from .detect import DetectorOptions, residual_integrity
 from .errors import ConvergenceError, InputError
 from .field import field_model_id, igrf_itrs
 from .frames import apply, itrs_to_gcrs_matrix
@@ -47,7 +47,7 @@ from .init import PriorOptions
 from .io.atomic import staged_dir, write_json_atomic, write_parquet_atomic
 from .io.telemetry import read_telemetry
 from .io.tle import ElementSet, read_elements
-from .mekf import (LOST_DETAIL, Estimate, EstimatorOptions, adapt_field_error_sigma, choose_layout, estimate,
+from .mekf import (LOST_DETAIL, Estimate, Event, EstimatorOptions, adapt_field_error_sigma, choose_layout, estimate,
                    quiet_mask, quiet_stretch_start, resolve_options, whole_pass_scores)
 from .orbit import Ephemeris, orbit_gcrs
 from . import blocks as _blocks
@@ -1144,6 +1144,104 @@ def field_error_check(inp: PassInputs, est: Estimate) -> float | None:
     return sigma
 
 
+def _integrity(inp: PassInputs, est: Estimate, field_error_sigma_nT: float | None,
+               reference_consider_nT: float | None):
+    """:func:`recon.detect.residual_integrity` of ``est`` on the usable samples 5 deg of geomagnetic
+    latitude below the auroral zone, against the reference-field error the filter modelled (the
+    field-error sigma it ran with, or the reference error considered, whichever is larger)."""
+    det = _options(DetectorOptions, inp.mission, "detector")
+    opt = _estimator_options(inp.mission)
+    calm = inp.usable & (np.abs(geomagnetic_latitude_deg(inp)) < opt.auroral_maglat_deg[0] - 5.0)
+    expected = max(field_error_sigma_nT or opt.field_error_sigma_nT, reference_consider_nT or 0.0)
+    return residual_integrity(est.residual_body_nT, calm, est.used, expected, det.integrity_ratio)
+
+
+def recover_lost_estimate(inp: PassInputs, cal: Calibration, est: Estimate, *, detect: bool = True,
+                          field_error_sigma_nT: float | None = None,
+                          reference_consider_nT: float | None = None) -> Estimate:
+    """``est``, or an estimate that explains the calm data when ``est`` does not (the integrity
+    test of :func:`integrity_check` fails).  A filter that lost the attitude flags what it cannot
+    explain as disturbed and goes on on the dynamics; the flags then keep it lost (freja 1800 s, 15 %
+    transverse-moment error, the old alarm variance: 99.3 % flagged, 11.7 deg).  Estimated again
+    without detection, the filter follows the data, currents and all; when that fits the calm data
+    better, the detection is run again from its smoothed state at the start of the first quiet
+    stretch of ``[estimator] restart_quiet_s`` (that pass: 4749 -> 950 -> 89 nT, and 0.154 deg
+    after the transverse-moment fit that follows).  The detection re-run is kept if it passes the
+    test, else the estimate without detection if that one does; when neither does, the one of the
+    three with the smallest calm residual.  Covariance terms deferred; ``est``'s covariance buffers
+    are reused (its products stay valid)."""
+    det = _options(DetectorOptions, inp.mission, "detector")
+    if det.integrity_ratio <= 0 or not detect or not isinstance(est, Estimate):
+        return est
+    chk = _integrity(inp, est, field_error_sigma_nT, reference_consider_nT)
+    if chk.consistent:
+        return est
+    kw = dict(covariance_terms=False, field_error_sigma_nT=field_error_sigma_nT,
+              reference_consider_nT=reference_consider_nT)
+    log.warning("integrity: the estimate's residual outside the auroral zone is %.0f nT RMS per axis, %.1f times the "
+                "modelled %.0f nT (%.0f %% of those samples not used): estimating the pass again without detection",
+                chk.residual_nT, chk.ratio, chk.expected_nT, 100 * chk.unused_fraction)
+    est, bufs = est.release_covariances()
+    try:
+        free = estimate_stage(inp, cal, detect=False, buffers=bufs, **kw)
+    except ConvergenceError as e:
+        log.warning("integrity: the estimate without detection failed (%s); the first estimate kept",
+                    str(e).splitlines()[0])
+        return est
+    chk_free = _integrity(inp, free, field_error_sigma_nT, reference_consider_nT)
+    tried = [(chk, est, "the first estimate"), (chk_free, free, "the estimate without detection")]
+    opt = _estimator_options(inp.mission)
+    t = inp.t_ns
+    k = quiet_stretch_start(t, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt,
+                            geomagnetic_latitude_deg(inp), min_s=opt.restart_quiet_s)
+    if chk_free.residual_nT < chk.residual_nT and k is not None:
+        free, bufs = free.release_covariances()
+        try:
+            again = estimate_stage(inp, cal, detect=True, q0=free.q_gcrs_from_body[k],
+                                   w0_body_rad_s=free.w_body_rad_s[k], q0_index=k, buffers=bufs, **kw)
+            tried.append((_integrity(inp, again, field_error_sigma_nT, reference_consider_nT), again,
+                          f"detection again from it at t0+{(int(t[k]) - int(t[0])) * 1e-9:.0f} s"))
+        except ConvergenceError as e:
+            log.warning("integrity: the detection run from the estimate without detection failed (%s)",
+                        str(e).splitlines()[0])
+    for c, e, what in tried:
+        log.info("integrity: %s: residual outside the auroral zone %.1f nT RMS per axis (%.2f of the modelled), "
+                 "%.1f %% of the samples used", what, c.residual_nT, c.ratio, 100 * float(np.mean(e.used)))
+    ok = [x for x in tried[1:] if x[0].consistent]
+    pick = ok[-1] if ok else min(tried, key=lambda x: x[0].residual_nT)
+    log.warning("integrity: %s kept", pick[2])
+    return pick[1]
+
+
+def integrity_check(inp: PassInputs, est: Estimate, field_error_sigma_nT: float | None = None,
+                    reference_consider_nT: float | None = None) -> tuple[Estimate, dict | None]:
+    """``(estimate, integrity)``: the whole-pass integrity test (:func:`_integrity`,
+    ``[detector] integrity_ratio``) of the estimate that is written.  An inconsistent one does not
+    explain the calm data, so its attitude is not determined: it is reported as not converged, with
+    a divergence event over the pass and a 180 deg sigma on every axis (the covariance pi^2 I rad^2;
+    a lost freja pass, 90 deg off, had sigmas of a few degrees: 0 % within 3 sigma).  A consistent
+    one is returned unchanged.  ``integrity`` is the test's summary (None when off)."""
+    det = _options(DetectorOptions, inp.mission, "detector")
+    if det.integrity_ratio <= 0:
+        return est, None
+    chk = _integrity(inp, est, field_error_sigma_nT, reference_consider_nT)
+    if chk.consistent:
+        return est, chk.to_dict()
+    msg = (f"integrity: the smoothed residual outside the auroral zone is {chk.residual_nT:.0f} nT RMS per axis "
+           f"over {chk.samples} samples ({100 * chk.unused_fraction:.0f} % of them not used), {chk.ratio:.1f} times "
+           f"the {chk.expected_nT:.0f} nT reference-field error the filter models ([detector] integrity_ratio = "
+           f"{det.integrity_ratio:g}): the attitude does not explain the data and is reported as not determined "
+           "(not converged, 180 deg sigma)")
+    log.warning(msg)
+    t = inp.t_ns
+    ev = Event("divergence", int(t[0]), int(t[-1]), f"integrity: residual outside the auroral zone {chk.ratio:.1f} x "
+               "the modelled reference error; attitude not determined (180 deg sigma)")
+    n = t.size
+    return dataclasses.replace(est, sigma_body_deg=np.full((n, 3), 180.0), attitude_cov_rad2=np.broadcast_to(
+        np.eye(3) * math.pi ** 2, (n, 3, 3)).copy(), converged_ns=None, events=est.events + (ev,),
+        log=est.log + ("WARNING: " + msg,)), chk.to_dict()
+
+
 def block_plan(inp: PassInputs, opt: EstimatorOptions, use: np.ndarray) -> _blocks.BlockPlan | None:
     """The block means the filter runs on (:mod:`recon.blocks`) when ``[estimator] block_max_s > 0``
     (a quick-look option, off by default: see docs/validation.md), None when every sample is a step.
@@ -1511,6 +1609,8 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         sigma_e = field_error_check(inp, est)
         est = (first_estimate(inp, est) if sigma_e is not None  # again with the sigma the residuals call for
                else restart_after_divergence(inp, scalar, est, detect=detect, reference_consider_nT=ref_c))
+        est = recover_lost_estimate(inp, scalar, est, detect=detect, field_error_sigma_nT=sigma_e,
+                                    reference_consider_nT=ref_c)
         # the pass estimated again with fitted transverse moments, or with a pointer's inertia state
         # re-centred where the estimate moved it far
         inp, est = estimate_with_transverse_inertia(inp, est, scalar, first_estimate)
@@ -1589,16 +1689,21 @@ def run_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str
         est = est.with_covariance_terms()
     if first_conv is not None:  # (after the deferred terms: they rebuild the estimate)
         est = dataclasses.replace(est, converged_ns=first_conv[0], log=est.log + (first_conv[1],))
+    integrity = None
+    if isinstance(est, Estimate):
+        est, integrity = integrity_check(inp, est, sigma_e, ref_c)
     tick(4, "products")
     result = write_products(inp, scalar, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start,
-                            aem=aem, report=report)
+                            aem=aem, report=report, integrity=integrity)
     tick(5, "done")
     return result
 
 
 def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: Estimate, out_dir: str | Path,
-                   *, elapsed_s: float | None = None, aem: bool = False, report: bool = False) -> PassResult:
-    """attitude.parquet, calibration.json, events.parquet (+ AEM and report if the recipe asks)."""
+                   *, elapsed_s: float | None = None, aem: bool = False, report: bool = False,
+                   integrity: dict | None = None) -> PassResult:
+    """attitude.parquet, calibration.json, events.parquet (+ AEM and report if the recipe asks);
+    ``integrity`` (:func:`integrity_check`) goes into the summary."""
     from . import products as P
 
     out = Path(out_dir)
@@ -1639,6 +1744,7 @@ def write_products(inp: PassInputs, scalar: Calibration, cal: Calibration, est: 
         "residual_rms_nT": rms,
         "converged": est.converged_ns is not None,
         "converged_after_s": None if est.converged_ns is None else (est.converged_ns - int(t[0])) * 1e-9,
+        "integrity": integrity,
         "sigma_median_deg": np.nanmedian(est.sigma_body_deg, axis=0).tolist(),
         "calibration_residual_rms_nT": cal.residual_rms_after_nT,
         "scalar_calibration_residual_rms_nT": scalar.residual_rms_after_nT,
@@ -1799,6 +1905,7 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
     # covariance terms once, on the estimate that is written (a refinement re-estimates)
     ref_c = reference_error_check(inp, cal0)  # (a calibration file without its residual: None)
     est = estimate_stage(inp, cal0, detect=detect, covariance_terms=not refine, reference_consider_nT=ref_c)
+    est = recover_lost_estimate(inp, cal0, est, detect=detect, reference_consider_nT=ref_c)
 
     def again(inp_: PassInputs, prev: Estimate) -> Estimate:
         _, bufs = prev.release_covariances()
@@ -1817,9 +1924,9 @@ def estimate_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path
             est = estimate_stage(inp, cal, detect=detect, q0=est.q_gcrs_from_body[k0],
                                  w0_body_rad_s=est.w_body_rad_s[k0], q0_index=k0, covariance_terms=False,
                                  buffers=bufs, reference_consider_nT=ref_c)
-        est = est.with_covariance_terms()
+    est, integrity = integrity_check(inp, est.with_covariance_terms(), None, ref_c)
     return write_products(inp, cal0, cal, est, out_dir, elapsed_s=time.perf_counter() - t_start, aem=aem,
-                          report=report)
+                          report=report, integrity=integrity)
 
 
 def detect_pass(telemetry_path: str | Path, tle_path: str | Path, mission_path: str | Path, *,
