@@ -175,6 +175,9 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
     est = (kept[-1] if kept else captured[-1]).with_covariance_terms()
     # the reported attitude covariance (smoothed block + hypothesis-mixture and consider terms)
     P = np.asarray(est.attitude_cov_rad2 if est.attitude_cov_rad2 is not None else est.smoothed.P[:, :3, :3])
+    integrity = res.summary.get("integrity")
+    if integrity is not None and not integrity["consistent"]:  # the product: attitude not determined
+        P = np.broadcast_to(np.eye(3) * np.pi ** 2, P.shape)
     # a covariance block that is not finite and positive definite gives no NEES (counted); positive
     # relative to its largest eigenvalue (an eigenvalue of 1e-300 still made solve() raise: freja
     # 1800 s with --detector deweight_factor=400)
@@ -193,6 +196,7 @@ def _one(scenario: str, seed: int, duration_s: float | None, rate_hz: float | No
         "spin_axis_deg": axis_error_deg(q_est, q_true, spin),
         "converged_after_s": res.summary.get("converged_after_s"), "detected": det["detected"],
         "false_alarm": det["false_alarm"], "refinement": Refinement.verdict, "refinement_rms_nT": Refinement.rms_nT,
+        "integrity": integrity,
     }
 
 
@@ -253,6 +257,7 @@ def per_seed(r: dict) -> dict:
         "nees_full_mean": float(nf.mean()) if nf.size else None, "bad_cov_samples": r["bad_cov"],
         "detected": r["detected"], "false_alarm": r["false_alarm"], "converged_after_s": r["converged_after_s"],
         "run_s": r["run_s"], "refinement": r["refinement"], "refinement_rms_nT": r["refinement_rms_nT"],
+        "integrity": r.get("integrity"),
     }
 
 
@@ -277,6 +282,11 @@ def report(scenario: str, rows: list[dict], failed: list[dict], show_seeds: bool
                   f"{_fmt(d['converged_after_s'], '7.0f')} {d['run_s']:>6.1f}")
     for f in failed:
         print(f"  seed {f['seed']}: FAILED {f['error']}")
+    for r in rows:
+        ig = r.get("integrity")
+        if ig is not None and not ig["consistent"]:
+            print(f"  seed {r['seed']}: integrity test failed (calm residual {ig['ratio']:.1f} x the modelled error, "
+                  f"{100 * ig['calm_unused_fraction']:.0f} % of those samples not used): attitude reported not determined")
     nan_rows = [r for r in rows if not np.all(np.isfinite(r["err_deg"]))]
     for r in nan_rows:
         print(f"  seed {r['seed']}: attitude product not finite at {int((~np.isfinite(r['err_deg'])).any(1).sum())} "

@@ -228,7 +228,7 @@ def test_freja_error_within_3_sigma(freja):
 
 def test_nominal_passes_pass_the_integrity_test(freja, orsted):
     """The whole-pass integrity test (``summary["integrity"]``) finds the nominal passes consistent: measured 2026-12-25 ratios 0.15 (freja seed 1, 16 Hz) and 0.14
-    (orsted seed 1) of the modelled reference error; 108 nominal Monte Carlo passes at most 2.8."""
+    (orsted seed 1) of the modelled reference error; 108 nominal Monte Carlo passes at most 1.49."""
     for sc in (freja, orsted):
         chk = sc.summary["integrity"]
         assert chk["consistent"] and chk["ratio"] < 1.0 and chk["calm_unused_fraction"] < 0.05, chk

@@ -96,8 +96,8 @@ class DetectorOptions:
                                    # above this many times the reference-field error the filter models
                                    # declares the estimate inconsistent: estimated again, and if still
                                    # so, reported not converged with a 180 deg sigma (0: off).  Measured
-                                   # 2026-12-25 on 108 nominal freja / orsted passes: ratio <= 2.8
-                                   # (tumblers <= 4.1); a lost freja pass (99 % flagged, 11.7 deg off,
+                                   # 2026-12-25 on 108 nominal freja / orsted passes: ratio <= 1.49
+                                   # (tumblers <= 0.64); a lost freja pass (99 % flagged, 11.7 deg off,
                                    # 46 % within 3 sigma): 38
     second_pass: bool = True       # flag anomalies against the smoothed attitude and re-run
     anomaly_sigma: float = 3.0     # second pass: |perpendicular anomaly| > this * its expected sigma
@@ -367,7 +367,7 @@ def nis_divergence(t_ns: np.ndarray, nu: np.ndarray, used: np.ndarray,
 
 # the integrity test's second limit: a pass whose calm samples are mostly not used is inconsistent
 # from this ratio on (freja 1800 s, transverse moments 25 % off: a lost estimate 90 deg off with 94 %
-# of its calm samples flagged had a ratio of 4.98; 128 nominal passes flag at most 0.6 % of them)
+# of its calm samples not used had a ratio of 4.98; 128 nominal passes leave at most 10.1 % unused)
 INTEGRITY_FLAGGED_FRACTION = 0.5
 INTEGRITY_FLAGGED_RATIO = 2.0
 
