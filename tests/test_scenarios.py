@@ -438,6 +438,44 @@ def test_inconsistent_estimate_reported_not_determined(freja):
     np.testing.assert_array_equal(out.q_gcrs_from_body, est.q_gcrs_from_body)
 
 
+def test_recover_lost_estimate_keeps_the_run_that_explains_the_calm_data(freja, monkeypatch):
+    """``recon.pipeline.recover_lost_estimate``'s choice, with the re-estimates stood in for by the
+    freja seed-1 estimate with its residuals scaled (x200: inconsistent; x1: ratio 0.15): the
+    detection re-run when it passes the test; else the estimate without detection when that one
+    does; else, when neither does, the smallest calm residual of the three (the first estimate if
+    the one without detection fits the calm data worse, and then no detection re-run is made).  A
+    consistent first estimate is returned as it is, with no re-estimate."""
+    import dataclasses
+
+    import recon.pipeline as pipeline
+
+    d = freja.dir
+    inp = pipeline.prepare(d / "telemetry.parquet", d / "tle.txt", d / "mission.toml")
+    base = freja.estimate
+
+    def scaled(f):
+        return dataclasses.replace(base, residual_body_nT=base.residual_body_nT * f)
+
+    def run(first, free, again):
+        calls = []
+
+        def fake(inp_, cal_, *, detect=True, **kw):
+            calls.append("again" if detect else "free")
+            return again if detect else free
+
+        monkeypatch.setattr(pipeline, "estimate_stage", fake)
+        return pipeline.recover_lost_estimate(inp, None, first), calls
+
+    lost, good, worse = scaled(200.0), scaled(1.0), scaled(300.0)
+    assert run(good, lost, lost) == (good, [])
+    out, calls = run(lost, scaled(150.0), good)  # free inconsistent but better: the re-run is made, and kept
+    assert calls == ["free", "again"] and out.residual_body_nT is good.residual_body_nT
+    out, _ = run(lost, good, scaled(100.0))
+    assert out.residual_body_nT is good.residual_body_nT  # the re-run fails the test: the estimate without detection
+    out, calls = run(lost, worse, good)  # without detection fits worse: no re-run, the first kept
+    assert calls == ["free"] and out.residual_body_nT is lost.residual_body_nT
+
+
 def test_freja_current_after_an_eclipse_exit_is_not_followed_by_the_inertia(tmp_path):
     """freja seed 4, 1800 s at 8 Hz from 2024-12-21T12:00Z: 625 s after an eclipse exit a current
     rises 20 -> 215 nT in 20 s.  With the spin-axis inertia itself random-walking after the exit

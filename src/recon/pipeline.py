@@ -1165,7 +1165,7 @@ def recover_lost_estimate(inp: PassInputs, cal: Calibration, est: Estimate, *, d
     transverse-moment error, the old alarm variance: 99.3 % flagged, 11.7 deg).  Estimated again
     without detection, the filter follows the data, currents and all; when that fits the calm data
     better, the detection is run again from its smoothed state at the start of the first quiet
-    stretch of ``[estimator] restart_quiet_s`` (that pass: 4749 -> 950 -> 89 nT, and 0.154 deg
+    stretch of ``[estimator] restart_quiet_s`` (at the first quiet sample if none is that long; that pass: 4749 -> 950 -> 89 nT, and 0.154 deg
     after the transverse-moment fit that follows).  The detection re-run is kept if it passes the
     test, else the estimate without detection if that one does; when neither does, the one of the
     three with the smallest calm residual.  Covariance terms deferred; ``est``'s covariance buffers
@@ -1192,8 +1192,11 @@ def recover_lost_estimate(inp: PassInputs, cal: Calibration, est: Estimate, *, d
     tried = [(chk, est, "the first estimate"), (chk_free, free, "the estimate without detection")]
     opt = _estimator_options(inp.mission)
     t = inp.t_ns
-    k = quiet_stretch_start(t, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt,
-                            geomagnetic_latitude_deg(inp), min_s=opt.restart_quiet_s)
+    mag_lat = geomagnetic_latitude_deg(inp)
+    k = quiet_stretch_start(t, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt, mag_lat,
+                            min_s=opt.restart_quiet_s)
+    if k is None:  # no stretch that long: the first quiet sample
+        k = quiet_stretch_start(t, inp.b_ref_gcrs_nT, inp.ephemeris.r_gcrs_km, inp.usable, opt, mag_lat)
     if chk_free.residual_nT < chk.residual_nT and k is not None:
         free, bufs = free.release_covariances()
         try:
