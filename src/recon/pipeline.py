@@ -1165,8 +1165,9 @@ def recover_lost_estimate(inp: PassInputs, cal: Calibration, est: Estimate, *, d
     transverse-moment error, the old alarm variance: 99.3 % flagged, 11.7 deg).  Estimated again
     without detection, the filter follows the data, currents and all; when that fits the calm data
     better, the detection is run again from its smoothed state at the start of the first quiet
-    stretch of ``[estimator] restart_quiet_s`` (at the first quiet sample if none is that long; that pass: 4749 -> 950 -> 89 nT, and 0.154 deg
-    after the transverse-moment fit that follows).  The detection re-run is kept if it passes the
+    stretch of ``[estimator] restart_quiet_s`` (at the first quiet sample if none is that long;
+    that pass: 4749 -> 950 -> 89 nT, and 0.154 deg after the transverse-moment fit that follows).
+    The detection re-run is kept if it passes the
     test, else the estimate without detection if that one does; when neither does, the one of the
     three with the smallest calm residual.  Covariance terms deferred; ``est``'s covariance buffers
     are reused (its products stay valid)."""
