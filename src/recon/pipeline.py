@@ -1167,10 +1167,9 @@ def recover_lost_estimate(inp: PassInputs, cal: Calibration, est: Estimate, *, d
     better, the detection is run again from its smoothed state at the start of the first quiet
     stretch of ``[estimator] restart_quiet_s`` (at the first quiet sample if none is that long;
     that pass: 4749 -> 950 -> 89 nT, and 0.154 deg after the transverse-moment fit that follows).
-    The detection re-run is kept if it passes the
-    test, else the estimate without detection if that one does; when neither does, the one of the
-    three with the smallest calm residual.  Covariance terms deferred; ``est``'s covariance buffers
-    are reused (its products stay valid)."""
+    The detection re-run is kept if it passes the test, else the estimate without detection if
+    that one does; when neither does, the one of the three with the smallest calm residual.
+    Covariance terms deferred; ``est``'s covariance buffers are reused (its products stay valid)."""
     det = _options(DetectorOptions, inp.mission, "detector")
     if det.integrity_ratio <= 0 or not detect or not isinstance(est, Estimate):
         return est
