@@ -1970,8 +1970,9 @@ def _mahalanobis3(S: np.ndarray, d: np.ndarray) -> np.ndarray:
     ~20x faster than a batched SVD over a day of samples.  ``S`` is taken in units of its largest
     element first (the test is scale-free), so that a lost filter's covariance (1e100 rad^2 and
     more) does not overflow the cofactors."""
-    big = np.max(np.abs(S.reshape(S.shape[0], -1)), axis=1)
-    unit = np.where(np.isfinite(big) & (big > 0), big, 1.0)
+    from .smoother import largest_element
+
+    unit = largest_element(S)
     Sn = S / unit[:, None, None]
     a, b, c = Sn[:, 0, 0], Sn[:, 0, 1], Sn[:, 0, 2]
     e, f, i = Sn[:, 1, 1], Sn[:, 1, 2], Sn[:, 2, 2]

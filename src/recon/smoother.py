@@ -419,6 +419,14 @@ def rts_linear_reference(x_filt, P_filt, x_pred, P_pred, phi):
     return xs, Ps
 
 
+def largest_element(M: np.ndarray) -> np.ndarray:
+    """(N,) the largest absolute element of each matrix ``M (N, m, m)``, 1 where that is 0 or not
+    finite: the unit to take a covariance in before closed-form minors or a whitening, so that a
+    lost filter's 1e200-1e307 rad^2 does not overflow them (scale-free tests and clips)."""
+    big = np.max(np.abs(M.reshape(M.shape[0], -1)), axis=1)
+    return np.where(np.isfinite(big) & (big > 0), big, 1.0)
+
+
 def _psd(m: int, D: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """(N,) bool: the symmetric part of ``D (N, m, m)`` is positive semi-definite, for the samples
     ``ok (N,)`` (False elsewhere).  For ``m = 3`` in closed form: every principal minor >= 0 (the
@@ -431,10 +439,7 @@ def _psd(m: int, D: np.ndarray, ok: np.ndarray) -> np.ndarray:
     if m != 3:
         out[ok] = np.linalg.eigvalsh(Dk)[:, 0] >= 0.0
         return out
-    # in units of the largest element (semi-definiteness is scale-free): a lost filter's 1e200 rad^2
-    # would overflow the minors
-    big = np.max(np.abs(Dk.reshape(Dk.shape[0], -1)), axis=1)
-    Dk = Dk / np.where(np.isfinite(big) & (big > 0), big, 1.0)[:, None, None]
+    Dk = Dk / largest_element(Dk)[:, None, None]  # semi-definiteness is scale-free
     a, b, c = Dk[:, 0, 0], Dk[:, 0, 1], Dk[:, 0, 2]
     e, f, i = Dk[:, 1, 1], Dk[:, 1, 2], Dk[:, 2, 2]
     det = a * (e * i - f * f) - b * (b * i - c * f) + c * (b * f - c * e)
@@ -475,8 +480,7 @@ def covariance_not_above(P: np.ndarray, bound: np.ndarray, rtol: float = 1e-9) -
     Pk = P[idx]
     # W in units of P's largest element, its eigenvalues scaled back: a lost filter's 1e307 rad^2
     # overflowed W to inf and the eigen-decomposition raised (freja 1800 s, transverse moments 20 % off)
-    u = np.max(np.abs(Pk.reshape(Pk.shape[0], -1)), axis=1)
-    u = np.where(u > 0, u, 1.0)
+    u = largest_element(Pk)
     W = Li @ (0.5 * (Pk + np.swapaxes(Pk, 1, 2)) / u[:, None, None]) @ np.swapaxes(Li, 1, 2)
     fin = np.all(np.isfinite(W.reshape(W.shape[0], -1)), axis=1)
     idx, L, W, u = idx[fin], L[fin], W[fin], u[fin]
